@@ -1,0 +1,111 @@
+"""Input validation shared by every layer of sdre-gym.
+
+Every check raises :class:`ValueError` whose message names the parameter and
+the allowed range, so a user who passes a bad number learns at once which one.
+This module imports nothing from the rest of the project.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "as_finite_array",
+    "check_positive",
+    "check_covariance",
+    "check_square",
+]
+
+
+def as_finite_array(value: Any, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """Return ``value`` as a float64 array, checking finiteness and (optionally) shape.
+
+    :param value: anything ``np.asarray`` accepts.
+    :param name: parameter name used in the error message.
+    :param shape: required shape; ``None`` accepts any shape.
+    :raises ValueError: if the shape differs or an entry is NaN or infinite.
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a real numeric array, got {value!r}") from exc
+    if shape is not None and arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite (no NaN or inf), got {arr!r}")
+    return arr
+
+
+def check_positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a float, checking that it is finite and > 0 (or >= 0).
+
+    :raises ValueError: naming ``name`` and the allowed range.
+    """
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a real number, got {value!r}") from exc
+    bound = "(0, inf)" if not allow_zero else "[0, inf)"
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name} must be finite and in {bound}, got {value!r}")
+    return v
+
+
+def check_square(value: Any, name: str, n: int | None = None) -> np.ndarray:
+    """Return a finite square float64 matrix; a scalar becomes ``[[value]]``."""
+    arr = as_finite_array(value, name)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
+    if n is not None and arr.shape != (n, n):
+        raise ValueError(f"{name} must have shape ({n}, {n}), got {arr.shape}")
+    return arr
+
+
+def check_covariance(
+    value: Any,
+    name: str,
+    n: int | None = None,
+    *,
+    definite: bool = False,
+    rtol: float = 1e-10,
+) -> np.ndarray:
+    """Validate a covariance or weight matrix.
+
+    A scalar ``s`` becomes ``s * I`` (``n x n``, or ``1 x 1`` when ``n`` is
+    ``None``), a 1-D array of length ``n`` a diagonal matrix. The matrix must be
+    symmetric (to ``rtol`` relative) and positive semi-definite, or positive
+    definite when ``definite`` is true.
+
+    :param value: scalar, vector of variances or ``(n, n)`` matrix.
+    :param name: parameter name used in the error message.
+    :param n: required dimension, or ``None``.
+    :param definite: require strictly positive eigenvalues.
+    :raises ValueError: naming ``name`` and the requirement that failed.
+    """
+    arr = as_finite_array(value, name)
+    if arr.ndim == 0 and n is not None:
+        arr = arr * np.eye(n)
+    elif arr.ndim == 1 and (n is None or arr.shape[0] == n):
+        arr = np.diag(arr)
+    arr = check_square(arr, name, n)
+    scale = max(float(np.max(np.abs(arr))), np.finfo(float).tiny)
+    if np.max(np.abs(arr - arr.T)) > rtol * scale:
+        raise ValueError(f"{name} must be symmetric, got {arr.tolist()}")
+    arr = 0.5 * (arr + arr.T)
+    eig_min = float(np.min(np.linalg.eigvalsh(arr)))
+    if definite:
+        if eig_min <= 0.0:
+            raise ValueError(
+                f"{name} must be positive definite (all eigenvalues in (0, inf)), "
+                f"smallest eigenvalue is {eig_min:.3g}"
+            )
+    elif eig_min < -rtol * scale:
+        raise ValueError(
+            f"{name} must be positive semi-definite (all eigenvalues in [0, inf)), "
+            f"smallest eigenvalue is {eig_min:.3g}"
+        )
+    return arr

@@ -1,0 +1,15 @@
+"""Dynamics as state-dependent-coefficient (SDC) models."""
+
+from sdre_gym.models.base import SDCModel
+from sdre_gym.models.generic import ConvexCombinationModel, ODEModel, numerical_jacobian
+from sdre_gym.models.pendulum import PendulumModel
+from sdre_gym.models.vanderpol import VanDerPolModel
+
+__all__ = [
+    "SDCModel",
+    "PendulumModel",
+    "VanDerPolModel",
+    "ODEModel",
+    "ConvexCombinationModel",
+    "numerical_jacobian",
+]

@@ -1,0 +1,199 @@
+"""The model interface: a controlled stochastic system in state-dependent-coefficient form.
+
+A model is the single source of truth that the simulator integrates, that every
+estimator filters with and that the SDRE agent controls with::
+
+    x_{k+1} = Phi_dt(x_k, u_k) + dt * w_k,    w_k ~ N(0, Sigma_w)   (RK4 flow, zero-order hold)
+    y_k     = h(x_k) + v_k,                   v_k ~ N(0, Sigma_v)
+    f(x, u) = A(x) (x - x*) + B(x) u                                 (SDC form around x*)
+    h(x)    = h(x*) + C(x) (x - x*)
+
+``Sigma_w`` is the covariance of the noise *on the derivative*, drawn once per
+sample interval; it is the same as continuous-time white noise of intensity
+``Sigma_w * dt`` (increment covariance ``Sigma_w * dt**2``).
+
+Shapes: every function accepts one state ``(n,)`` or a batch ``(N, n)`` (any
+leading axes, in fact) and returns arrays with the same leading axes:
+``f -> (..., n)``, ``h -> (..., p)``, ``A -> (..., n, n)``, ``B -> (..., n, m)``,
+``C -> (..., p, n)``, ``jac_x -> (..., n, n)``, ``jac_u -> (..., n, m)``,
+``jac_h -> (..., p, n)``. Actions ``u`` have shape ``(..., m)`` and broadcast
+against the state's leading axes.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from sdre_gym._validation import as_finite_array, check_covariance, check_positive
+
+__all__ = ["SDCModel"]
+
+
+class SDCModel(ABC):
+    """Abstract base of every sdre-gym model.
+
+    :param dt: sample time in seconds, in ``(0, inf)``.
+    :param process_cov: ``Sigma_w``, covariance of the per-step noise on the
+        derivative, ``(n, n)`` symmetric positive semi-definite (a scalar or a
+        vector means a diagonal matrix). Units: (state units / s)^2.
+    :param meas_cov: ``Sigma_v``, measurement-noise covariance ``(p, p)``,
+        symmetric positive definite.
+    :param Q: state cost weight ``(n, n)``, symmetric PSD.
+    :param R: action cost weight ``(m, m)``, symmetric PD.
+    :param x_target: target (equilibrium) state ``(n,)``.
+    :param state_low: lower corner ``(n,)`` of the safe region (may be ``-inf``).
+    :param state_high: upper corner ``(n,)`` of the safe region (may be ``inf``).
+    :param action_low: lower action bound ``(m,)``.
+    :param action_high: upper action bound ``(m,)``.
+    :param substeps: RK4 sub-steps per sample interval, an integer >= 1.
+    """
+
+    n_state: int = 0
+    n_action: int = 0
+    n_obs: int = 0
+    state_names: tuple[str, ...] = ()
+    action_names: tuple[str, ...] = ()
+    #: True when ``A``/``B`` have the single-input companion form
+    #: ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` and ``C = [gamma, 0]``; the
+    #: Riccati fast paths use it.
+    companion_form: bool = False
+
+    def __init__(
+        self,
+        *,
+        dt: float,
+        process_cov: Any,
+        meas_cov: Any,
+        Q: Any,
+        R: Any,
+        x_target: Any,
+        state_low: Any,
+        state_high: Any,
+        action_low: Any,
+        action_high: Any,
+        substeps: int = 1,
+    ) -> None:
+        n, m, p = self.n_state, self.n_action, self.n_obs
+        self.dt = check_positive(dt, "dt")
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps must be an integer in [1, inf), got {substeps!r}")
+        self.substeps = int(substeps)
+        self.process_cov = check_covariance(process_cov, "process_cov", n)
+        self.meas_cov = check_covariance(meas_cov, "meas_cov", p, definite=True)
+        self.Q = check_covariance(Q, "Q", n)
+        self.R = check_covariance(R, "R", m, definite=True)
+        self.x_target = as_finite_array(x_target, "x_target", (n,))
+        self.state_low = self._bound(state_low, "state_low", n)
+        self.state_high = self._bound(state_high, "state_high", n)
+        if np.any(self.state_low >= self.state_high):
+            raise ValueError("state_low must be below state_high in every component")
+        self.action_low = as_finite_array(np.broadcast_to(action_low, (m,)), "action_low", (m,))
+        self.action_high = as_finite_array(np.broadcast_to(action_high, (m,)), "action_high", (m,))
+        if np.any(self.action_low >= self.action_high):
+            raise ValueError("action_low must be below action_high in every component")
+        if np.any((self.x_target < self.state_low) | (self.x_target > self.state_high)):
+            raise ValueError("x_target must lie inside [state_low, state_high]")
+        self.u_target = np.zeros(m)
+
+    @staticmethod
+    def _bound(value: Any, name: str, n: int) -> np.ndarray:
+        arr = np.array(np.broadcast_to(np.asarray(value, dtype=np.float64), (n,)))
+        if np.any(np.isnan(arr)):
+            raise ValueError(f"{name} must not contain NaN, got {arr!r}")
+        return arr
+
+    # ------------------------------------------------------------------ dynamics
+    @abstractmethod
+    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Drift ``dx/dt = f(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``."""
+
+    @abstractmethod
+    def h(self, x: np.ndarray) -> np.ndarray:
+        """Noise-free measurement ``y = h(x)``; ``(..., n)`` -> ``(..., p)``."""
+
+    @abstractmethod
+    def A(self, x: np.ndarray) -> np.ndarray:
+        """SDC state matrix at ``x``: ``f(x, u) = A(x)(x - x*) + B(x) u``; ``(..., n, n)``."""
+
+    @abstractmethod
+    def B(self, x: np.ndarray) -> np.ndarray:
+        """SDC input matrix at ``x``; ``(..., n, m)``."""
+
+    @abstractmethod
+    def C(self, x: np.ndarray) -> np.ndarray:
+        """SDC output matrix: ``h(x) = h(x*) + C(x)(x - x*)``; ``(..., p, n)``."""
+
+    @abstractmethod
+    def jac_x(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Jacobian ``df/dx`` at ``(x, u)``; ``(..., n, n)``."""
+
+    @abstractmethod
+    def jac_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Jacobian ``df/du`` at ``(x, u)``; ``(..., n, m)``."""
+
+    @abstractmethod
+    def jac_h(self, x: np.ndarray) -> np.ndarray:
+        """Jacobian ``dh/dx`` at ``x``; ``(..., p, n)``."""
+
+    # ------------------------------------------------------------ derived tools
+    def error(self, x: np.ndarray) -> np.ndarray:
+        """State error ``x - x*`` (``(..., n)``)."""
+        return np.asarray(x, dtype=np.float64) - self.x_target
+
+    def flow(
+        self,
+        x: np.ndarray,
+        u: np.ndarray,
+        dt: float | None = None,
+        substeps: int | None = None,
+    ) -> np.ndarray:
+        """Noise-free RK4 flow ``Phi_dt(x, u)`` under zero-order hold.
+
+        :param x: state ``(..., n)``.
+        :param u: action ``(..., m)``, held constant over the interval.
+        :param dt: interval in seconds (default: the model's ``dt``).
+        :param substeps: RK4 sub-steps (default: the model's ``substeps``).
+        :returns: state after ``dt``, ``(..., n)``.
+        """
+        dt = self.dt if dt is None else dt
+        k = self.substeps if substeps is None else substeps
+        h = dt / k
+        x = np.asarray(x, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        f = self.f
+        for _ in range(k):
+            k1 = f(x, u)
+            k2 = f(x + 0.5 * h * k1, u)
+            k3 = f(x + 0.5 * h * k2, u)
+            k4 = f(x + h * k3, u)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
+
+    def sdc_residual(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``A(x)(x - x*) + B(x) u - f(x, u)``: zero for a valid factorisation."""
+        e = self.error(x)
+        u = np.asarray(u, dtype=np.float64)
+        lhs = np.einsum("...ij,...j->...i", self.A(x), e) + np.einsum(
+            "...ij,...j->...i", self.B(x), np.broadcast_to(u, e.shape[:-1] + (self.n_action,))
+        )
+        return lhs - self.f(x, u)
+
+    def in_safe_region(self, x: np.ndarray) -> np.ndarray:
+        """Boolean ``(...)``: the state lies inside ``[state_low, state_high]``."""
+        x = np.asarray(x)
+        return np.all((x >= self.state_low) & (x <= self.state_high), axis=-1)
+
+    def params(self) -> dict[str, Any]:
+        """The model's parameters as plain Python values (for logs and JSON)."""
+        out: dict[str, Any] = {}
+        for key, val in vars(self).items():
+            if key.startswith("_"):
+                continue
+            out[key] = val.tolist() if isinstance(val, np.ndarray) else val
+        return out
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(dt={self.dt}, n_state={self.n_state})"

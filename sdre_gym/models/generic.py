@@ -1,0 +1,313 @@
+"""SDRE-ready models built from a user's ODE, and convex combinations of factorisations.
+
+:class:`ODEModel` turns any control-affine ``f(x, u)`` and ``h(x)`` into an
+:class:`~sdre_gym.models.base.SDCModel` with nothing else given:
+
+* ``A(x) = int_0^1 df/dx(x* + s (x - x*), 0) ds`` by Gauss-Legendre quadrature
+  over ``s``; since ``f(x*, 0) = 0`` this satisfies ``f(x, 0) = A(x)(x - x*)``
+  exactly up to quadrature error (exact for polynomial ``f`` of degree below
+  ``2 * n_quad``);
+* ``B(x) = df/du(x, 0)``, so ``f(x, u) = A(x)(x - x*) + B(x) u`` for
+  control-affine ``f``;
+* ``C(x) = int_0^1 dh/dx(x* + s (x - x*)) ds`` likewise;
+* Jacobians by complex-step differentiation (exact to rounding) when ``f``
+  accepts complex input, else by central differences, unless the user gives them.
+
+:class:`ConvexCombinationModel` is the paper's eq. (6): ``A(x, alpha) =
+alpha A1(x) + (1 - alpha) A2(x)`` of two valid factorisations.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from sdre_gym._validation import as_finite_array
+from sdre_gym.models.base import SDCModel
+
+__all__ = ["ODEModel", "ConvexCombinationModel", "numerical_jacobian"]
+
+Array = np.ndarray
+
+
+def numerical_jacobian(
+    fun: Callable[[Array], Array], x: Array, method: str = "auto", eps: float | None = None
+) -> Array:
+    """Jacobian of ``fun: (n,) -> (k,)`` at ``x (n,)``, shape ``(k, n)``.
+
+    :param method: ``"complex-step"`` (step ``1e-30 i``, exact to rounding, needs
+        ``fun`` to accept complex input), ``"central"`` (step ``eps``, default
+        ``cbrt(machine eps) * max(1, |x_j|)``) or ``"auto"`` (complex step, falling
+        back on central differences when ``fun`` rejects complex numbers).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    n = x.shape[0]
+    if method in ("auto", "complex-step"):
+        try:
+            h = 1e-30
+            cols = []
+            for j in range(n):
+                xc = x.astype(np.complex128)
+                xc[j] += 1j * h
+                with warnings.catch_warnings():
+                    warnings.simplefilter("error", np.exceptions.ComplexWarning)
+                    val = np.asarray(fun(xc))
+                if not np.iscomplexobj(val):
+                    raise TypeError("function dropped the imaginary part")
+                cols.append(val.imag / h)
+            return np.stack(cols, axis=-1)
+        except (TypeError, ValueError, np.exceptions.ComplexWarning):
+            if method == "complex-step":
+                raise
+    if method not in ("auto", "central", "complex-step"):
+        raise ValueError(f"method must be 'auto', 'complex-step' or 'central', got {method!r}")
+    cols = []
+    for j in range(n):
+        step = eps if eps is not None else np.cbrt(np.finfo(float).eps) * max(1.0, abs(x[j]))
+        xp, xm = x.copy(), x.copy()
+        xp[j] += step
+        xm[j] -= step
+        cols.append((np.asarray(fun(xp), dtype=np.float64) - np.asarray(fun(xm), dtype=np.float64)) / (2 * step))
+    return np.stack(cols, axis=-1)
+
+
+def _batched(single: Callable[..., Array]) -> Callable[..., Array]:
+    """Lift a function of one state ``(n,)`` to any leading axes by looping."""
+
+    def wrapper(self: ODEModel, x: Array, *args: Array) -> Array:
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 1:
+            return single(self, x, *(np.asarray(a, dtype=np.float64) for a in args))
+        lead = x.shape[:-1]
+        args_b = [np.broadcast_to(np.asarray(a, dtype=np.float64), lead + np.shape(a)[-1:]) for a in args]
+        flat_x = x.reshape(-1, x.shape[-1])
+        flat_args = [a.reshape(-1, a.shape[-1]) for a in args_b]
+        outs = [single(self, flat_x[i], *(a[i] for a in flat_args)) for i in range(flat_x.shape[0])]
+        out = np.stack(outs)
+        return out.reshape(lead + out.shape[1:])
+
+    wrapper.__doc__ = single.__doc__
+    wrapper.__name__ = single.__name__
+    return wrapper
+
+
+class ODEModel(SDCModel):
+    """An SDRE-ready model from a user's control-affine ODE ``x' = f(x, u)`` and ``y = h(x)``.
+
+    :param f: ``f(x (n,), u (m,)) -> (n,)``, the drift; must be control-affine
+        and satisfy ``f(x*, 0) = 0``. Vectorised ``f`` (any leading axes) is used
+        directly when ``vectorized=True``.
+    :param h: ``h(x (n,)) -> (p,)``, the noise-free measurement.
+    :param n_state, n_action, n_obs: dimensions ``n``, ``m``, ``p``.
+    :param x_target: the equilibrium ``x* (n,)`` (default 0).
+    :param jac_x, jac_u, jac_h: optional analytic Jacobians of one state.
+    :param n_quad: Gauss-Legendre nodes for the integral factorisation (>= 1).
+    :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see
+        :func:`numerical_jacobian`).
+    :param vectorized: ``f`` and ``h`` accept batches ``(..., n)``.
+    :param kwargs: the :class:`SDCModel` parameters (``dt``, ``process_cov``,
+        ``meas_cov``, ``Q``, ``R``, bounds); each has a neutral default.
+    :raises ValueError: when ``f(x*, 0)`` is not zero (no SDC form around x*).
+    """
+
+    def __init__(
+        self,
+        f: Callable[[Array, Array], Array],
+        h: Callable[[Array], Array],
+        *,
+        n_state: int,
+        n_action: int,
+        n_obs: int,
+        x_target: Any = None,
+        jac_x: Callable[[Array, Array], Array] | None = None,
+        jac_u: Callable[[Array, Array], Array] | None = None,
+        jac_h: Callable[[Array], Array] | None = None,
+        n_quad: int = 12,
+        diff: str = "auto",
+        vectorized: bool = False,
+        dt: float = 0.01,
+        process_cov: Any = None,
+        meas_cov: Any = None,
+        Q: Any = None,
+        R: Any = None,
+        state_low: Any = -np.inf,
+        state_high: Any = np.inf,
+        action_low: Any = -np.inf,
+        action_high: Any = np.inf,
+        substeps: int = 1,
+        state_names: tuple[str, ...] | None = None,
+    ) -> None:
+        for name, val in (("n_state", n_state), ("n_action", n_action), ("n_obs", n_obs)):
+            if int(val) != val or val < 1:
+                raise ValueError(f"{name} must be an integer in [1, inf), got {val!r}")
+        if int(n_quad) != n_quad or n_quad < 1:
+            raise ValueError(f"n_quad must be an integer in [1, inf), got {n_quad!r}")
+        if diff not in ("auto", "complex-step", "central"):
+            raise ValueError(f"diff must be 'auto', 'complex-step' or 'central', got {diff!r}")
+        self.n_state, self.n_action, self.n_obs = int(n_state), int(n_action), int(n_obs)
+        self.state_names = state_names or tuple(f"x{i + 1}" for i in range(self.n_state))
+        self.action_names = tuple(f"u{i + 1}" for i in range(self.n_action))
+        self._f, self._h = f, h
+        self._jac_x, self._jac_u, self._jac_h = jac_x, jac_u, jac_h
+        self.diff = diff
+        self.vectorized = bool(vectorized)
+        self.n_quad = int(n_quad)
+        nodes, weights = np.polynomial.legendre.leggauss(self.n_quad)
+        self._s = 0.5 * (nodes + 1.0)  # nodes on [0, 1]
+        self._w = 0.5 * weights
+        n, m, p = self.n_state, self.n_action, self.n_obs
+        x_target = np.zeros(n) if x_target is None else x_target
+        state_low = np.where(np.isfinite(np.broadcast_to(state_low, (n,))), state_low, -1e300)
+        state_high = np.where(np.isfinite(np.broadcast_to(state_high, (n,))), state_high, 1e300)
+        action_low = np.where(np.isfinite(np.broadcast_to(action_low, (m,))), action_low, -1e300)
+        action_high = np.where(np.isfinite(np.broadcast_to(action_high, (m,))), action_high, 1e300)
+        super().__init__(
+            dt=dt,
+            process_cov=np.eye(n) * 0.01 if process_cov is None else process_cov,
+            meas_cov=np.eye(p) * 0.01 if meas_cov is None else meas_cov,
+            Q=np.eye(n) if Q is None else Q,
+            R=np.eye(m) if R is None else R,
+            x_target=x_target,
+            state_low=state_low,
+            state_high=state_high,
+            action_low=action_low,
+            action_high=action_high,
+            substeps=substeps,
+        )
+        f0 = np.asarray(f(self.x_target.copy(), np.zeros(m)), dtype=np.float64)
+        if f0.shape != (n,):
+            raise ValueError(f"f(x, u) must return shape ({n},), got {f0.shape}")
+        if np.max(np.abs(f0)) > 1e-9 * (1.0 + np.max(np.abs(self.x_target))):
+            raise ValueError(
+                f"f(x_target, 0) must be 0 for an SDC factorisation around x_target, got {f0}"
+            )
+        h0 = np.asarray(h(self.x_target.copy()), dtype=np.float64)
+        if h0.shape != (p,):
+            raise ValueError(f"h(x) must return shape ({p},), got {h0.shape}")
+        self._h_target = h0
+
+    # -- user functions, batched
+    def f(self, x: Array, u: Array) -> Array:
+        if self.vectorized:
+            return np.asarray(self._f(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)))
+        return self._f_loop(x, u)
+
+    @_batched
+    def _f_loop(self, x: Array, u: Array) -> Array:
+        return np.asarray(self._f(x, u), dtype=np.float64)
+
+    def h(self, x: Array) -> Array:
+        if self.vectorized:
+            return np.asarray(self._h(np.asarray(x, dtype=np.float64)))
+        return self._h_loop(x)
+
+    @_batched
+    def _h_loop(self, x: Array) -> Array:
+        return np.asarray(self._h(x), dtype=np.float64)
+
+    # -- Jacobians of one state
+    def _jx1(self, x: Array, u: Array) -> Array:
+        if self._jac_x is not None:
+            return np.asarray(self._jac_x(x, u), dtype=np.float64).reshape(self.n_state, self.n_state)
+        return numerical_jacobian(lambda z: self._f(z, u), x, self.diff)
+
+    def _ju1(self, x: Array, u: Array) -> Array:
+        if self._jac_u is not None:
+            return np.asarray(self._jac_u(x, u), dtype=np.float64).reshape(self.n_state, self.n_action)
+        return numerical_jacobian(lambda v: self._f(x, v), u, self.diff)
+
+    def _jh1(self, x: Array) -> Array:
+        if self._jac_h is not None:
+            return np.asarray(self._jac_h(x), dtype=np.float64).reshape(self.n_obs, self.n_state)
+        return numerical_jacobian(lambda z: np.asarray(self._h(z)), x, self.diff)
+
+    @_batched
+    def jac_x(self, x: Array, u: Array) -> Array:
+        return self._jx1(x, u)
+
+    @_batched
+    def jac_u(self, x: Array, u: Array) -> Array:
+        return self._ju1(x, u)
+
+    @_batched
+    def jac_h(self, x: Array) -> Array:
+        return self._jh1(x)
+
+    # -- SDC matrices by the integral factorisation
+    @_batched
+    def A(self, x: Array) -> Array:
+        e = x - self.x_target
+        u0 = np.zeros(self.n_action)
+        out = np.zeros((self.n_state, self.n_state))
+        for s, w in zip(self._s, self._w, strict=True):
+            out += w * self._jx1(self.x_target + s * e, u0)
+        return out
+
+    @_batched
+    def B(self, x: Array) -> Array:
+        return self._ju1(x, np.zeros(self.n_action))
+
+    @_batched
+    def C(self, x: Array) -> Array:
+        e = x - self.x_target
+        out = np.zeros((self.n_obs, self.n_state))
+        for s, w in zip(self._s, self._w, strict=True):
+            out += w * self._jh1(self.x_target + s * e)
+        return out
+
+
+class ConvexCombinationModel(SDCModel):
+    """``A(x, alpha) = alpha A1(x) + (1 - alpha) A2(x)`` (paper eq. 6).
+
+    Every other part (``f``, ``h``, ``B``, ``C``, Jacobians, noise, bounds) is
+    the first model's. Both ``A1`` and ``A2`` must factorise the same drift.
+
+    :param model: the model providing ``A1`` and everything else.
+    :param other: a second factorisation: an :class:`SDCModel` (its ``A`` is
+        used) or a callable ``A2(x (..., n)) -> (..., n, n)``.
+    :param alpha: weight of ``A1``, in ``[0, 1]``.
+    """
+
+    def __init__(self, model: SDCModel, other: SDCModel | Callable[[Array], Array], alpha: float) -> None:
+        alpha = float(as_finite_array(alpha, "alpha", ()))
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {alpha!r}")
+        self.alpha = alpha
+        self.base = model
+        self._A2 = other.A if isinstance(other, SDCModel) else other
+        self.n_state, self.n_action, self.n_obs = model.n_state, model.n_action, model.n_obs
+        self.state_names, self.action_names = model.state_names, model.action_names
+        self.companion_form = False
+        # share the validated parameters of the base model
+        for key in (
+            "dt", "substeps", "process_cov", "meas_cov", "Q", "R", "x_target", "u_target",
+            "state_low", "state_high", "action_low", "action_high",
+        ):
+            setattr(self, key, getattr(model, key))
+
+    def f(self, x: Array, u: Array) -> Array:
+        return self.base.f(x, u)
+
+    def h(self, x: Array) -> Array:
+        return self.base.h(x)
+
+    def A(self, x: Array) -> Array:
+        return self.alpha * self.base.A(x) + (1.0 - self.alpha) * np.asarray(self._A2(x))
+
+    def B(self, x: Array) -> Array:
+        return self.base.B(x)
+
+    def C(self, x: Array) -> Array:
+        return self.base.C(x)
+
+    def jac_x(self, x: Array, u: Array) -> Array:
+        return self.base.jac_x(x, u)
+
+    def jac_u(self, x: Array, u: Array) -> Array:
+        return self.base.jac_u(x, u)
+
+    def jac_h(self, x: Array) -> Array:
+        return self.base.jac_h(x)

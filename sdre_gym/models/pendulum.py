@@ -1,0 +1,145 @@
+"""The paper's simple pendulum, held upright.
+
+``m l theta'' = -m g sin(theta) - k l theta' + T / l``; state ``x = (theta, omega)``
+in rad and rad/s (the *unwrapped* angle, measured from hanging straight down),
+action ``u = (T,)`` in N m. The target is the upright ``x* = (pi, 0)``.
+
+In error coordinates ``e = theta - pi`` (``sin(theta) = -sin(e)``)::
+
+    A(x) = [[0, 1], [(g/l) sin(e)/e, -k/m]],   B = [0, 1/(m l^2)]',   C = [1, 0]
+
+``sin(e)/e`` is written ``np.sinc(e/pi)``, exact at ``e = 0``. With this
+factorisation ``(A(x), B)`` is controllable everywhere. The paper prints the
+factorisation around ``theta = 0`` (``-(g/l) sin(theta)/theta``), which regulates
+to the hanging position; error coordinates are needed to hold it upright.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sdre_gym._validation import check_positive
+from sdre_gym.models.base import SDCModel
+
+__all__ = ["PendulumModel"]
+
+
+class PendulumModel(SDCModel):
+    """Simple pendulum with viscous friction, regulated to the upright.
+
+    :param m: bob mass in kg, in ``(0, inf)`` (paper: 0.5).
+    :param l: rod length in m, in ``(0, inf)`` (paper: 1.5).
+    :param k: friction coefficient in kg/s, in ``[0, inf)`` (paper: 0.5).
+    :param g: gravity in m/s^2, in ``[0, inf)`` (9.81).
+    :param dt: sample time in s (paper: 0.01).
+    :param process_cov: ``Sigma_w`` (default ``0.01 I``: the paper's "0.1" read
+        as a standard deviation, see DESIGN.md).
+    :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``).
+    :param Q: state weight (paper: ``diag(10, 10)``).
+    :param R: action weight (paper: ``0.1``).
+    :param max_torque: symmetric action bound in N m (default 50: the SDRE
+        controller peaks near 11 N m in the paper's scenario).
+    :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad.
+    :param max_speed: safe region ``|omega| <= max_speed`` rad/s.
+    :param substeps: RK4 sub-steps per sample interval.
+    """
+
+    n_state = 2
+    n_action = 1
+    n_obs = 1
+    state_names = ("theta", "theta_dot")
+    action_names = ("torque",)
+    companion_form = True
+
+    def __init__(
+        self,
+        *,
+        m: float = 0.5,
+        l: float = 1.5,  # noqa: E741 - the paper's symbol
+        k: float = 0.5,
+        g: float = 9.81,
+        dt: float = 0.01,
+        process_cov: Any = (0.01, 0.01),
+        meas_cov: Any = 0.01,
+        Q: Any = (10.0, 10.0),
+        R: Any = 0.1,
+        max_torque: float = 50.0,
+        max_angle_error: float = 2.0 * np.pi,
+        max_speed: float = 50.0,
+        substeps: int = 1,
+    ) -> None:
+        self.m = check_positive(m, "m")
+        self.l = check_positive(l, "l")
+        self.k = check_positive(k, "k", allow_zero=True)
+        self.g = check_positive(g, "g", allow_zero=True)
+        max_torque = check_positive(max_torque, "max_torque")
+        max_angle_error = check_positive(max_angle_error, "max_angle_error")
+        max_speed = check_positive(max_speed, "max_speed")
+        super().__init__(
+            dt=dt,
+            process_cov=process_cov,
+            meas_cov=meas_cov,
+            Q=Q,
+            R=R,
+            x_target=(np.pi, 0.0),
+            state_low=(np.pi - max_angle_error, -max_speed),
+            state_high=(np.pi + max_angle_error, max_speed),
+            action_low=-max_torque,
+            action_high=max_torque,
+            substeps=substeps,
+        )
+        self._g_l = self.g / self.l
+        self._k_m = self.k / self.m
+        self._b = 1.0 / (self.m * self.l**2)
+
+    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        theta, omega = x[..., 0], x[..., 1]
+        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (2,)))
+        out[..., 0] = omega
+        out[..., 1] = -self._g_l * np.sin(theta) - self._k_m * omega + self._b * u[..., 0]
+        return out
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64)[..., :1].copy()
+
+    def A(self, x: np.ndarray) -> np.ndarray:
+        e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
+        out = np.zeros(e.shape + (2, 2))
+        out[..., 0, 1] = 1.0
+        out[..., 1, 0] = self._g_l * np.sinc(e / np.pi)
+        out[..., 1, 1] = -self._k_m
+        return out
+
+    def B(self, x: np.ndarray) -> np.ndarray:
+        lead = np.asarray(x).shape[:-1]
+        out = np.zeros(lead + (2, 1))
+        out[..., 1, 0] = self._b
+        return out
+
+    def C(self, x: np.ndarray) -> np.ndarray:
+        lead = np.asarray(x).shape[:-1]
+        out = np.zeros(lead + (1, 2))
+        out[..., 0, 0] = 1.0
+        return out
+
+    def jac_x(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        lead = np.broadcast_shapes(x.shape[:-1], np.asarray(u).shape[:-1])
+        out = np.zeros(lead + (2, 2))
+        out[..., 0, 1] = 1.0
+        out[..., 1, 0] = -self._g_l * np.cos(x[..., 0])
+        out[..., 1, 1] = -self._k_m
+        return out
+
+    def jac_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        lead = np.broadcast_shapes(np.asarray(x).shape[:-1], np.asarray(u).shape[:-1])
+        out = np.zeros(lead + (2, 1))
+        out[..., 1, 0] = self._b
+        return out
+
+    def jac_h(self, x: np.ndarray) -> np.ndarray:
+        return self.C(x)

@@ -1,0 +1,128 @@
+"""The paper's Van der Pol oscillator with multiplicative control.
+
+``x1' = x2``, ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``, target ``x* = 0``::
+
+    A(x) = [[0, 1], [-1, -mu (1 - x1^2)]],   B(x) = [0, x1]',   C = [1, 0]
+
+Note the paper's sign: the origin is *stable* without control for ``|x1| < 1``
+(and the trajectory escapes for large ``|x1|``). ``B`` vanishes at ``x1 = 0``,
+where ``(A, B)`` is not controllable but is stabilisable (``A`` is Hurwitz
+there), so the Riccati solution stays finite and the gain goes smoothly to 0.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sdre_gym._validation import check_positive
+from sdre_gym.models.base import SDCModel
+
+__all__ = ["VanDerPolModel"]
+
+
+class VanDerPolModel(SDCModel):
+    """Van der Pol oscillator ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``.
+
+    :param mu: nonlinearity coefficient, in ``[0, inf)`` (paper: 0.7).
+    :param dt: sample time in s (paper: 0.01).
+    :param process_cov: ``Sigma_w`` (default ``0.01 I``, see DESIGN.md).
+    :param meas_cov: ``Sigma_v`` (default ``0.01``).
+    :param Q: state weight (paper: ``I``).
+    :param R: action weight (paper: ``0.1``).
+    :param max_action: symmetric action bound (default 20; the SDRE controller
+        peaks near 2.5 in the paper's scenario).
+    :param max_state: safe region ``|x_i| <= max_state``.
+    :param substeps: RK4 sub-steps per sample interval.
+    """
+
+    n_state = 2
+    n_action = 1
+    n_obs = 1
+    state_names = ("x1", "x2")
+    action_names = ("u",)
+    companion_form = True
+
+    def __init__(
+        self,
+        *,
+        mu: float = 0.7,
+        dt: float = 0.01,
+        process_cov: Any = (0.01, 0.01),
+        meas_cov: Any = 0.01,
+        Q: Any = (1.0, 1.0),
+        R: Any = 0.1,
+        max_action: float = 20.0,
+        max_state: float = 10.0,
+        substeps: int = 1,
+    ) -> None:
+        self.mu = check_positive(mu, "mu", allow_zero=True)
+        max_action = check_positive(max_action, "max_action")
+        max_state = check_positive(max_state, "max_state")
+        super().__init__(
+            dt=dt,
+            process_cov=process_cov,
+            meas_cov=meas_cov,
+            Q=Q,
+            R=R,
+            x_target=(0.0, 0.0),
+            state_low=-max_state,
+            state_high=max_state,
+            action_low=-max_action,
+            action_high=max_action,
+            substeps=substeps,
+        )
+
+    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        x1, x2 = x[..., 0], x[..., 1]
+        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (2,)))
+        out[..., 0] = x2
+        out[..., 1] = -x1 - self.mu * (1.0 - x1 * x1) * x2 + x1 * u[..., 0]
+        return out
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64)[..., :1].copy()
+
+    def A(self, x: np.ndarray) -> np.ndarray:
+        x1 = np.asarray(x, dtype=np.float64)[..., 0]
+        out = np.zeros(x1.shape + (2, 2))
+        out[..., 0, 1] = 1.0
+        out[..., 1, 0] = -1.0
+        out[..., 1, 1] = -self.mu * (1.0 - x1 * x1)
+        return out
+
+    def B(self, x: np.ndarray) -> np.ndarray:
+        x1 = np.asarray(x, dtype=np.float64)[..., 0]
+        out = np.zeros(x1.shape + (2, 1))
+        out[..., 1, 0] = x1
+        return out
+
+    def C(self, x: np.ndarray) -> np.ndarray:
+        lead = np.asarray(x).shape[:-1]
+        out = np.zeros(lead + (1, 2))
+        out[..., 0, 0] = 1.0
+        return out
+
+    def jac_x(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        x1, x2 = x[..., 0], x[..., 1]
+        lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        out = np.zeros(lead + (2, 2))
+        out[..., 0, 1] = 1.0
+        out[..., 1, 0] = -1.0 + 2.0 * self.mu * x1 * x2 + u[..., 0]
+        out[..., 1, 1] = -self.mu * (1.0 - x1 * x1)
+        return out
+
+    def jac_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x1 = np.asarray(x, dtype=np.float64)[..., 0]
+        lead = np.broadcast_shapes(x1.shape, np.asarray(u).shape[:-1])
+        out = np.zeros(lead + (2, 1))
+        out[..., 1, 0] = x1
+        return out
+
+    def jac_h(self, x: np.ndarray) -> np.ndarray:
+        return self.C(x)

@@ -1,0 +1,187 @@
+"""Models: SDC factorisation exactness, Jacobians, batching, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sdre_gym.models import ConvexCombinationModel, ODEModel, PendulumModel, VanDerPolModel, numerical_jacobian
+
+
+def pendulum_f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The paper's pendulum written out independently of PendulumModel."""
+    m, l, k, g = 0.5, 1.5, 0.5, 9.81
+    return np.array([x[1], (-m * g * np.sin(x[0]) - k * l * x[1] + u[0] / l) / (m * l)])
+
+
+def duffing_f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return np.array([x[1], -x[0] - 0.3 * x[0] ** 3 - 0.2 * x[1] + (1.0 + 0.5 * x[0] ** 2) * u[0]])
+
+
+def make_ode_pendulum(**kw) -> ODEModel:
+    return ODEModel(pendulum_f, lambda x: x[:1], n_state=2, n_action=1, n_obs=1, x_target=[np.pi, 0.0], **kw)
+
+
+def make_ode_duffing(**kw) -> ODEModel:
+    return ODEModel(duffing_f, lambda x: np.array([x[0] + 0.1 * x[0] ** 3]), n_state=2, n_action=1, n_obs=1, **kw)
+
+
+MODELS = {
+    "pendulum": PendulumModel,
+    "vanderpol": VanDerPolModel,
+    "ode-pendulum": make_ode_pendulum,
+    "ode-duffing": make_ode_duffing,
+    "ode-duffing-central": lambda: make_ode_duffing(diff="central"),
+    "convex": lambda: ConvexCombinationModel(PendulumModel(), make_ode_pendulum(), 0.3),
+}
+
+
+@pytest.fixture(params=sorted(MODELS))
+def model(request):
+    return MODELS[request.param]()
+
+
+def random_states(model, rng, n=200, scale=2.0):
+    return model.x_target + scale * rng.standard_normal((n, model.n_state))
+
+
+def test_sdc_factorisation_is_exact(model):
+    rng = np.random.default_rng(0)
+    x = random_states(model, rng)
+    u = rng.standard_normal((x.shape[0], model.n_action))
+    lhs = np.einsum("nij,nj->ni", model.A(x), x - model.x_target) + np.einsum("nij,nj->ni", model.B(x), u)
+    rhs = model.f(x, u)
+    tol = 1e-7 if getattr(model, "diff", "") == "central" else 1e-10
+    np.testing.assert_allclose(lhs, rhs, atol=tol * (1 + np.abs(rhs).max()))
+    np.testing.assert_allclose(model.sdc_residual(x, u), 0.0, atol=tol * (1 + np.abs(rhs).max()))
+
+
+def test_output_factorisation_is_exact(model):
+    rng = np.random.default_rng(1)
+    x = random_states(model, rng)
+    lhs = model.h(model.x_target)[None] + np.einsum("npi,ni->np", model.C(x), x - model.x_target)
+    tol = 1e-7 if getattr(model, "diff", "") == "central" else 1e-10
+    np.testing.assert_allclose(lhs, model.h(x), atol=tol)
+
+
+def test_jacobians_match_finite_differences(model):
+    rng = np.random.default_rng(2)
+    for x in random_states(model, rng, n=10):
+        u = rng.standard_normal(model.n_action)
+        jx = numerical_jacobian(lambda z, u=u: model.f(z, u), x, method="central")
+        ju = numerical_jacobian(lambda v, x=x: model.f(x, v), u, method="central")
+        jh = numerical_jacobian(model.h, x, method="central")
+        np.testing.assert_allclose(model.jac_x(x, u), jx, atol=1e-6)
+        np.testing.assert_allclose(model.jac_u(x, u), ju, atol=1e-6)
+        np.testing.assert_allclose(model.jac_h(x), jh, atol=1e-6)
+
+
+def test_batch_equals_single(model):
+    rng = np.random.default_rng(3)
+    x = random_states(model, rng, n=7)
+    u = rng.standard_normal((7, model.n_action))
+    for name, args_b in {
+        "f": (x, u), "h": (x,), "A": (x,), "B": (x,), "C": (x,), "jac_x": (x, u), "jac_u": (x, u),
+        "jac_h": (x,), "flow": (x, u),
+    }.items():
+        fn = getattr(model, name)
+        batch = fn(*args_b)
+        single = np.stack([fn(*(a[i] for a in args_b)) for i in range(7)])
+        np.testing.assert_allclose(batch, single, rtol=1e-13, atol=1e-13, err_msg=name)
+
+
+def test_builtin_models_agree_with_constructed_ones():
+    rng = np.random.default_rng(4)
+    builtin, built = PendulumModel(), make_ode_pendulum()
+    x = random_states(builtin, rng, n=50)
+    u = rng.standard_normal((50, 1))
+    np.testing.assert_allclose(built.f(x, u), builtin.f(x, u), atol=1e-12)
+    np.testing.assert_allclose(built.A(x), builtin.A(x), atol=1e-10)  # same integral factorisation
+    np.testing.assert_allclose(built.jac_x(x, u), builtin.jac_x(x, u), atol=1e-12)  # complex step
+
+
+def test_pendulum_sdc_is_smooth_at_target():
+    m = PendulumModel()
+    A0 = m.A(m.x_target)
+    np.testing.assert_allclose(A0, m.jac_x(m.x_target, np.zeros(1)), atol=1e-15)
+    assert np.all(np.isfinite(m.A(np.array([np.pi + 1e-300, 0.0]))))
+
+
+def test_vanderpol_input_vanishes_at_x1_zero():
+    m = VanDerPolModel()
+    assert np.all(m.B(np.array([0.0, 0.7])) == 0.0)
+    assert np.all(np.linalg.eigvals(m.A(np.array([0.0, 0.7]))).real < 0)  # Hurwitz for |x1| < 1
+
+
+def test_rk4_flow_is_fourth_order():
+    m = VanDerPolModel()
+    x0, u = np.array([1.0, 1.0]), np.array([0.3])
+    ref = m.flow(x0, u, dt=0.2, substeps=256)
+    errs = [np.abs(m.flow(x0, u, dt=0.2, substeps=k) - ref).max() for k in (2, 4)]
+    assert 12 < errs[0] / errs[1] < 20  # ~2^4
+
+
+def test_convex_combination_weights():
+    base, other = PendulumModel(), make_ode_pendulum()
+    x = np.array([[np.pi + 0.8, 0.3]])
+    A_mix = ConvexCombinationModel(base, lambda z: 2.0 * base.A(z), 0.25).A(x)
+    np.testing.assert_allclose(A_mix, 0.25 * base.A(x) + 0.75 * 2.0 * base.A(x))
+    with pytest.raises(ValueError, match="alpha"):
+        ConvexCombinationModel(base, other, 1.5)
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "match"),
+    [
+        (PendulumModel, {"m": -1.0}, "m must be"),
+        (PendulumModel, {"l": 0.0}, "l must be"),
+        (PendulumModel, {"dt": -0.01}, r"dt must be finite and in \(0, inf\)"),
+        (PendulumModel, {"dt": float("nan")}, "dt"),
+        (PendulumModel, {"k": float("inf")}, "k must be"),
+        (PendulumModel, {"process_cov": [[1.0, 0.0], [0.0, -1.0]]}, "process_cov must be positive semi-definite"),
+        (PendulumModel, {"process_cov": [[1.0, 0.5], [0.0, 1.0]]}, "process_cov must be symmetric"),
+        (PendulumModel, {"meas_cov": 0.0}, "meas_cov must be positive definite"),
+        (PendulumModel, {"meas_cov": [[1.0, 0.0], [0.0, 1.0]]}, r"meas_cov must have shape \(1, 1\)"),
+        (PendulumModel, {"R": -0.1}, "R must be positive definite"),
+        (PendulumModel, {"Q": [1.0, np.nan]}, "Q must be finite"),
+        (VanDerPolModel, {"mu": -0.7}, "mu must be"),
+        (VanDerPolModel, {"substeps": 0}, "substeps"),
+        (VanDerPolModel, {"max_action": 0.0}, "max_action"),
+    ],
+)
+def test_bad_parameters_are_named(cls, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cls(**kwargs)
+
+
+def test_every_parameter_is_overridable():
+    m = PendulumModel(m=0.7, l=1.2, k=0.1, g=9.0, dt=0.02, Q=[1.0, 2.0], R=0.5, process_cov=0.04, meas_cov=0.02)
+    assert (m.m, m.l, m.k, m.g, m.dt) == (0.7, 1.2, 0.1, 9.0, 0.02)
+    np.testing.assert_array_equal(m.Q, np.diag([1.0, 2.0]))
+    np.testing.assert_array_equal(m.process_cov, [[0.04, 0.0], [0.0, 0.04]])
+    np.testing.assert_array_equal(m.meas_cov, [[0.02]])
+
+
+def test_paper_noise_defaults_are_standard_deviations():
+    for m in (PendulumModel(), VanDerPolModel()):
+        np.testing.assert_array_equal(m.process_cov, 0.01 * np.eye(2))
+        np.testing.assert_array_equal(m.meas_cov, [[0.01]])
+
+
+def test_ode_model_rejects_non_equilibrium_target():
+    with pytest.raises(ValueError, match="f\\(x_target, 0\\) must be 0"):
+        ODEModel(pendulum_f, lambda x: x[:1], n_state=2, n_action=1, n_obs=1, x_target=[1.0, 0.0])
+    with pytest.raises(ValueError, match="n_quad"):
+        make_ode_pendulum(n_quad=0)
+    with pytest.raises(ValueError, match=r"f\(x, u\) must return shape"):
+        ODEModel(lambda x, u: x[:1] * 0, lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
+
+
+def test_complex_step_falls_back_to_central_differences():
+    def real_only(x, u):
+        x = np.asarray(x, dtype=np.float64)  # drops the imaginary part
+        return np.array([x[1], -np.sin(x[0]) + u[0]])
+
+    m = ODEModel(real_only, lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
+    x = np.array([0.4, -0.2])
+    np.testing.assert_allclose(m.jac_x(x, np.zeros(1)), [[0, 1], [-np.cos(0.4), 0]], atol=1e-8)
