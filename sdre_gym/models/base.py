@@ -138,6 +138,22 @@ class SDCModel(ABC):
     def jac_h(self, x: np.ndarray) -> np.ndarray:
         """Jacobian ``dh/dx`` at ``x``; ``(..., p, n)``."""
 
+    def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(a, c, b)`` with ``A(x) = [[0, 1], [a, c]]``, ``B(x) = [0, b]'`` (companion models only).
+
+        Vectorised over leading axes; each output has shape ``(...)``. The Riccati
+        fast paths use it to skip building 2x2 arrays.
+        """
+        if not self.companion_form:
+            raise NotImplementedError(f"{type(self).__name__} is not in companion form")
+        A, B = self.A(x), self.B(x)
+        return A[..., 1, 0], A[..., 1, 1], B[..., 1, 0]
+
+    def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
+        """Plain-float twin of :meth:`companion_coeffs` for one state ``(x0, x1)``."""
+        a, c, b = self.companion_coeffs(np.array([x0, x1]))
+        return float(a), float(c), float(b)
+
     # ------------------------------------------------------------ derived tools
     def error(self, x: np.ndarray) -> np.ndarray:
         """State error ``x - x*`` (``(..., n)``)."""

@@ -16,6 +16,7 @@ to the hanging position; error coordinates are needed to hold it upright.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -113,6 +114,16 @@ class PendulumModel(SDCModel):
         out[..., 1, 0] = self._g_l * np.sinc(e / np.pi)
         out[..., 1, 1] = -self._k_m
         return out
+
+    def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
+        a = self._g_l * np.sinc(e / np.pi)
+        return a, np.full_like(a, -self._k_m), np.full_like(a, self._b)
+
+    def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
+        e = x0 - math.pi
+        a = self._g_l * (math.sin(e) / e if e != 0.0 else 1.0)
+        return a, -self._k_m, self._b
 
     def B(self, x: np.ndarray) -> np.ndarray:
         lead = np.asarray(x).shape[:-1]

@@ -94,6 +94,13 @@ class VanDerPolModel(SDCModel):
         out[..., 1, 1] = -self.mu * (1.0 - x1 * x1)
         return out
 
+    def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x1 = np.asarray(x, dtype=np.float64)[..., 0]
+        return np.full_like(x1, -1.0), -self.mu * (1.0 - x1 * x1), x1.copy()
+
+    def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
+        return -1.0, -self.mu * (1.0 - x0 * x0), x0
+
     def B(self, x: np.ndarray) -> np.ndarray:
         x1 = np.asarray(x, dtype=np.float64)[..., 0]
         out = np.zeros(x1.shape + (2, 1))

@@ -1,0 +1,184 @@
+"""One evaluation for every agent: per-episode control and estimation metrics.
+
+:func:`evaluate` runs any object with the stable-baselines3 ``predict()``
+signature (an :class:`~agents.SDREAgent`, an :class:`~agents.LQRAgent`, a trained
+stable-baselines3 model) on an env for ``n_episodes`` seeded episodes. Episode
+``i`` is reset with seed ``seed + i``; sdre-gym envs draw their noise in a fixed
+order independent of the actions, so two agents evaluated with the same seed see
+the same noise realisation (common random numbers) and their metrics can be
+compared pairwise.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["EpisodeMetrics", "Predictor", "evaluate", "summarize", "DEFAULT_SETTLE_TOL"]
+
+#: Settling band on the Euclidean state-error norm ``||x - x*||`` (state units). It sits
+#: above the noise floor of both paper systems under full-state SDRE control with the
+#: default noise (stationary error norm over 5 seeds: pendulum at most 0.025, Van der
+#: Pol at most 0.15), so a settled run stays settled.
+DEFAULT_SETTLE_TOL = 0.2
+
+
+class Predictor(Protocol):
+    """Anything with stable-baselines3's ``predict`` signature."""
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, Any]: ...
+
+
+@dataclass
+class EpisodeMetrics:
+    """Metrics of one episode. Times in s, errors in state units.
+
+    :ivar seed: the reset seed.
+    :ivar episode_return: sum of rewards.
+    :ivar cost: quadratic cost ``J = sum_k (e_k' Q e_k + u_k' R u_k) dt`` with the model's
+        weights (``-return`` for sdre-gym envs; ``nan`` without a model).
+    :ivar length: steps taken.
+    :ivar terminated: the episode ended by termination (left the safe region), not truncation.
+    :ivar final_error: ``||x_T - x*||`` at the last step.
+    :ivar settling_time: first time after which ``||x - x*|| <= settle_tol`` for the
+        rest of the episode (``inf`` if never).
+    :ivar peak_control: ``max_k |u_k|``; ``rms_control``: ``sqrt(mean_k |u_k|^2)``.
+    :ivar est_mse, est_mae: per-state mean squared / absolute estimation error over
+        the episode (``nan`` when the env reports no ``estimation_error``).
+    :ivar policy_time: mean wall time of one ``predict`` call, in s.
+    """
+
+    seed: int
+    episode_return: float
+    cost: float
+    length: int
+    terminated: bool
+    final_error: float
+    settling_time: float
+    peak_control: float
+    rms_control: float
+    est_mse: list[float] = field(default_factory=list)
+    est_mae: list[float] = field(default_factory=list)
+    policy_time: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _settling_time(err_norm: np.ndarray, dt: float, tol: float) -> float:
+    outside = np.flatnonzero(err_norm > tol)
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1])
+    if last == err_norm.size - 1:
+        return math.inf
+    return (last + 1) * dt
+
+
+def evaluate(
+    agent: Predictor,
+    env: gym.Env,
+    n_episodes: int = 10,
+    seed: int = 0,
+    *,
+    deterministic: bool = True,
+    settle_tol: float = DEFAULT_SETTLE_TOL,
+    max_steps: int | None = None,
+) -> list[EpisodeMetrics]:
+    """Run ``n_episodes`` seeded episodes and return their metrics.
+
+    :param agent: any object with ``predict(obs, state, episode_start, deterministic)``.
+    :param env: a single (non-vector) Gymnasium env; the true state is read from
+        ``info["state"]`` and the applied action from ``info["action"]`` when present.
+    :param n_episodes: episodes to run, >= 1.
+    :param seed: episode ``i`` is reset with ``seed + i``.
+    :param deterministic: passed to ``predict``.
+    :param settle_tol: settling band on ``||x - x*||``, in state units (> 0).
+    :param max_steps: optional cap on steps per episode (the env's own limit applies anyway).
+    :returns: one :class:`EpisodeMetrics` per episode.
+    """
+    if int(n_episodes) != n_episodes or n_episodes < 1:
+        raise ValueError(f"n_episodes must be an integer in [1, inf), got {n_episodes!r}")
+    if not settle_tol > 0:
+        raise ValueError(f"settle_tol must be in (0, inf), got {settle_tol!r}")
+    model = getattr(env.unwrapped, "model", None)
+    dt = float(getattr(env.unwrapped, "dt", getattr(model, "dt", 1.0)))
+    results: list[EpisodeMetrics] = []
+    for i in range(int(n_episodes)):
+        obs, info = env.reset(seed=int(seed) + i)
+        rnn_state, episode_start = None, np.ones((1,), dtype=bool)
+        states = [np.asarray(info["state"], dtype=np.float64)] if "state" in info else []
+        actions, est_err = [], []
+        ret, steps, terminated, t_policy = 0.0, 0, False, 0.0
+        while True:
+            t0 = time.perf_counter()
+            action, rnn_state = agent.predict(obs, state=rnn_state, episode_start=episode_start,
+                                              deterministic=deterministic)
+            t_policy += time.perf_counter() - t0
+            episode_start = np.zeros((1,), dtype=bool)
+            obs, reward, terminated, truncated, info = env.step(action)
+            ret += float(reward)
+            steps += 1
+            actions.append(np.asarray(info.get("action", action), dtype=np.float64).ravel())
+            if "state" in info:
+                states.append(np.asarray(info["state"], dtype=np.float64))
+            if "estimation_error" in info:
+                est_err.append(np.asarray(info["estimation_error"], dtype=np.float64))
+            if terminated or truncated or (max_steps is not None and steps >= max_steps):
+                break
+        U = np.array(actions)
+        u_norm = np.linalg.norm(U, axis=-1)
+        if model is not None and len(states) == steps + 1:
+            X = np.array(states)
+            E = X - model.x_target
+            stage = np.einsum("ki,ij,kj->k", E[:-1], model.Q, E[:-1]) + np.einsum("ki,ij,kj->k", U, model.R, U)
+            cost = float(stage.sum() * dt)
+            err_norm = np.linalg.norm(E, axis=-1)
+            final_error, settle = float(err_norm[-1]), _settling_time(err_norm, dt, settle_tol)
+        else:
+            cost, final_error, settle = math.nan, math.nan, math.nan
+        if est_err:
+            err = np.array(est_err)
+            mse, mae = (err**2).mean(axis=0).tolist(), np.abs(err).mean(axis=0).tolist()
+        else:
+            n = model.n_state if model is not None else 1
+            mse, mae = [math.nan] * n, [math.nan] * n
+        results.append(EpisodeMetrics(
+            seed=int(seed) + i, episode_return=ret, cost=cost, length=steps, terminated=bool(terminated),
+            final_error=final_error, settling_time=settle, peak_control=float(u_norm.max()),
+            rms_control=float(np.sqrt(np.mean(u_norm**2))), est_mse=mse, est_mae=mae,
+            policy_time=t_policy / steps,
+        ))
+    return results
+
+
+def summarize(metrics: list[EpisodeMetrics]) -> dict[str, dict[str, Any]]:
+    """Mean, standard error (``std / sqrt(n)``, ddof=1) and 95% normal interval of every metric.
+
+    :returns: ``{metric: {"mean": ..., "se": ..., "ci95": (lo, hi), "n": ...}}``;
+        per-state metrics give lists. ``settling_time`` also reports the fraction settled.
+    """
+    if not metrics:
+        raise ValueError("metrics must be a non-empty list")
+    out: dict[str, dict[str, Any]] = {}
+    keys = [k for k in metrics[0].as_dict() if k != "seed"]
+    for key in keys:
+        vals = np.array([getattr(m, key) for m in metrics], dtype=np.float64)
+        if key == "settling_time":
+            settled = np.isfinite(vals)
+            out["settled_fraction"] = {"mean": float(settled.mean()), "se": math.nan, "n": len(vals)}
+            vals = vals[settled] if settled.any() else vals
+        n = vals.shape[0]
+        mean = vals.mean(axis=0)
+        se = vals.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full_like(mean, math.nan)
+        tolist = (lambda a: a.tolist()) if np.ndim(mean) else float
+        ci = (tolist(mean - 1.96 * se), tolist(mean + 1.96 * se))
+        out[key] = {"mean": tolist(mean), "se": tolist(se), "ci95": ci, "n": n}
+    return out
