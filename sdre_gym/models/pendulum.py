@@ -41,7 +41,7 @@ class PendulumModel(SDCModel):
     :param Q: state weight (paper: ``diag(10, 10)``).
     :param R: action weight (paper: ``0.1``).
     :param max_torque: symmetric action bound in N m (default 50: the SDRE
-        controller peaks near 11 N m in the paper's scenario).
+        controller peaks at 9.7 N m, on the first step, in the paper's scenario).
     :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad.
     :param max_speed: safe region ``|omega| <= max_speed`` rad/s.
     :param substeps: RK4 sub-steps per sample interval.

@@ -31,8 +31,8 @@ class VanDerPolModel(SDCModel):
     :param meas_cov: ``Sigma_v`` (default ``0.01``).
     :param Q: state weight (paper: ``I``).
     :param R: action weight (paper: ``0.1``).
-    :param max_action: symmetric action bound (default 20; the SDRE controller
-        peaks near 2.5 in the paper's scenario).
+    :param max_action: symmetric action bound (default 20; the full-state SDRE controller
+        peaks at 6.1 on the first step in the paper's scenario, about 2.9 on the SDRE-KF estimate).
     :param max_state: safe region ``|x_i| <= max_state``.
     :param substeps: RK4 sub-steps per sample interval.
     """

@@ -1,0 +1,149 @@
+"""State estimators behind one interface: SDRE-KF, EKF, PF, UKF (and a discrete EKF cross-check).
+
+Every estimator is an :class:`Estimator`: ``reset(mean, cov, seed=None)``, then
+``update(u, y) -> mean`` once per sample interval (``u`` the action applied
+over the interval, ``y`` the measurement at its end), with ``mean``, ``cov``
+and ``diagnostics``. Build one by name with :func:`make_estimator`.
+
+Noise parameters
+----------------
+Every filter takes ``process_cov`` (its ``Q``) and ``meas_cov`` (its ``R``,
+the covariance of the *sampled* measurement). What ``process_cov`` means
+depends on the filter's time model, exactly as in the paper, which hands the
+same numbers to all of its filters:
+
+=================  =====================================  =========================  ============================
+filter             ``process_cov`` is                     used as                    default (matched to the env)
+=================  =====================================  =========================  ============================
+``sdre-kf``,       continuous-time intensity ``W``        ``W`` directly;            ``model.process_cov * dt``
+``ekf``                                                   ``R_c = meas_cov * dt``
+``pf``, ``ukf``,   ``Sigma_w``: covariance of the noise   per-step covariance        ``model.process_cov``
+``dekf``           on the derivative (env convention)     ``process_cov * dt**2``
+=================  =====================================  =========================  ============================
+
+The env simulates ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``w_k ~ N(0,
+Sigma_w)``: per-step increment covariance ``Sigma_w dt^2``, the same as
+continuous white noise of intensity ``Sigma_w dt``; a sampled measurement of
+covariance ``R`` stands for continuous noise of intensity ``R dt``. So the
+defaults are the matched (true) noise levels for every filter.
+
+The paper-faithful tuning that reproduces the paper's tables (DESIGN.md,
+"Reading the paper's numbers") is :func:`paper_tuning`: ``Q = 0.1 I`` and
+``R = 0.1`` in every filter, read as above (``R_c = 0.1 dt`` in the
+continuous ones), 500 particles, and the prior ``P0 = I`` around the env's
+``prior_mean``. Against the env's ``Sigma_w = 0.01 I``, ``Sigma_v = 0.01``
+this tuning is deliberately inflated.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+
+from sdre_gym.estimators.base import Estimator, SeedLike
+from sdre_gym.estimators.ekf import DiscreteExtendedKalmanFilter, ExtendedKalmanFilter
+from sdre_gym.estimators.pf import ParticleFilter
+from sdre_gym.estimators.sdre_kf import SDREKalmanFilter
+from sdre_gym.estimators.ukf import UnscentedKalmanFilter
+from sdre_gym.models.base import SDCModel
+
+__all__ = [
+    "Estimator",
+    "SeedLike",
+    "SDREKalmanFilter",
+    "ExtendedKalmanFilter",
+    "DiscreteExtendedKalmanFilter",
+    "ParticleFilter",
+    "UnscentedKalmanFilter",
+    "ESTIMATORS",
+    "PAPER_ESTIMATORS",
+    "make_estimator",
+    "paper_tuning",
+    "PAPER_PROCESS_COV",
+    "PAPER_MEAS_COV",
+    "PAPER_N_PARTICLES",
+    "PAPER_PRIOR_COV",
+]
+
+#: every estimator by registry name
+ESTIMATORS: dict[str, type[Estimator]] = {
+    "sdre-kf": SDREKalmanFilter,
+    "ekf": ExtendedKalmanFilter,
+    "pf": ParticleFilter,
+    "ukf": UnscentedKalmanFilter,
+    "dekf": DiscreteExtendedKalmanFilter,
+}
+
+#: the three filters the paper compares
+PAPER_ESTIMATORS: tuple[str, ...] = ("sdre-kf", "ekf", "pf")
+
+#: the paper's "Q_disturbance = diag(0.1, 0.1)", given to every filter as its process_cov
+PAPER_PROCESS_COV = 0.1
+#: the paper's "R_noise = 0.1", given to every filter as its meas_cov
+PAPER_MEAS_COV = 0.1
+#: the paper's particle count
+PAPER_N_PARTICLES = 500
+#: prior covariance ``P0 = PAPER_PRIOR_COV * I`` that reproduces the paper's figures (DESIGN.md)
+PAPER_PRIOR_COV = 1.0
+
+_SYSTEMS = {"pendulum": "pendulum", "vanderpol": "vanderpol", "vdp": "vanderpol"}
+
+
+def make_estimator(name: str, model: SDCModel, **kwargs: Any) -> Estimator:
+    """Build an estimator by registry name.
+
+    :param name: one of :data:`ESTIMATORS` (``"sdre-kf"``, ``"ekf"``, ``"pf"``,
+        ``"ukf"``, ``"dekf"``); case-insensitive, ``_`` and ``-`` alike.
+    :param model: the SDC model the filter uses.
+    :param kwargs: the estimator's own keyword arguments (``process_cov``,
+        ``meas_cov``, ``n_particles``, ``seed``, ...).
+    :raises ValueError: for an unknown name.
+    """
+    if not isinstance(name, str):
+        raise ValueError(f"name must be a string, one of {sorted(ESTIMATORS)}, got {name!r}")
+    key = name.strip().lower().replace("_", "-")
+    if key == "sdrekf":
+        key = "sdre-kf"
+    if key not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}")
+    return ESTIMATORS[key](model, **kwargs)
+
+
+def paper_tuning(
+    system: str = "pendulum", estimator: str | None = None, *, n_particles: int = PAPER_N_PARTICLES
+) -> dict[str, Any]:
+    """The filter tuning that reproduces the paper (DESIGN.md, "Reading the paper's numbers").
+
+    ``process_cov = 0.1 I`` and ``meas_cov = 0.1`` for every filter, read per
+    filter as in this module's table (continuous filters: intensity ``0.1 I``
+    and ``R_c = 0.1 dt``; discrete filters: per-step ``0.1 dt^2 I``), plus 500
+    particles for the PF. The prior that goes with it is ``P0 = I`` around the
+    env's ``prior_mean`` (pendulum: the initial state; Van der Pol: the target
+    ``(0, 0)``), which the envs expose as ``prior_mean``/``prior_cov``.
+
+    :param system: ``"pendulum"`` or ``"vanderpol"`` (an env id such as
+        ``"SDREPendulum-v0"`` works too). Both paper systems use the same numbers.
+    :param estimator: a registry name; ``"pf"`` adds ``n_particles``.
+    :param n_particles: the PF's particle count (default the paper's 500);
+        ignored for the other filters.
+    :returns: keyword arguments for the estimator's constructor (fresh arrays).
+    :raises ValueError: for an unknown system or estimator.
+    """
+    key = re.sub(r"[^a-z]", "", str(system).lower().removeprefix("sdre").split("-v")[0])
+    key = key.removeprefix("sdre")
+    if key not in _SYSTEMS:
+        raise ValueError(f"system must be 'pendulum' or 'vanderpol', got {system!r}")
+    n = 2
+    out: dict[str, Any] = {
+        "process_cov": PAPER_PROCESS_COV * np.eye(n),
+        "meas_cov": np.array([[PAPER_MEAS_COV]]),
+    }
+    if estimator is not None:
+        est = estimator.strip().lower().replace("_", "-")
+        if est not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {estimator!r}; choose one of {sorted(ESTIMATORS)}")
+        if est == "pf":
+            out["n_particles"] = int(n_particles)
+    return out

@@ -1,0 +1,52 @@
+"""Sub-step control shared by the continuous-time filters (explicit Euler over one sample interval)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+__all__ = ["check_substep_options", "next_step"]
+
+
+def check_substep_options(substeps: Any, max_step: Any, max_substeps: Any) -> tuple[int | None, float, int]:
+    """Validate the sub-step options of a continuous-time filter.
+
+    :param substeps: ``None`` (adaptive) or a fixed integer count >= 1.
+    :param max_step: bound on ``h * rho`` for adaptive steps, in ``(0, 2)``.
+    :param max_substeps: cap on adaptive sub-steps per interval, integer >= 1.
+    :raises ValueError: naming the bad parameter.
+    """
+    if substeps is not None and (isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1):
+        raise ValueError(f"substeps must be None (adaptive) or an integer in [1, inf), got {substeps!r}")
+    try:
+        max_step_f = float(max_step)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"max_step must be a real number in (0, 2), got {max_step!r}") from exc
+    if not (0.0 < max_step_f < 2.0):
+        raise ValueError(f"max_step must be in (0, 2) (explicit Euler is unstable beyond 2), got {max_step!r}")
+    if isinstance(max_substeps, bool) or int(max_substeps) != max_substeps or max_substeps < 1:
+        raise ValueError(f"max_substeps must be an integer in [1, inf), got {max_substeps!r}")
+    return (None if substeps is None else int(substeps)), max_step_f, int(max_substeps)
+
+
+def next_step(t_left: float, dt: float, rho: float, max_step: float, max_substeps: int) -> float:
+    """Length of the next adaptive Euler sub-step.
+
+    ``h = max_step / rho``, but no shorter than ``dt / max_substeps`` (so an
+    interval never takes more than ``max_substeps`` steps) and no longer than
+    the time left; a remainder below ``1e-9 dt`` is merged into this step.
+
+    :param t_left: time left in the interval, s.
+    :param dt: the sample interval, s.
+    :param rho: rate bound of the error dynamics, 1/s (``||A - K C||_inf``).
+    :returns: the sub-step in s.
+    """
+    if not math.isfinite(rho):
+        h = dt / max_substeps
+    elif rho > 0.0:
+        h = max(max_step / rho, dt / max_substeps)
+    else:
+        h = t_left
+    if h >= t_left - 1e-9 * dt:
+        return t_left
+    return h

@@ -1,0 +1,230 @@
+"""Wrappers: turn a partially observed env into one whose observation is a state estimate.
+
+:class:`EstimatedObservation` runs an :class:`~sdre_gym.estimators.Estimator`
+beside any Gymnasium env whose observation is a measurement ``y (p,)`` and
+whose action is a Box ``(m,)``::
+
+    env = gym.make("SDREPendulum-v0")                 # obs = noisy angle (1,)
+    env = EstimatedObservation(env, "sdre-kf")        # obs = SDRE-KF estimate (2,)
+
+    env = MyEnv()                                     # any env, with a model of it
+    env = EstimatedObservation(env, ParticleFilter(model, seed=0), prior_mean=m0, prior_cov=P0)
+
+:func:`make_estimated_env` builds and wraps in one call; it is the entry
+point behind ``gym.make("SDREPendulum-v0", estimator="sdre-kf")``.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from sdre_gym._validation import as_finite_array, check_covariance
+from sdre_gym.estimators import Estimator, make_estimator
+from sdre_gym.models.base import SDCModel
+
+__all__ = ["EstimatedObservation", "make_estimated_env", "ESTIMATOR_SPAWN_KEY"]
+
+#: spawn key that separates the estimator's random stream from the env's: the
+#: estimator is seeded with ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``
+#: while Gymnasium seeds ``env.np_random`` with ``SeedSequence(seed)``.
+ESTIMATOR_SPAWN_KEY = 0x5D7E
+
+
+class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Replace an env's measurement observation by a state estimate ``(n,)`` (or ``(2n,)``).
+
+    **Observation.** The estimate's mean ``(n,)``; with ``include_covariance``
+    the mean followed by the variances ``diag(cov)``, ``(2n,)``. The space is a
+    float64 Box with infinite bounds.
+
+    **Step.** ``env.step(action)``, then ``estimator.update(u, y)`` with ``y``
+    the env's observation and ``u`` the action the env actually applied:
+    ``info["action"]`` when the env reports it (the sdre-gym envs do: the
+    clipped action), else ``action`` clipped to the action space.
+
+    **Reset.** ``env.reset(seed, options)``, then ``estimator.reset(prior_mean,
+    prior_cov, seed=...)``. The prior is, in order: the ``prior_mean`` /
+    ``prior_cov`` given here; else ``env.unwrapped.prior_mean`` /
+    ``env.unwrapped.prior_cov`` read at every reset (the sdre-gym envs expose
+    the paper's prior there); else a ValueError at construction asks for them.
+    The reset measurement ``y_0`` is *not* used: the first observation is the
+    prior mean, and the first ``step`` conditions on ``y_1`` (the paper's
+    filters start from ``x_hat(0) = E[x_0]``). A stochastic estimator (the
+    PF) is seeded from the reset seed through
+    ``np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, a
+    stream independent of the env's and without drawing from
+    ``env.np_random``: for one seed every filter sees the same env noise
+    (common random numbers) and the whole episode is reproducible. With
+    ``seed=None`` the estimator keeps its own generator.
+
+    **info** gains ``"estimate_cov"`` (``(n, n)``) and, where the env reports
+    the true ``"state"``, ``"estimation_error"`` = state - estimate (``(n,)``).
+
+    :param env: the env to wrap; its observation space must be a Box ``(p,)``
+        and its action space a Box ``(m,)`` matching the estimator's model.
+    :param estimator: a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``,
+        ``"ukf"``, ``"dekf"``), built with ``env.unwrapped.model`` and
+        ``estimator_kwargs``; or a ready :class:`Estimator` with any model
+        (how to wrap an env that has no ``.model``).
+    :param include_covariance: append ``diag(cov)`` to the observation.
+    :param prior_mean: prior mean ``(n,)`` (overrides the env's).
+    :param prior_cov: prior covariance ``(n, n)`` (overrides the env's).
+    :param estimator_kwargs: constructor keywords when ``estimator`` is a name.
+    :raises ValueError: for an unknown name, an env without a model when a name
+        is given, mismatched spaces, or no prior available.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        estimator: str | Estimator,
+        *,
+        include_covariance: bool = False,
+        prior_mean: Any = None,
+        prior_cov: Any = None,
+        estimator_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        # recorded so that env.spec can rebuild the wrapper; an instance is copied, never shared
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            estimator=estimator if isinstance(estimator, str) else copy.deepcopy(estimator),
+            include_covariance=include_covariance,
+            prior_mean=prior_mean,
+            prior_cov=prior_cov,
+            estimator_kwargs=estimator_kwargs,
+        )
+        gym.Wrapper.__init__(self, env)
+        if isinstance(estimator, str):
+            model = getattr(env.unwrapped, "model", None)
+            if not isinstance(model, SDCModel):
+                raise ValueError(
+                    f"estimator={estimator!r} is a name, but {type(env.unwrapped).__name__} has no "
+                    "`.model` (an sdre_gym SDCModel) to build it with; pass an Estimator instance instead, "
+                    "e.g. EstimatedObservation(env, SDREKalmanFilter(model), prior_mean=..., prior_cov=...) "
+                    "with model = sdre_gym.models.ODEModel(f, h, ...)"
+                )
+            estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
+        elif isinstance(estimator, Estimator):
+            if estimator_kwargs:
+                raise ValueError("estimator_kwargs only apply when estimator is a name, not an Estimator instance")
+        else:
+            raise ValueError(f"estimator must be a name or an Estimator instance, got {type(estimator).__name__}")
+        self.estimator = estimator
+        self.include_covariance = bool(include_covariance)
+        n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
+
+        obs_space, act_space = env.observation_space, env.action_space
+        if not isinstance(obs_space, spaces.Box) or obs_space.shape != (p,):
+            raise ValueError(
+                f"the env's observation space must be a Box of shape ({p},) (the estimator's measurement), "
+                f"got {obs_space}"
+            )
+        if not isinstance(act_space, spaces.Box) or act_space.shape != (m,):
+            raise ValueError(
+                f"the env's action space must be a Box of shape ({m},) (the estimator's action), got {act_space}"
+            )
+        self._act_low = np.asarray(act_space.low, dtype=np.float64)
+        self._act_high = np.asarray(act_space.high, dtype=np.float64)
+
+        self._prior_mean = None if prior_mean is None else as_finite_array(prior_mean, "prior_mean", (n,))
+        self._prior_cov = None if prior_cov is None else check_covariance(prior_cov, "prior_cov", n)
+        for name, given in (("prior_mean", self._prior_mean), ("prior_cov", self._prior_cov)):
+            if given is None and getattr(env.unwrapped, name, None) is None:
+                raise ValueError(
+                    f"no {name}: {type(env.unwrapped).__name__} does not define `{name}`; "
+                    f"pass {name}=... to EstimatedObservation"
+                )
+
+        dim = 2 * n if self.include_covariance else n
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float64)
+
+    # ------------------------------------------------------------------ helpers
+    def _prior(self) -> tuple[np.ndarray, np.ndarray]:
+        base = self.env.unwrapped
+        mean = self._prior_mean if self._prior_mean is not None else base.prior_mean
+        cov = self._prior_cov if self._prior_cov is not None else base.prior_cov
+        n = self.estimator.n_state
+        if np.shape(mean) != (n,) or np.shape(cov) != (n, n):
+            raise ValueError(
+                f"the prior must be mean ({n},) and cov ({n}, {n}) for the estimator's model, got "
+                f"{np.shape(mean)} and {np.shape(cov)}; pass prior_mean/prior_cov to EstimatedObservation"
+            )
+        return mean, cov
+
+    def _observation(self) -> np.ndarray:
+        est = self.estimator
+        if self.include_covariance:
+            return np.concatenate((est.mean, np.diag(est.cov)))
+        return est.mean
+
+    def _augment(self, info: dict[str, Any], mean: np.ndarray) -> dict[str, Any]:
+        info["estimate_cov"] = self.estimator.cov
+        if "state" in info:
+            info["estimation_error"] = np.asarray(info["state"], dtype=np.float64) - mean
+        return info
+
+    def _applied_action(self, action: Any, info: dict[str, Any]) -> np.ndarray:
+        applied = info.get("action")
+        if applied is not None:
+            return np.asarray(applied, dtype=np.float64).reshape(self._act_low.shape)
+        a = np.asarray(action, dtype=np.float64).reshape(self._act_low.shape)
+        return np.minimum(np.maximum(a, self._act_low), self._act_high)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset the env and the estimator (see the class docstring for the prior and the seeding).
+
+        :returns: ``(estimate observation, info)``; the observation is the prior mean.
+        """
+        _, info = self.env.reset(seed=seed, options=options)
+        est_seed = None if seed is None else np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))
+        mean, cov = self._prior()
+        mean = self.estimator.reset(mean, cov, seed=est_seed)
+        return self._observation(), self._augment(dict(info), mean)
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        """Step the env, then update the estimator with the applied action and the new measurement."""
+        y, reward, terminated, truncated, info = self.env.step(action)
+        mean = self.estimator.update(self._applied_action(action, info), y)
+        return self._observation(), reward, terminated, truncated, self._augment(dict(info), mean)
+
+
+def make_estimated_env(
+    env_cls_or_id: str | Callable[..., gym.Env],
+    estimator: str | Estimator | None = None,
+    include_covariance: bool = False,
+    estimator_kwargs: dict[str, Any] | None = None,
+    **env_kwargs: Any,
+) -> gym.Env:
+    """Build an env and, when ``estimator`` is given, wrap it in :class:`EstimatedObservation`.
+
+    :param env_cls_or_id: an env class (or any callable returning an env), or
+        a registered id (built with ``gymnasium.make``).
+    :param estimator: ``None`` (the bare env), a registry name or an :class:`Estimator`.
+    :param include_covariance: see :class:`EstimatedObservation`.
+    :param estimator_kwargs: estimator constructor keywords (with a name).
+    :param env_kwargs: the env's own keywords (``render_mode``, model keywords,
+        ``prior_mean``/``prior_cov`` of the sdre-gym envs, ...).
+    :raises ValueError: when estimator options are given without an estimator.
+    """
+    if isinstance(env_cls_or_id, str):
+        env = gym.make(env_cls_or_id, **env_kwargs)
+    elif callable(env_cls_or_id):
+        env = env_cls_or_id(**env_kwargs)
+    else:
+        raise ValueError(f"env_cls_or_id must be an env class, a callable or an env id, got {env_cls_or_id!r}")
+    if estimator is None:
+        if include_covariance or estimator_kwargs:
+            raise ValueError("include_covariance/estimator_kwargs need an estimator (e.g. estimator='sdre-kf')")
+        return env
+    return EstimatedObservation(
+        env, estimator, include_covariance=include_covariance, estimator_kwargs=estimator_kwargs
+    )
