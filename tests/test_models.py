@@ -185,3 +185,19 @@ def test_complex_step_falls_back_to_central_differences():
     m = ODEModel(real_only, lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
     x = np.array([0.4, -0.2])
     np.testing.assert_allclose(m.jac_x(x, np.zeros(1)), [[0, 1], [-np.cos(0.4), 0]], atol=1e-8)
+
+
+@pytest.mark.parametrize("cls", [PendulumModel, VanDerPolModel])
+def test_companion_coefficients_match_the_matrices(cls):
+    m = cls()
+    rng = np.random.default_rng(8)
+    x = random_states(m, rng, n=50)
+    x[0, 0] = m.x_target[0]
+    a, c, b = m.companion_coeffs(x)
+    A, B = m.A(x), m.B(x)
+    np.testing.assert_array_equal(A[:, 0, 0], 0.0)
+    np.testing.assert_array_equal(A[:, 0, 1], 1.0)
+    np.testing.assert_array_equal(B[:, 0, 0], 0.0)
+    np.testing.assert_allclose(np.stack([a, c, b]), np.stack([A[:, 1, 0], A[:, 1, 1], B[:, 1, 0]]), rtol=1e-15)
+    for i in range(50):
+        np.testing.assert_allclose(m.companion_coeffs_scalar(*x[i]), (a[i], c[i], b[i]), rtol=1e-14)
