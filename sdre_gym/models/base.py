@@ -179,6 +179,9 @@ class SDCModel(ABC):
         h = dt / k
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
+        f2 = self.f_scalar
+        if f2 is not None and x.shape == (2,) and u.shape == (1,):
+            return np.array(self._rk4_scalar(f2, float(x[0]), float(x[1]), float(u[0]), h, k))
         f = self.f
         for _ in range(k):
             k1 = f(x, u)
@@ -187,6 +190,24 @@ class SDCModel(ABC):
             k4 = f(x + h * k3, u)
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         return x
+
+    #: Optional plain-float drift ``f_scalar(x0, x1, u0) -> (dx0, dx1)`` of a 2-state,
+    #: 1-input model. When set, :meth:`flow` of one state runs in Python floats
+    #: (about 10x faster than numpy on 2-vectors); the results agree with the
+    #: array path to rounding (``math.sin`` and ``np.sin`` may differ in the last bit).
+    f_scalar: Any = None
+
+    @staticmethod
+    def _rk4_scalar(f2: Any, x0: float, x1: float, u0: float, h: float, k: int) -> tuple[float, float]:
+        h2, h6 = 0.5 * h, h / 6.0
+        for _ in range(k):
+            a0, a1 = f2(x0, x1, u0)
+            b0, b1 = f2(x0 + h2 * a0, x1 + h2 * a1, u0)
+            c0, c1 = f2(x0 + h2 * b0, x1 + h2 * b1, u0)
+            d0, d1 = f2(x0 + h * c0, x1 + h * c1, u0)
+            x0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
+            x1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        return x0, x1
 
     def sdc_residual(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``A(x)(x - x*) + B(x) u - f(x, u)``: zero for a valid factorisation."""

@@ -104,6 +104,10 @@ class PendulumModel(SDCModel):
         out[..., 1] = -self._g_l * np.sin(theta) - self._k_m * omega + self._b * u[..., 0]
         return out
 
+    def f_scalar(self, x0: float, x1: float, u0: float) -> tuple[float, float]:
+        """:meth:`f` of one state in plain floats (``(theta, omega, T) -> (omega, omega')``)."""
+        return x1, -self._g_l * math.sin(x0) - self._k_m * x1 + self._b * u0
+
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., :1].copy()
 

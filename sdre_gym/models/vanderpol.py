@@ -83,6 +83,10 @@ class VanDerPolModel(SDCModel):
         out[..., 1] = -x1 - self.mu * (1.0 - x1 * x1) * x2 + x1 * u[..., 0]
         return out
 
+    def f_scalar(self, x0: float, x1: float, u0: float) -> tuple[float, float]:
+        """:meth:`f` of one state in plain floats."""
+        return x1, -x0 - self.mu * (1.0 - x0 * x0) * x1 + x0 * u0
+
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., :1].copy()
 
