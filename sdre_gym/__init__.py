@@ -10,11 +10,11 @@ from gymnasium.envs.registration import register, registry
 
 __version__ = "0.1.0"
 
-for _id, _entry in (
-    ("SDREPendulum-v0", "sdre_gym.envs.factory:make_pendulum"),
-    ("SDREVanDerPol-v0", "sdre_gym.envs.factory:make_vanderpol"),
+for _id, _entry, _vector in (
+    ("SDREPendulum-v0", "sdre_gym.envs.factory:make_pendulum", "sdre_gym.envs.vector:make_pendulum_vector"),
+    ("SDREVanDerPol-v0", "sdre_gym.envs.factory:make_vanderpol", "sdre_gym.envs.vector:make_vanderpol_vector"),
 ):
     if _id not in registry:
-        register(id=_id, entry_point=_entry, max_episode_steps=1000)
+        register(id=_id, entry_point=_entry, vector_entry_point=_vector, max_episode_steps=1000)
 
-del _id, _entry
+del _id, _entry, _vector

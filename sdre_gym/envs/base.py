@@ -181,6 +181,8 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         self._x0_factor = psd_factor(self.initial_state_cov)
         self._x_target = model.x_target.copy()
         self._Q = model.Q.copy()
+        self._q2 = tuple(self._Q.ravel().tolist()) if n == 2 else ()
+        self._xt0, self._xt1 = (float(model.x_target[0]), float(model.x_target[1])) if n == 2 else (0.0, 0.0)
         self._R = model.R.copy()
         self._action_shape = (m,)
         self._action_low = model.action_low.copy()
@@ -358,8 +360,15 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             u_cost = float(u.dot(self._R.dot(u)))
 
         x = self.state
-        e = x - self._x_target
-        reward = -(float(e.dot(self._Q.dot(e))) + u_cost) * self.dt
+        if self._n == 2:  # plain floats, in the operation order the vector env repeats exactly
+            e0 = float(x[0]) - self._xt0
+            e1 = float(x[1]) - self._xt1
+            q = self._q2
+            state_cost = e0 * (q[0] * e0 + q[1] * e1) + e1 * (q[2] * e0 + q[3] * e1)
+        else:
+            e = x - self._x_target
+            state_cost = float(e.dot(self._Q.dot(e)))
+        reward = -(state_cost + u_cost) * self.dt
 
         n = self._n
         xi = self.np_random.standard_normal(self._n_noise)
