@@ -1,0 +1,418 @@
+"""Reproduce the paper's experiments: SDRE control fed by SDRE-KF, EKF, PF (and UKF).
+
+For each system (simple pendulum held upright, Van der Pol oscillator) and each
+filter, ``--runs`` seeded closed-loop runs of ``--duration`` seconds: the SDRE
+controller acts on the filter's estimate, only the first state is measured.
+Run ``i`` of every filter uses env seed ``seed + i``: the env draws its process
+and measurement noise in a fixed order independent of the actions, so every
+filter sees the same noise realisation (common random numbers) and the filters
+can be compared run by run.
+
+Outputs (in ``--out``, default ``results/paper``): ``results.json`` (documented
+below), ``results.csv`` (one row per system x filter x state), ``report.md``
+(the tables beside the paper's, standard errors, paired comparisons, compute
+time), and the paper's Figures 1-6 as PNGs.
+
+``results.json``::
+
+    results[system][metric][filter] -> [value per state]     system: "pendulum" | "vanderpol"
+                                                             metric: "mse" | "mae"
+                                                             filter: "sdre-kf" | "ekf" | "pf" | "ukf"
+    results[system]["mse_se"|"mae_se"][filter] -> [standard error per state]
+    results[system]["paired"][metric]["A vs B"] -> {"diff": [...], "se": [...], "frac_A_better": [...]}
+    results[system]["time_per_step_us"][filter] -> mean wall time of one filter update, in microseconds
+    results[system]["runs"][filter] -> {"mse": [[per state] per run], "mae": [...], "final_error": [...]}
+    results["paper"][system][metric][filter] -> the paper's published values (Tables I-IV; no UKF)
+    results["settings"] -> every setting used
+
+Settings the paper leaves open, and the reading used here (DESIGN.md, "Reading the
+paper's numbers"): the paper's noise "0.1" is a standard deviation (Sigma_w = 0.01 I
+on the derivative, per step; Sigma_v = 0.01); the filters get the paper's numbers as
+their own covariances (Q = 0.1 I, R = 0.1; R_c = R dt in the continuous-time
+SDRE-KF and EKF); the pendulum estimate starts at the true initial state, the Van der
+Pol estimate at the target (0, 0), both with P0 = I; duration 10 s at dt = 0.01 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # 2x2 linear algebra: BLAS threads only cost time
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import sdre_gym  # noqa: E402,F401  (registers the envs)
+from agents import SDREAgent  # noqa: E402
+from sdre_gym.estimators import paper_tuning  # noqa: E402
+from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
+
+SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
+FILTERS = ("sdre-kf", "ekf", "pf", "ukf")
+STATE_LABELS = {"pendulum": ("theta", "theta_dot"), "vanderpol": ("x1", "x2")}
+STATE_TEX = {"pendulum": (r"$\theta$", r"$\dot\theta$"), "vanderpol": (r"$x_1$", r"$x_2$")}
+
+#: The paper's Tables I-IV (MSE, MAE per state; no UKF in the paper).
+PAPER = {
+    "pendulum": {
+        "mse": {"sdre-kf": [0.00048, 0.00251], "ekf": [0.00051, 0.00257], "pf": [0.00067, 0.00324]},
+        "mae": {"sdre-kf": [0.01760, 0.03943], "ekf": [0.01786, 0.03991], "pf": [0.01982, 0.04396]},
+    },
+    "vanderpol": {
+        "mse": {"sdre-kf": [0.00334, 0.01379], "ekf": [0.00231, 0.01160], "pf": [0.00151, 0.01189]},
+        "mae": {"sdre-kf": [0.03255, 0.04001], "ekf": [0.03005, 0.03715], "pf": [0.02821, 0.03770]},
+    },
+}
+
+
+class _Progress:
+    """A small progress bar on stderr (tqdm when available)."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.done, self.enabled = total, 0, enabled
+        self._bar = None
+        if enabled:
+            try:
+                from tqdm import tqdm
+
+                self._bar = tqdm(total=total, unit="run", file=sys.stderr)
+            except ImportError:
+                self._bar = None
+
+    def update(self, label: str) -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.set_description(label)
+            self._bar.update(1)
+        else:
+            width = 30
+            fill = int(width * self.done / self.total)
+            sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} {label:<22}")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        elif self.enabled:
+            sys.stderr.write("\n")
+
+
+def _timed(estimator: Any, clock: list[float]) -> None:
+    """Accumulate the wall time of ``estimator.update`` into ``clock[0]`` (calls in ``clock[1]``)."""
+    update = estimator.update
+
+    def timed_update(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        out = update(*args, **kwargs)
+        clock[0] += time.perf_counter() - t0
+        clock[1] += 1
+        return out
+
+    estimator.update = timed_update
+
+
+def run_closed_loop(
+    system: str, filt: str, seed: int, steps: int, n_particles: int, record: bool = False
+) -> dict[str, Any]:
+    """One closed-loop run: SDRE control on the filter's estimate.
+
+    :returns: per-state ``mse``/``mae`` of the estimate over the run (time-averaged
+        over the ``steps`` post-update estimates), ``final_error`` of the true state,
+        the filter's update time, and (``record``) the trajectories ``t (T,)``,
+        ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``.
+    """
+    env = gym.make(SYSTEMS[system], max_episode_steps=steps)
+    kwargs = paper_tuning(system, filt, n_particles=n_particles)
+    wrapped = EstimatedObservation(env, filt, estimator_kwargs=kwargs)
+    clock = [0.0, 0]
+    _timed(wrapped.estimator, clock)
+    agent = SDREAgent.for_env(wrapped)
+    obs, info = wrapped.reset(seed=seed)
+    xs, xh, ys = [info["state"]], [obs.copy()], [info["measurement"][0]]
+    for _ in range(steps):
+        action, _ = agent.predict(obs)
+        obs, _, terminated, truncated, info = wrapped.step(action)
+        xs.append(info["state"])
+        xh.append(obs.copy())
+        ys.append(info["measurement"][0])
+        if terminated:
+            break
+    X, XH = np.array(xs), np.array(xh)
+    err = X[1:] - XH[1:]
+    model = env.unwrapped.model
+    out: dict[str, Any] = {
+        "mse": (err**2).mean(axis=0).tolist(),
+        "mae": np.abs(err).mean(axis=0).tolist(),
+        "final_error": float(np.linalg.norm(X[-1] - model.x_target)),
+        "terminated": bool(terminated),
+        "update_time": clock[0] / max(clock[1], 1),
+        "diagnostics": dict(getattr(wrapped.estimator, "diagnostics", {})),
+    }
+    if record:
+        out["t"] = np.arange(len(xs)) * model.dt
+        out["x"], out["xhat"], out["y"] = X, XH, np.array(ys)
+    env.close()
+    return out
+
+
+def reference_trajectory(system: str, steps: int) -> np.ndarray:
+    """Noise-free, full-state SDRE trajectory ``(steps + 1, n)`` from the paper's initial state."""
+    env = gym.make(SYSTEMS[system], max_episode_steps=steps)
+    model = env.unwrapped.model
+    agent = SDREAgent.for_env(env)
+    x = np.array(env.unwrapped.initial_state, dtype=np.float64)
+    out = [x]
+    for _ in range(steps):
+        x = model.flow(x, agent.predict(x)[0])
+        out.append(x)
+    return np.array(out)
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> dict[str, list[float]]:
+    """Paired comparison of two filters' per-run metric arrays ``(runs, n)`` on common noise."""
+    d = a - b
+    k = d.shape[0]
+    se = d.std(axis=0, ddof=1) / math.sqrt(k) if k > 1 else np.full(d.shape[1], math.nan)
+    return {"diff": d.mean(axis=0).tolist(), "se": se.tolist(), "frac_A_better": (d < 0).mean(axis=0).tolist()}
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.5f}" if abs(v) >= 1e-5 or v == 0 else f"{v:.2e}"
+
+
+def write_report(results: dict[str, Any], path: Path) -> str:
+    """The Markdown report: tables beside the paper's, SEs, paired comparisons, compute."""
+    s = results["settings"]
+    lines = [
+        "# Reproduction of the paper's tables",
+        "",
+        f"{s['runs']} closed-loop runs per filter, {s['duration']} s at dt = {s['dt']} s, PF with "
+        f"{s['n_particles']} particles, env seeds {s['seed']}..{s['seed'] + s['runs'] - 1} "
+        "(common random numbers: run i of every filter sees the same noise). Values: mean over runs "
+        "± standard error; *paper* is the published value.",
+        "",
+    ]
+    for system in results["systems"]:
+        r = results[system]
+        labels = STATE_LABELS[system]
+        for metric in ("mse", "mae"):
+            lines += [f"## {system}: {metric.upper()}", "",
+                      "| state | " + " | ".join(f"{f}" for f in s["filters"]) + " |",
+                      "|---|" + "---|" * len(s["filters"])]
+            for j, lab in enumerate(labels):
+                cells = []
+                for f in s["filters"]:
+                    val, se = r[metric][f][j], r[f"{metric}_se"][f][j]
+                    paper = PAPER[system][metric].get(f)
+                    ratio = f" (paper {_fmt(paper[j])}, ×{val / paper[j]:.2f})" if paper else ""
+                    cells.append(f"{_fmt(val)} ± {_fmt(se)}{ratio}")
+                lines.append(f"| {lab} | " + " | ".join(cells) + " |")
+            lines.append("")
+            ordering_ours = [sorted(s["filters"][:3], key=lambda f: r[metric][f][j]) for j in range(len(labels))]
+            ordering_paper = [sorted(PAPER[system][metric], key=lambda f: PAPER[system][metric][f][j])
+                              for j in range(len(labels))]
+            for j, lab in enumerate(labels):
+                lines.append(f"- {lab} ordering (best first): here {' < '.join(ordering_ours[j])}; "
+                             f"paper {' < '.join(ordering_paper[j])}")
+            lines.append("")
+        lines += [f"### {system}: paired differences of MSE (A − B, on common noise)", "",
+                  "| A vs B | state | mean diff | SE | diff/SE | A better in |", "|---|---|---|---|---|---|"]
+        for key, val in r["paired"]["mse"].items():
+            for j, lab in enumerate(labels):
+                z = val["diff"][j] / val["se"][j] if val["se"][j] and math.isfinite(val["se"][j]) else math.nan
+                lines.append(f"| {key} | {lab} | {_fmt(val['diff'][j])} | {_fmt(val['se'][j])} | {z:+.1f} | "
+                             f"{100 * val['frac_A_better'][j]:.0f}% of runs |")
+        lines += ["", f"### {system}: compute per filter update (the paper reports none)", "",
+                  "| filter | µs per step |", "|---|---|"]
+        for f in s["filters"]:
+            lines.append(f"| {f} | {r['time_per_step_us'][f]:.1f} |")
+        lines.append("")
+        held = {f: r["diagnostics"][f] for f in s["filters"] if any(r["diagnostics"][f].values())}
+        if held:
+            lines += [f"Estimator diagnostics summed over runs: `{json.dumps(held)}`", ""]
+    text = "\n".join(lines) + "\n"
+    path.write_text(text)
+    return text
+
+
+def make_figures(results: dict[str, Any], traces: dict[str, dict[str, Any]], refs: dict[str, np.ndarray],
+                 out: Path) -> list[Path]:
+    """The paper's Figures 1-6 (per system: state 1, state 2, measurement vs estimate)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    fig_no = 1
+    for system in results["systems"]:
+        tex = STATE_TEX[system]
+        tr = traces[system]
+        filters = list(tr)
+        t = tr[filters[0]]["t"]
+        for j in range(2):
+            fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+            for f in filters:
+                axes[0].plot(t, tr[f]["xhat"][:, j], lw=1.0, label=f"{f} estimate")
+                axes[1].plot(t, tr[f]["x"][:, j] - tr[f]["xhat"][:, j], lw=0.8, label=f)
+            axes[0].plot(t, tr[filters[0]]["x"][:, j], "k", lw=1.6, label="true (sdre-kf run)")
+            if system == "vanderpol":
+                axes[0].plot(t, refs[system][:, j], "k--", lw=1.2, label="noise-free full-state SDRE")
+            axes[0].set(xlabel="t [s]", ylabel=tex[j], title=f"True and estimated {tex[j]}")
+            axes[1].set(xlabel="t [s]", ylabel=f"error of {tex[j]}", title="Estimation error (true − estimate)")
+            axes[0].legend(fontsize=7)
+            axes[1].legend(fontsize=7)
+            fig.tight_layout()
+            p = out / f"fig{fig_no}_{system}_{STATE_LABELS[system][j]}.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            files.append(p)
+            fig_no += 1
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        f0 = filters[0]
+        ax.plot(t, tr[f0]["y"], ".", ms=2, color="0.6", label=f"noisy measurement y ({f0} run)")
+        ax.plot(t, tr[f0]["x"][:, 0], "k", lw=1.4, label=f"true {tex[0]}")
+        for f in filters:
+            ax.plot(t, tr[f]["xhat"][:, 0], lw=1.0, label=f"{f} estimate")
+        if system == "vanderpol":
+            ax.plot(t, refs[system][:, 0], "k--", lw=1.0, label="noise-free full-state SDRE")
+        ax.set(xlabel="t [s]", ylabel=tex[0], title=f"{tex[0]}: measurement, truth and estimates")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / f"fig{fig_no}_{system}_measurement.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        files.append(p)
+        fig_no += 1
+    return files
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--runs", type=int, default=30, help="closed-loop runs per filter (paper: 30)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per run (paper: unstated; 10)")
+    p.add_argument("--particles", type=int, default=500, help="PF particles (paper: 500)")
+    p.add_argument("--seed", type=int, default=0, help="env seed of run 0 (run i uses seed + i)")
+    p.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
+    p.add_argument("--filters", nargs="+", default=list(FILTERS), choices=list(FILTERS))
+    p.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no report on stdout")
+    args = p.parse_args(argv)
+    if args.runs < 1:
+        p.error("--runs must be >= 1")
+    if not args.duration > 0:
+        p.error("--duration must be > 0")
+    if args.particles < 1:
+        p.error("--particles must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the reproduction; returns the ``results.json`` content."""
+    args = parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    dt = gym.make(SYSTEMS[args.systems[0]]).unwrapped.model.dt
+    steps = int(round(args.duration / dt))
+    results: dict[str, Any] = {
+        "systems": list(args.systems),
+        "paper": {s: PAPER[s] for s in args.systems},
+        "settings": {
+            "runs": args.runs, "duration": args.duration, "dt": dt, "steps": steps,
+            "n_particles": args.particles, "seed": args.seed, "filters": list(args.filters),
+            "controller": "SDRE on the estimate, model weights (pendulum Q=diag(10,10), R=0.1; "
+                          "Van der Pol Q=I, R=0.1)",
+            "tuning": {s: {f: {k: np.asarray(v).tolist() for k, v in
+                               paper_tuning(s, f, n_particles=args.particles).items()}
+                           for f in args.filters} for s in args.systems},
+            "truth_noise": "Sigma_w = 0.01 I on the derivative per step (x += dt w), Sigma_v = 0.01",
+            "prior": {s: {"mean": gym.make(SYSTEMS[s]).unwrapped.prior_mean.tolist(),
+                          "cov": gym.make(SYSTEMS[s]).unwrapped.prior_cov.tolist()} for s in args.systems},
+        },
+    }
+    progress = _Progress(len(args.systems) * len(args.filters) * args.runs, enabled=not args.quiet)
+    traces: dict[str, dict[str, Any]] = {}
+    refs: dict[str, np.ndarray] = {}
+    t_start = time.perf_counter()
+    rows = []
+    for system in args.systems:
+        per_filter: dict[str, dict[str, Any]] = {}
+        traces[system] = {}
+        for filt in args.filters:
+            runs = []
+            for i in range(args.runs):
+                runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles, record=(i == 0)))
+                progress.update(f"{system} {filt}")
+            traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
+            diag: dict[str, int] = {}
+            for r in runs:
+                for k, v in r["diagnostics"].items():
+                    if isinstance(v, int | float):
+                        diag[k] = diag.get(k, 0) + v
+            per_filter[filt] = {
+                "mse": np.array([r["mse"] for r in runs]), "mae": np.array([r["mae"] for r in runs]),
+                "final_error": [r["final_error"] for r in runs],
+                "terminated": sum(r["terminated"] for r in runs),
+                "time": float(np.mean([r["update_time"] for r in runs])), "diagnostics": diag,
+            }
+        refs[system] = reference_trajectory(system, steps)
+        k = args.runs
+        sys_res: dict[str, Any] = {"mse": {}, "mae": {}, "mse_se": {}, "mae_se": {}, "paired": {"mse": {}, "mae": {}},
+                                   "time_per_step_us": {}, "runs": {}, "diagnostics": {}, "terminated": {}}
+        for filt, pf in per_filter.items():
+            for metric in ("mse", "mae"):
+                arr = pf[metric]
+                sys_res[metric][filt] = arr.mean(axis=0).tolist()
+                se = arr.std(axis=0, ddof=1) / math.sqrt(k) if k > 1 else np.full(arr.shape[1], math.nan)
+                sys_res[f"{metric}_se"][filt] = se.tolist()
+            sys_res["time_per_step_us"][filt] = 1e6 * pf["time"]
+            sys_res["runs"][filt] = {"mse": pf["mse"].tolist(), "mae": pf["mae"].tolist(),
+                                     "final_error": pf["final_error"]}
+            sys_res["diagnostics"][filt] = pf["diagnostics"]
+            sys_res["terminated"][filt] = pf["terminated"]
+            for j, lab in enumerate(STATE_LABELS[system]):
+                paper = PAPER[system]["mse"].get(filt)
+                rows.append({
+                    "system": system, "filter": filt, "state": lab,
+                    "mse": sys_res["mse"][filt][j], "mse_se": sys_res["mse_se"][filt][j],
+                    "mae": sys_res["mae"][filt][j], "mae_se": sys_res["mae_se"][filt][j],
+                    "paper_mse": paper[j] if paper else "", "paper_mae": PAPER[system]["mae"][filt][j] if paper else "",
+                    "time_per_step_us": sys_res["time_per_step_us"][filt],
+                })
+        for a, b in itertools.combinations(args.filters, 2):
+            for metric in ("mse", "mae"):
+                sys_res["paired"][metric][f"{a} vs {b}"] = paired(per_filter[a][metric], per_filter[b][metric])
+        results[system] = sys_res
+    progress.close()
+    results["settings"]["wall_time_s"] = time.perf_counter() - t_start
+    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    with open(args.out / "results.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    report = write_report(results, args.out / "report.md")
+    if not args.no_figures:
+        results["figures"] = [str(p) for p in make_figures(results, traces, refs, args.out)]
+    if not args.quiet:
+        print(report)
+        print(f"wrote {args.out}/results.json, results.csv, report.md"
+              + ("" if args.no_figures else " and 6 figures") + f" in {results['settings']['wall_time_s']:.1f} s")
+    return results
+
+
+if __name__ == "__main__":
+    main()
