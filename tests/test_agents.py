@@ -11,6 +11,7 @@ import pytest
 
 import sdre_gym  # noqa: F401  (registers the envs)
 from agents import LQRAgent, SDREAgent, evaluate, summarize
+from agents.evaluation import DEFAULT_SETTLE_TOL
 from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel
 from sdre_gym.riccati import lqr_gain
 
@@ -180,3 +181,28 @@ def test_evaluate_validates_arguments():
         evaluate(SDREAgent.for_env(env), env, n_episodes=0)
     with pytest.raises(ValueError, match="settle_tol"):
         evaluate(SDREAgent.for_env(env), env, settle_tol=-1.0)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_sdre_on_the_sdre_kf_estimate_stabilises_under_noise(env_id):
+    """The paper's nonlinear LQG: SDRE control on the SDRE-KF estimate, paper tuning, 10 s, 5 seeds.
+
+    Documented bound: final error norm below 0.2 (the settling band), and the
+    time-averaged squared error of the last 2 s below 0.01.
+    """
+    from sdre_gym.estimators import paper_tuning
+    from sdre_gym.wrappers import EstimatedObservation
+
+    env = EstimatedObservation(gym.make(env_id), "sdre-kf", estimator_kwargs=paper_tuning(env_id, "sdre-kf"))
+    agent = SDREAgent.for_env(env)
+    target = env.unwrapped.model.x_target
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        errs = []
+        for _ in range(1000):
+            obs, _, terminated, truncated, info = env.step(agent.predict(obs)[0])
+            errs.append(np.sum((info["state"] - target) ** 2))
+            assert not terminated
+        assert truncated
+        assert np.sqrt(errs[-1]) < DEFAULT_SETTLE_TOL
+        assert np.mean(errs[-200:]) < 0.01
