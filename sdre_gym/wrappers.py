@@ -54,8 +54,9 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``env.unwrapped.prior_cov`` read at every reset (the sdre-gym envs expose
     the paper's prior there); else a ValueError at construction asks for them.
     The reset measurement ``y_0`` is *not* used: the first observation is the
-    prior mean, and the first ``step`` conditions on ``y_1`` (the paper's
-    filters start from ``x_hat(0) = E[x_0]``). A stochastic estimator (the
+    estimator's mean right after its reset (the prior mean; for the PF the
+    mean of the particles drawn from the prior), and the first ``step``
+    conditions on ``y_1`` (the paper's filters start from ``x_hat(0) = E[x_0]``). A stochastic estimator (the
     PF) is seeded from the reset seed through
     ``np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, a
     stream independent of the env's and without drawing from
@@ -182,7 +183,8 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset the env and the estimator (see the class docstring for the prior and the seeding).
 
-        :returns: ``(estimate observation, info)``; the observation is the prior mean.
+        :returns: ``(estimate observation, info)``; the observation is the estimator's mean after
+            its reset (the prior mean, or the PF's particle mean).
         """
         _, info = self.env.reset(seed=seed, options=options)
         est_seed = None if seed is None else np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))

@@ -15,11 +15,15 @@ same numbers to all of its filters:
 =================  =====================================  =========================  ============================
 filter             ``process_cov`` is                     used as                    default (matched to the env)
 =================  =====================================  =========================  ============================
-``sdre-kf``,       continuous-time intensity ``W``        ``W`` directly;            ``model.process_cov * dt``
-``ekf``                                                   ``R_c = meas_cov * dt``
+``sdre-kf``,       continuous-time intensity ``W``        ``W`` directly             ``model.process_cov * dt``
+``ekf``
 ``pf``, ``ukf``,   ``Sigma_w``: covariance of the noise   per-step covariance        ``model.process_cov``
 ``dekf``           on the derivative (env convention)     ``process_cov * dt**2``
 =================  =====================================  =========================  ============================
+
+``meas_cov`` (default ``model.meas_cov``, the matched value) is used as the
+intensity ``R_c = meas_cov * dt`` by the continuous filters and as it is by the
+discrete ones.
 
 The env simulates ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``w_k ~ N(0,
 Sigma_w)``: per-step increment covariance ``Sigma_w dt^2``, the same as
@@ -33,6 +37,15 @@ The paper-faithful tuning that reproduces the paper's tables (DESIGN.md,
 continuous ones), 500 particles, and the prior ``P0 = I`` around the env's
 ``prior_mean``. Against the env's ``Sigma_w = 0.01 I``, ``Sigma_v = 0.01``
 this tuning is deliberately inflated.
+
+Which to use: with the matched defaults the Gaussian filters (EKF, UKF, discrete
+EKF, and the SDRE-KF near the upright pendulum) are consistent (NEES ~ n) and
+at least as accurate; the particle filter is not robust with them. Its tiny
+matched process noise (per-step spread 0.001) cannot restore the diversity
+that resampling removes, and from ``P0 = I`` on the pendulum about half of
+the runs with 500 particles lose track. Pass :func:`paper_tuning` (or use
+>= 2000 particles) for the PF; the SDRE-KF on Van der Pol also recovers from
+the prior's unit error much faster with it (its matched gain is ~1/s).
 """
 
 from __future__ import annotations

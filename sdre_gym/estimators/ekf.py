@@ -79,14 +79,19 @@ class ExtendedKalmanFilter(Estimator):
     adaptive sub-steps (the default) keep ``h * 2 ||A - K C||_inf <= max_step``
     (the covariance moves at twice the rate of the error dynamics). Without
     them the filter diverges from a large initial covariance: with ``P0 = I``
-    and ``R_c = 0.1 * 0.01`` the first interval takes about 80 sub-steps, and
+    and ``R_c = 0.1 * 0.01`` the first interval takes about 20 sub-steps, and
     the steady state one. ``cov`` is the propagated ``P``.
 
-    **Measured** (closed loop, paper tuning, 10 s, 20 seeds,
-    tests/test_estimators.py): MSE of the measured state ~ 0.0004
-    (pendulum) / ~ 0.0016 (Van der Pol); time-averaged NEES ~ 0.3
-    (pendulum) / ~ 0.6 (Van der Pol): well below the consistent value
-    ``n = 2``, because the paper's tuning inflates both noise levels.
+    **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``.
+
+    **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
+    paper's tuning and prior, 10 s, seeds 0-19; measurement-noise variance
+    0.01): MSE of the measured state 0.00072 (pendulum) / 0.00076 (Van der
+    Pol), 0.00069 / 0.00059 after the first 2 s. Time-averaged NEES, mean
+    over seeds [range]: 0.079 [0.059, 0.133] (pendulum), 0.097 [0.076, 0.143]
+    (Van der Pol): far below the consistent ``n = 2`` because the paper's
+    tuning inflates both noise levels. With the matched default noise the
+    NEES is 2.1 on the pendulum: the filter is consistent.
 
     :param model: the SDC model (``f``, ``h``, ``jac_x``, ``jac_h``).
     :param process_cov: process-noise intensity ``W`` ``(n, n)``, used directly;
@@ -293,7 +298,9 @@ class DiscreteExtendedKalmanFilter(Estimator):
     Predict ``x^- = Phi_dt(x_hat, u)``, ``P^- = F P F' + Sigma_w dt^2`` with the
     exact flow Jacobian ``F`` (:func:`flow_jacobian`), then the Joseph-form
     update with ``y``. It agrees with ``filterpy.kalman.ExtendedKalmanFilter``
-    given the same ``F`` and data (tests/test_estimators.py).
+    given the same ``F`` and data (tests/test_estimators.py). Measured with the
+    paper's tuning (as above): MSE 0.00050 / 0.00033, NEES 0.21 [0.14, 0.28]
+    (pendulum) / 0.23 [0.10, 0.51] (Van der Pol); matched: NEES 2.1.
 
     :param model: the SDC model.
     :param process_cov: ``Sigma_w`` of the filter: covariance of the noise on

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from sdre_gym._validation import check_positive
 from sdre_gym.estimators._substeps import check_substep_options, next_step
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.models.base import SDCModel
@@ -138,16 +139,28 @@ class SDREKalmanFilter(Estimator):
     filter would settle at); if both fail, :class:`RiccatiError` is raised, so
     a valid gain always exists after a reset.
 
+    **Estimate, not truth.** The paper's eq. (15) evaluates ``A``, ``C`` and
+    ``K_f`` at the true state ``x``; a filter cannot, so here they are
+    evaluated at the estimate ``x_hat``.
+
+    **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``,
+    ``held_gain_steps``, ``held_gain_substeps``, ``riccati_failures`` and
+    ``unobservable_substeps`` (sub-steps), ``reset_gain_at_target`` (bool).
+
     **Speed.** For models with ``companion_form`` (both paper systems) the gain
     is the closed form :func:`companion_filter_gain` in Python floats, the
     same formula ``riccati.kalman_gain`` uses; other models go through
     :func:`filter_gain` (``riccati.kalman_gain(..., validate=False)``) and
     :func:`sdre_gym.riccati.is_observable`.
 
-    **Measured** (closed loop with the SDRE controller on the estimate, paper
-    tuning, 10 s, 20 seeds, tests/test_estimators.py): time-averaged MSE of the
-    measured state ~ 0.0004 (pendulum) and ~ 0.002 (Van der Pol), against a
-    measurement-noise variance of 0.01.
+    **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
+    paper's tuning and prior, 10 s, seeds 0-19; measurement-noise variance
+    0.01): MSE of the measured state 0.00069 (pendulum) and 0.0053 (Van der
+    Pol: the unit initial error of the prior decays slowly under the frozen
+    gain), 0.00068 / 0.00059 after the first 2 s. Using ``S`` as the
+    covariance, the time-averaged NEES is 0.078 / 0.57 (conservative, as the
+    tuning is inflated); with the matched default noise it is 2.1 on the
+    pendulum, the consistent value ``n = 2``.
 
     :param model: the SDC model.
     :param process_cov: process-noise intensity ``W`` ``(n, n)`` used directly
@@ -185,7 +198,7 @@ class SDREKalmanFilter(Estimator):
         self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
         self.meas_intensity = self.meas_cov * self.dt
         self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
-        self.observability_rtol = float(observability_rtol)
+        self.observability_rtol = check_positive(observability_rtol, "observability_rtol")
         self._fast = bool(model.companion_form) and n == 2 and p == 1 and self.n_action == 1
         W = self.process_cov
         self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1])) if self._fast else None

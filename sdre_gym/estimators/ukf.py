@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from sdre_gym._validation import as_finite_array, check_positive
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.models.base import SDCModel
 
@@ -45,10 +46,15 @@ class UnscentedKalmanFilter(Estimator):
     definiteness by rounding is repaired by clipping its eigenvalues
     (``diagnostics["cov_repairs"]`` counts it).
 
-    **Measured** (closed loop, paper tuning, 10 s, 20 seeds,
-    tests/test_estimators.py): MSE of the measured state ~ 0.0005 (pendulum)
-    / ~ 0.0015 (Van der Pol); time-averaged NEES ~ 1.4 (pendulum) /
-    ~ 1.2 (Van der Pol).
+    **diagnostics**: ``steps``, ``missing_measurements``, ``cov_repairs``.
+
+    **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
+    paper's tuning and prior, 10 s, seeds 0-19; measurement-noise variance
+    0.01): MSE of the measured state 0.00050 (pendulum) / 0.00033 (Van der
+    Pol), 0.00044 / 0.00012 after the first 2 s. Time-averaged NEES, mean
+    over seeds [range]: 0.21 [0.14, 0.28] (pendulum), 0.24 [0.10, 0.50] (Van
+    der Pol), conservative under the inflated tuning; with the matched default
+    noise it is 2.1 on the pendulum (consistent).
 
     :param model: the SDC model.
     :param process_cov: ``Sigma_w`` of the filter, covariance of the noise on
@@ -82,13 +88,14 @@ class UnscentedKalmanFilter(Estimator):
         n, p = self.n_state, self.n_obs
         self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
         self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        alpha = float(alpha)
-        if not 0.0 < alpha <= 1.0:
+        alpha = check_positive(alpha, "alpha")
+        if alpha > 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
-        kappa = float(max(3 - n, 0)) if kappa is None else float(kappa)
-        if not np.isfinite(beta) or not np.isfinite(kappa) or n + kappa <= 0:
-            raise ValueError(f"beta and kappa must be finite with n + kappa > 0, got beta={beta!r}, kappa={kappa!r}")
-        self.alpha, self.beta, self.kappa = alpha, float(beta), kappa
+        beta = float(as_finite_array(beta, "beta", ()))
+        kappa = float(max(3 - n, 0)) if kappa is None else float(as_finite_array(kappa, "kappa", ()))
+        if n + kappa <= 0:
+            raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
+        self.alpha, self.beta, self.kappa = alpha, beta, kappa
 
         from filterpy.kalman import MerweScaledSigmaPoints
         from filterpy.kalman import UnscentedKalmanFilter as FilterpyUKF

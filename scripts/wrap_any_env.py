@@ -1,0 +1,98 @@
+"""Wrap an env that sdre-gym did not write with each of its four estimators.
+
+The env below is a noisy Duffing oscillator that knows nothing of sdre-gym: it
+has no ``.model`` and reports no applied action. All a user provides is the
+drift ``f`` and the measurement ``h``; :class:`sdre_gym.models.ODEModel` turns
+them into an SDC model (``A(x)`` by the integral factorisation, Jacobians by
+complex-step differentiation), and every estimator runs on that model.
+
+Run: ``python scripts/wrap_any_env.py``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sdre_gym.estimators import (
+    ExtendedKalmanFilter,
+    ParticleFilter,
+    SDREKalmanFilter,
+    UnscentedKalmanFilter,
+)
+from sdre_gym.models import ODEModel
+from sdre_gym.wrappers import EstimatedObservation
+
+DT, PROCESS_STD, MEAS_STD = 0.01, 0.3, 0.1
+
+
+def f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Duffing drift x1' = x2, x2' = -0.3 x2 - x1 - x1^3 + u; batches (..., 2) and complex input work."""
+    x1, x2 = x[..., 0], x[..., 1]
+    return np.stack([x2, -0.3 * x2 - x1 - x1**3 + u[..., 0]], axis=-1)
+
+
+def h(x: np.ndarray) -> np.ndarray:
+    """Only the position is measured."""
+    return x[..., :1]
+
+
+class NoisyDuffing(gym.Env):
+    """A user's env: Euler sub-steps plus noise on the derivative; observation y = x1 + noise."""
+
+    def __init__(self) -> None:
+        self.action_space = gym.spaces.Box(-5.0, 5.0, (1,), np.float64)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.x = np.array([1.5, 0.0])
+        return self._measure(), {"state": self.x.copy()}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        u = np.clip(action, -5.0, 5.0)
+        for _ in range(10):
+            self.x = self.x + DT / 10 * f(self.x, u)
+        self.x = self.x + DT * PROCESS_STD * self.np_random.standard_normal(2)
+        return self._measure(), -float(self.x @ self.x) * DT, False, False, {"state": self.x.copy()}
+
+    def _measure(self) -> np.ndarray:
+        return h(self.x) + MEAS_STD * self.np_random.standard_normal(1)
+
+
+def main(steps: int = 1000, seed: int = 0) -> dict[str, Any]:
+    """Run each estimator on the same noise (same seed) with damping injected on the estimate.
+
+    :returns: per estimator, the mean squared estimation error of each state after
+        the first 2 s, and the final estimation error.
+    """
+    model = ODEModel(f, h, n_state=2, n_action=1, n_obs=1, dt=DT, vectorized=True,
+                     process_cov=PROCESS_STD**2 * np.eye(2), meas_cov=MEAS_STD**2)
+    filters = {
+        "sdre-kf": SDREKalmanFilter(model),
+        "ekf": ExtendedKalmanFilter(model),
+        "pf": ParticleFilter(model, n_particles=500),
+        "ukf": UnscentedKalmanFilter(model),
+    }
+    results = {}
+    for name, estimator in filters.items():
+        # The user does not know the initial state (1.5, 0): start at the origin, P0 = I.
+        env = EstimatedObservation(NoisyDuffing(), estimator, prior_mean=[0.0, 0.0], prior_cov=np.eye(2))
+        obs, info = env.reset(seed=seed)
+        errors = []
+        for _ in range(steps):
+            obs, reward, terminated, truncated, info = env.step(np.array([-1.0 * obs[1]]))
+            errors.append(info["estimation_error"])
+        errors = np.array(errors)
+        settled = errors[int(2.0 / DT):]
+        results[name] = {"mse_after_2s": (settled**2).mean(axis=0).tolist(), "final_error": errors[-1].tolist()}
+    for name, res in results.items():
+        print(f"{name:8s} MSE after 2 s (x1, x2): {res['mse_after_2s'][0]:.2e}, {res['mse_after_2s'][1]:.2e}"
+              f"   (measurement noise variance {MEAS_STD**2:.0e})")
+    return results
+
+
+if __name__ == "__main__":
+    main()

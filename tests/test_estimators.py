@@ -1,0 +1,646 @@
+"""Tests of the estimators (sdre_gym.estimators): reductions to the linear case, cross-checks
+against filterpy and python-control, closed-loop accuracy and consistency on the paper systems,
+the particle filter's seeding and degeneracy handling, the SDRE-KF's held-gain fallback, and
+input validation."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sdre_gym  # noqa: F401  (registers the envs)
+from sdre_gym.estimators import (
+    ESTIMATORS,
+    DiscreteExtendedKalmanFilter,
+    ExtendedKalmanFilter,
+    ParticleFilter,
+    SDREKalmanFilter,
+    UnscentedKalmanFilter,
+    make_estimator,
+    paper_tuning,
+)
+from sdre_gym.estimators import sdre_kf as sdre_kf_module
+from sdre_gym.estimators.ekf import flow_jacobian
+from sdre_gym.estimators.pf import systematic_resample_indices
+from sdre_gym.estimators.sdre_kf import companion_filter_gain, companion_observable
+from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel, numerical_jacobian
+from sdre_gym.models.base import SDCModel
+from sdre_gym.riccati import RiccatiError, is_observable, kalman_gain, lqr_gain
+from sdre_gym.wrappers import EstimatedObservation
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+NAMES = list(ESTIMATORS)
+ENV_IDS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
+MEAS_VAR = 0.01  # the envs' measurement-noise variance
+
+
+# ------------------------------------------------------------------------------ test models
+class LinearModel(SDCModel):
+    """``x' = A x + B u``, ``y = C x`` with constant matrices (target 0)."""
+
+    def __init__(self, A: Any, B: Any, C: Any, *, companion: bool = False, **kwargs: Any) -> None:
+        self._A, self._B, self._C = (np.asarray(M, dtype=np.float64) for M in (A, B, C))
+        self.n_state, self.n_action = self._B.shape
+        self.n_obs = self._C.shape[0]
+        self.companion_form = companion
+        n, m = self.n_state, self.n_action
+        super().__init__(
+            dt=kwargs.pop("dt", 0.01), process_cov=kwargs.pop("process_cov", 0.01 * np.eye(n)),
+            meas_cov=kwargs.pop("meas_cov", 0.01 * np.eye(self.n_obs)), Q=np.eye(n), R=np.eye(m),
+            x_target=np.zeros(n), state_low=-np.inf, state_high=np.inf, action_low=-1e9, action_high=1e9,
+        )
+
+    def f(self, x, u):
+        return np.asarray(x) @ self._A.T + np.asarray(u) @ self._B.T
+
+    def h(self, x):
+        return np.asarray(x) @ self._C.T
+
+    def A(self, x):
+        return np.broadcast_to(self._A, np.shape(x)[:-1] + self._A.shape).copy()
+
+    def B(self, x):
+        return np.broadcast_to(self._B, np.shape(x)[:-1] + self._B.shape).copy()
+
+    def C(self, x):
+        return np.broadcast_to(self._C, np.shape(x)[:-1] + self._C.shape).copy()
+
+    def jac_x(self, x, u):
+        return self.A(x)
+
+    def jac_u(self, x, u):
+        return self.B(x)
+
+    def jac_h(self, x):
+        return self.C(x)
+
+
+class HalfBlindModel(SDCModel):
+    """``A = [[0, 1], [-1, -1]]``, ``h(x) = max(x1, 0) x1``: ``C(x) = [max(x1, 0), 0]`` vanishes for
+    ``x1 <= 0``, where ``(A, C)`` is unobservable (and at the target)."""
+
+    n_state, n_action, n_obs = 2, 1, 1
+
+    def __init__(self, companion: bool = True) -> None:
+        self.companion_form = companion
+        super().__init__(dt=0.01, process_cov=0.01 * np.eye(2), meas_cov=0.01, Q=np.eye(2), R=1.0,
+                         x_target=np.zeros(2), state_low=-10, state_high=10, action_low=-5, action_high=5)
+
+    def f(self, x, u):
+        x = np.asarray(x)
+        return np.stack([x[..., 1], -x[..., 0] - x[..., 1] + np.asarray(u)[..., 0]], axis=-1)
+
+    def h(self, x):
+        x1 = np.asarray(x)[..., :1]
+        return np.maximum(x1, 0.0) * x1
+
+    def A(self, x):
+        return np.broadcast_to(np.array([[0.0, 1.0], [-1.0, -1.0]]), np.shape(x)[:-1] + (2, 2)).copy()
+
+    def B(self, x):
+        return np.broadcast_to(np.array([[0.0], [1.0]]), np.shape(x)[:-1] + (2, 1)).copy()
+
+    def C(self, x):
+        x1 = np.asarray(x)[..., 0]
+        out = np.zeros(x1.shape + (1, 2))
+        out[..., 0, 0] = np.maximum(x1, 0.0)
+        return out
+
+    def jac_x(self, x, u):
+        return self.A(x)
+
+    def jac_u(self, x, u):
+        return self.B(x)
+
+    def jac_h(self, x):
+        x1 = np.asarray(x)[..., 0]
+        out = np.zeros(x1.shape + (1, 2))
+        out[..., 0, 0] = 2.0 * np.maximum(x1, 0.0)
+        return out
+
+
+COMPANION = dict(A=[[0.0, 1.0], [-2.0, -0.5]], B=[[0.0], [1.0]], C=[[1.0, 0.0]])
+GENERAL = dict(A=[[-1.0, 1.0, 0.0], [0.0, -2.0, 1.0], [1.0, 0.0, -0.5]], B=[[0.0], [0.0], [1.0]],
+               C=[[1.0, 0.5, 0.0]])
+
+
+def linear_ode_model(A, B, C, **kwargs) -> ODEModel:
+    A, B, C = (np.asarray(M, dtype=np.float64) for M in (A, B, C))
+    return ODEModel(lambda x, u: A @ x + B @ u, lambda x: C @ x, n_state=A.shape[0], n_action=B.shape[1],
+                    n_obs=C.shape[0], **kwargs)
+
+
+def lqe(A, C, W, V) -> tuple[np.ndarray, np.ndarray]:
+    control = pytest.importorskip("control")
+    L, P, _ = control.lqe(np.asarray(A), np.eye(len(A)), np.asarray(C), W, V)
+    return np.asarray(L), np.asarray(P)
+
+
+def simulate(model: SDCModel, steps: int, seed: int, x0: Any, u_scale: float = 0.5):
+    """Open-loop data ``(u_k, y_{k+1}, x_{k+1})`` with the env's noise convention."""
+    rng = np.random.default_rng(seed)
+    x = np.asarray(x0, dtype=np.float64)
+    Gw = np.linalg.cholesky(model.process_cov + 1e-300 * np.eye(model.n_state))
+    Gv = np.linalg.cholesky(model.meas_cov)
+    us, ys, xs = [], [], []
+    for k in range(steps):
+        u = np.array([u_scale * np.sin(0.05 * k)])
+        x = model.flow(x, u) + model.dt * Gw @ rng.standard_normal(model.n_state)
+        us.append(u)
+        ys.append(model.h(x) + Gv @ rng.standard_normal(model.n_obs))
+        xs.append(x)
+    return us, ys, xs
+
+
+# ------------------------------------------------------------------ linear reductions
+@pytest.mark.parametrize("kind", ["companion", "general"])
+def test_sdre_kf_reduces_to_the_steady_state_kalman_filter(kind: str) -> None:
+    mats = COMPANION if kind == "companion" else GENERAL
+    n = len(mats["A"])
+    W = np.diag(np.arange(1.0, n + 1)) * 0.05 + 0.01
+    R = np.array([[0.02]])
+    model = (LinearModel(**mats, companion=True) if kind == "companion" else linear_ode_model(**mats))
+    est = SDREKalmanFilter(model, process_cov=W, meas_cov=R)
+    assert est._fast is (kind == "companion")
+    est.reset(np.ones(n), np.eye(n))
+    L_ref, P_ref = lqe(mats["A"], mats["C"], W, R * model.dt)  # matching intensities: R_c = R dt
+    np.testing.assert_allclose(est.gain, L_ref, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(est.cov, P_ref, rtol=1e-8, atol=1e-14)
+    us, ys, _ = simulate(model, 50, 0, np.ones(n))
+    for u, y in zip(us, ys, strict=True):
+        est.update(u, y)
+    np.testing.assert_allclose(est.gain, L_ref, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["companion", "general"])
+def test_ekf_covariance_converges_to_the_riccati_solution(kind: str) -> None:
+    mats = COMPANION if kind == "companion" else GENERAL
+    n = len(mats["A"])
+    W = 0.1 * np.eye(n)
+    R = np.array([[0.1]])
+    model = LinearModel(**mats) if kind == "companion" else linear_ode_model(**mats)
+    est = ExtendedKalmanFilter(model, process_cov=W, meas_cov=R)
+    assert est._fast is (kind == "companion")
+    est.reset(np.zeros(n), np.eye(n))
+    u, y = np.zeros(1), np.zeros(1)
+    for _ in range(2000):  # 20 s; for a linear model P does not depend on the data
+        est.update(u, y)
+    _, P_ref = lqe(mats["A"], mats["C"], W, R * model.dt)
+    np.testing.assert_allclose(est.cov, P_ref, rtol=1e-7, atol=1e-12)
+    # the first interval needs many sub-steps (P0 = I against R_c = 1e-3), the steady state one
+    assert est.diagnostics["substeps"] > 2000 + 20
+
+
+def test_companion_closed_form_matches_kalman_gain_and_the_rank_test() -> None:
+    rng = np.random.default_rng(1)
+    for i in range(300):
+        a, c = rng.normal(scale=3.0, size=2)
+        g = rng.normal() * (10.0 ** -rng.integers(0, 14) if i % 3 == 0 else 1.0)
+        M = rng.normal(size=(2, 2))
+        W = M @ M.T + 0.01 * np.eye(2)
+        r = float(rng.uniform(1e-4, 1.0))
+        A, C = np.array([[0.0, 1.0], [a, c]]), np.array([[g, 0.0]])
+        assert companion_observable(a, c, g) == is_observable(A, C)
+        if not is_observable(A, C):
+            continue
+        L, S = kalman_gain(A, C, W, [[r]])
+        l1, l2, s11, s12, s22 = companion_filter_gain(a, c, g, W[0, 0], W[0, 1], W[1, 1], r)
+        np.testing.assert_allclose([l1, l2], L.ravel(), rtol=1e-9, atol=1e-300)
+        np.testing.assert_allclose([[s11, s12], [s12, s22]], S, rtol=1e-9, atol=1e-300)
+
+
+@pytest.mark.parametrize("cls", [SDREKalmanFilter, ExtendedKalmanFilter])
+@pytest.mark.parametrize("model_cls", [PendulumModel, VanDerPolModel])
+def test_float_fast_paths_equal_the_numpy_paths(cls, model_cls) -> None:
+    model = model_cls()
+    x0 = model.x_target + np.array([0.5, 0.3])
+    us, ys, _ = simulate(model, 300, 2, x0)
+    fast, slow = cls(model, **paper_tuning("pendulum")), cls(model, **paper_tuning("pendulum"))
+    slow._fast = False
+    assert fast._fast
+    for est in (fast, slow):
+        est.reset(x0 - 0.2, np.eye(2))
+    for u, y in zip(us, ys, strict=True):
+        np.testing.assert_allclose(fast.update(u, y), slow.update(u, y), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(fast.cov, slow.cov, rtol=1e-9, atol=1e-14)
+    assert fast.diagnostics["substeps"] == slow.diagnostics["substeps"]
+
+
+def test_sdre_kf_cov_is_the_are_solution_at_the_estimate() -> None:
+    model = PendulumModel()
+    est = SDREKalmanFilter(model, **paper_tuning("pendulum"))
+    us, ys, _ = simulate(model, 20, 3, [np.pi + 0.5, 0.0])
+    est.reset([np.pi + 0.5, 0.0], np.eye(2))
+    for u, y in zip(us, ys, strict=True):
+        x_before = est.mean
+        est.update(u, y)
+        assert est.diagnostics["substeps"] == est.diagnostics["steps"]  # one sub-step per interval here
+        # the (only) sub-step solved the ARE at the estimate it started from
+        L, S = kalman_gain(model.A(x_before), model.C(x_before), est.process_cov, est.meas_intensity)
+        np.testing.assert_allclose(est.cov, S, rtol=1e-12)
+        np.testing.assert_allclose(est.gain, L, rtol=1e-12)
+
+
+def test_missing_measurement_predicts_only() -> None:
+    model = PendulumModel()
+    est = ExtendedKalmanFilter(model, **paper_tuning("pendulum"))
+    x0 = np.array([np.pi + 0.2, 0.1])
+    est.reset(x0, 0.01 * np.eye(2))
+    u = np.array([1.0])
+    x1 = est.update(u, np.array([np.nan]))
+    assert est.diagnostics["missing_measurements"] == 1 and est.diagnostics["substeps"] == 1
+    np.testing.assert_allclose(x1, x0 + model.dt * model.f(x0, u), rtol=1e-14)
+    for name in NAMES:
+        e = make_estimator(name, model, **paper_tuning("pendulum"))
+        e.reset(x0, np.eye(2))
+        assert np.all(np.isfinite(e.update(u, np.array([np.nan]))))
+        assert e.diagnostics["missing_measurements"] == 1
+
+
+# --------------------------------------------------------------- discrete cross-checks
+@pytest.mark.parametrize("model", [PendulumModel(), VanDerPolModel(), PendulumModel(substeps=3)])
+def test_flow_jacobian_matches_finite_differences(model: SDCModel) -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        x = model.x_target + rng.normal(size=2)
+        u = rng.normal(size=1)
+        x_next, F = flow_jacobian(model, x, u)
+        np.testing.assert_allclose(x_next, model.flow(x, u), rtol=1e-14)
+        F_fd = numerical_jacobian(lambda z, u=u: model.flow(z, u), x, method="central")
+        np.testing.assert_allclose(F, F_fd, rtol=1e-7, atol=1e-8)
+
+
+def test_discrete_ekf_agrees_with_filterpy() -> None:
+    from filterpy.kalman import ExtendedKalmanFilter as FilterpyEKF
+
+    model = PendulumModel()
+    Qd, R = 0.1 * np.eye(2) * model.dt**2, np.array([[0.1]])
+
+    class FlowEKF(FilterpyEKF):
+        def predict_x(self, u=0):
+            self.x = model.flow(self.x.ravel(), u).reshape(-1, 1)
+
+    x0 = np.array([np.pi + 0.5, 0.0])
+    us, ys, _ = simulate(model, 200, 5, x0, u_scale=3.0)
+    ref = FlowEKF(dim_x=2, dim_z=1)
+    ref.x, ref.P, ref.Q, ref.R = (x0 - 0.3).reshape(2, 1), np.eye(2), Qd, R
+    ours = DiscreteExtendedKalmanFilter(model, process_cov=0.1 * np.eye(2), meas_cov=R)
+    ours.reset(x0 - 0.3, np.eye(2))
+    for u, y in zip(us, ys, strict=True):
+        ref.F = numerical_jacobian(lambda z, u=u: model.flow(z, u), ref.x.ravel(), method="central")
+        ref.predict(u=u)
+        ref.update(y.reshape(1, 1), lambda x: model.jac_h(x.ravel()), lambda x: model.h(x.ravel()).reshape(1, 1))
+        ours.update(u, y)
+        np.testing.assert_allclose(ours.mean, ref.x.ravel(), rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(ours.cov, ref.P, rtol=1e-6, atol=1e-10)
+
+
+def test_ukf_and_discrete_ekf_are_the_exact_kalman_filter_on_a_linear_model() -> None:
+    model = LinearModel(**COMPANION)
+    us, ys, _ = simulate(model, 200, 6, [1.0, -1.0])
+    ukf, dekf = UnscentedKalmanFilter(model), DiscreteExtendedKalmanFilter(model)
+    for est in (ukf, dekf):
+        est.reset([0.0, 0.0], np.eye(2))
+    for u, y in zip(us, ys, strict=True):
+        np.testing.assert_allclose(ukf.update(u, y), dekf.update(u, y), rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(ukf.cov, dekf.cov, rtol=1e-8, atol=1e-13)
+
+
+# ------------------------------------------------------------ paper systems, closed loop
+def _closed_loop(env_id: str, name: str, seed: int, steps: int, tuned: bool) -> tuple[np.ndarray, np.ndarray]:
+    """SDRE control ``u = -K(x_hat)(x_hat - x*)`` on the estimate; per-step errors ``(T, n)`` and NEES ``(T,)``."""
+    env = gym.make(env_id, max_episode_steps=steps)
+    kwargs = paper_tuning(env_id, name) if tuned else {}
+    wrapped = EstimatedObservation(env, name, estimator_kwargs=kwargs)
+    model = env.unwrapped.model
+    obs, _ = wrapped.reset(seed=seed)
+    err, nees = np.empty((steps, model.n_state)), np.empty(steps)
+    for k in range(steps):
+        K, _ = lqr_gain(model.A(obs), model.B(obs), model.Q, model.R, validate=False)
+        obs, _, terminated, _, info = wrapped.step(-K @ (obs - model.x_target))
+        assert not terminated
+        e = info["estimation_error"]
+        err[k], nees[k] = e, e @ np.linalg.solve(info["estimate_cov"], e)
+    return err, nees
+
+
+def _paper_runs(system: str, name: str) -> dict[str, np.ndarray]:
+    runs = [_closed_loop(ENV_IDS[system], name, seed, 1000, tuned=True) for seed in range(20)]
+    err = np.array([r[0] for r in runs])  # (seeds, T, n)
+    nees = np.array([r[1] for r in runs])
+    return {
+        "mse_full": (err[:, :, 0] ** 2).mean(axis=1),
+        "mse_settled": (err[:, 200:, 0] ** 2).mean(axis=1),  # after the first 2 s
+        "nees": nees.mean(axis=1),
+    }
+
+
+# Seed-averaged, time-averaged NEES (full 10 s run, 20 seeds) measured with the paper's tuning,
+# and the band each must stay in ([0.5x, 2x] of the measured value). All are below the consistent
+# value n = 2: the paper's Q = 0.1 I, R = 0.1 inflate both noise levels.
+NEES_MEASURED = {
+    ("pendulum", "sdre-kf"): 0.078, ("pendulum", "ekf"): 0.079, ("pendulum", "pf"): 0.25,
+    ("pendulum", "ukf"): 0.21, ("pendulum", "dekf"): 0.21,
+    ("vanderpol", "sdre-kf"): 0.57, ("vanderpol", "ekf"): 0.097, ("vanderpol", "pf"): 1.1,
+    ("vanderpol", "ukf"): 0.24, ("vanderpol", "dekf"): 0.23,
+}
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("system", list(ENV_IDS))
+def test_paper_systems_closed_loop_accuracy_and_nees(system: str, name: str) -> None:
+    runs = _paper_runs(system, name)
+    mse_settled, mse_full, nees = runs["mse_settled"].mean(), runs["mse_full"].mean(), runs["nees"].mean()
+    # after the 2 s start-up transient, at least 10x below the measurement-noise variance
+    assert mse_settled < MEAS_VAR / 10, (system, name, mse_settled)
+    # over the whole run, transient included, still below it (the SDRE-KF's frozen gain recovers
+    # slowest from the Van der Pol prior's unit error: ~0.005 there, the paper's ordering)
+    assert mse_full < MEAS_VAR, (system, name, mse_full)
+    measured = NEES_MEASURED[(system, name)]
+    assert 0.5 * measured < nees < 2.0 * measured, (system, name, nees)
+
+
+@pytest.mark.parametrize("name", ["sdre-kf", "ekf", "ukf", "dekf"])
+def test_matched_filters_are_consistent(name: str) -> None:
+    """With the env's true noise levels (the defaults), the NEES of the Gaussian filters is ~ n = 2."""
+    nees = np.array([_closed_loop("SDREPendulum-v0", name, seed, 1000, tuned=False)[1][200:].mean()
+                     for seed in range(10)])
+    # measured: 2.12-2.14 for the four filters (standard error of the 10-seed mean ~ 0.11)
+    assert 1.5 < nees.mean() < 2.7, (name, nees.mean())
+
+
+# ---------------------------------------------------------------------- particle filter
+def test_particle_filter_is_reproducible_bit_for_bit() -> None:
+    model = VanDerPolModel()
+    us, ys, _ = simulate(model, 100, 7, [1.0, 1.0])
+
+    def run(seed: int, reset_seed: Any = None) -> np.ndarray:
+        pf = ParticleFilter(model, seed=seed, **paper_tuning("vanderpol"))
+        pf.reset([0.0, 0.0], np.eye(2), seed=reset_seed)
+        out = [np.concatenate([pf.update(u, y), pf.cov.ravel()]) for u, y in zip(us, ys, strict=True)]
+        return np.array(out)
+
+    state = np.random.get_state()
+    a, b = run(7), run(7)
+    assert np.array_equal(a, b)
+    assert not np.allclose(a, run(8))
+    assert np.array_equal(run(1, reset_seed=123), run(2, reset_seed=123))  # the reset seed wins
+    after = np.random.get_state()
+    assert all(np.array_equal(x, y) for x, y in zip(state[1:3], after[1:3], strict=True))  # global RNG untouched
+
+
+def test_systematic_resampling_matches_filterpy() -> None:
+    from filterpy.monte_carlo import systematic_resample
+
+    rng = np.random.default_rng(8)
+    for n in (2, 7, 500):
+        w = rng.exponential(size=n) ** 3
+        w /= w.sum()
+        np.random.seed(n)
+        u0 = np.random.random()
+        np.random.seed(n)
+        assert np.array_equal(systematic_resample_indices(w, u0), systematic_resample(w))
+
+
+def test_particle_filter_recovers_from_an_outlier() -> None:
+    model = PendulumModel()
+    x0 = [np.pi + 0.5, 0.0]
+    us, ys, xs = simulate(model, 200, 9, x0)
+    pf = ParticleFilter(model, seed=0, **paper_tuning("pendulum", "pf"))
+    pf.reset(x0, np.eye(2))
+    for u, y in zip(us[:100], ys[:100], strict=True):
+        pf.update(u, y)
+    twin = copy.deepcopy(pf)
+    m_outlier = pf.update(us[100], np.array([1e6]))
+    m_missing = twin.update(us[100], np.array([np.nan]))
+    assert pf.diagnostics["degenerate_steps"] == 1 and np.all(np.isfinite(pf.cov))
+    assert np.array_equal(m_outlier, m_missing)  # the outlier step is a prediction only
+    for u, y in zip(us[101:], ys[101:], strict=True):
+        pf.update(u, y)
+    assert pf.diagnostics["degenerate_steps"] == 1
+    assert abs(pf.mean[0] - xs[-1][0]) < 0.1
+
+
+def test_particle_filter_survives_vanishing_likelihoods_and_dead_particles() -> None:
+    class NaNMeasurement(PendulumModel):
+        def h(self, x):
+            return np.full(np.shape(x)[:-1] + (1,), np.nan)
+
+    pf = ParticleFilter(NaNMeasurement(), seed=1)
+    pf.reset([np.pi, 0.0], np.eye(2))
+    m = pf.update(np.zeros(1), np.array([np.pi]))
+    assert pf.diagnostics["degenerate_steps"] == 1 and np.all(np.isfinite(m))
+
+    class Exploding(PendulumModel):
+        def flow(self, x, u, dt=None, substeps=None):
+            out = super().flow(x, u, dt, substeps)
+            out[np.asarray(x)[..., 0] > np.pi + 1.0] = np.inf
+            return out
+
+    pf = ParticleFilter(Exploding(), seed=2, resample_threshold=0.0)
+    pf.reset([np.pi, 0.0], np.eye(2))
+    m = pf.update(np.zeros(1), np.array([np.pi]))
+    assert pf.diagnostics["nonfinite_particles"] > 0 and pf.diagnostics["resampling_steps"] == 1
+    assert np.all(np.isfinite(m)) and np.all(np.isfinite(pf.particles))
+
+
+# ------------------------------------------------------------------ SDRE-KF fallbacks
+@pytest.mark.parametrize("companion", [True, False])
+def test_sdre_kf_holds_its_gain_where_the_pair_is_unobservable(companion: bool) -> None:
+    model = HalfBlindModel(companion=companion)
+    est = SDREKalmanFilter(model)
+    assert est._fast is companion
+    with pytest.raises(RiccatiError, match="prior mean"):
+        est.reset([-1.0, 0.0], np.eye(2))  # unobservable at the prior mean and at the target
+    est.reset([1.0, 0.0], np.eye(2))
+    assert est.diagnostics["held_gain_steps"] == 0
+    held = 0
+    x = np.array([1.0, 0.0])
+    for _ in range(400):
+        x = model.flow(x, np.zeros(1))
+        before, gain_before = est.diagnostics["held_gain_steps"], est.gain
+        est.update(np.zeros(1), model.h(x))
+        if est.diagnostics["held_gain_steps"] > before:  # one sub-step per interval: all of it held
+            held += 1
+            np.testing.assert_array_equal(est.gain, gain_before)
+            assert est.mean[0] <= 1e-3 or x[0] <= 0.0
+    assert held > 0 and est.diagnostics["held_gain_steps"] == held == est.diagnostics["unobservable_substeps"]
+    assert est.diagnostics["substeps"] == 400
+    assert np.all(np.isfinite(est.mean)) and np.all(est.gain != 0.0)
+
+
+def test_sdre_kf_holds_its_gain_when_the_riccati_solver_fails(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = PendulumModel()
+    est = SDREKalmanFilter(model, **paper_tuning("pendulum"))
+    est.reset([np.pi + 0.5, 0.0], np.eye(2))
+    for _ in range(5):
+        est.update(np.zeros(1), np.array([np.pi + 0.5]))
+    gain = est.gain
+
+    def failing(*args: Any, **kwargs: Any) -> None:
+        raise RiccatiError("no stabilising solution (test)")
+
+    monkeypatch.setattr(sdre_kf_module, "companion_filter_gain", failing)
+    for _ in range(3):
+        est.update(np.zeros(1), np.array([np.pi + 0.5]))
+    assert est.diagnostics["held_gain_steps"] == 3 and est.diagnostics["riccati_failures"] == 3
+    np.testing.assert_array_equal(est.gain, gain)
+    monkeypatch.undo()
+    est.update(np.zeros(1), np.array([np.pi + 0.5]))
+    assert est.diagnostics["held_gain_steps"] == 3
+    # before any valid gain: the reset falls back on the target, else raises
+    monkeypatch.setattr(sdre_kf_module, "companion_filter_gain", failing)
+    with pytest.raises(RiccatiError, match="no gain to start from"):
+        est.reset([np.pi + 0.5, 0.0], np.eye(2))
+
+
+def test_sdre_kf_reset_falls_back_on_the_target() -> None:
+    class BlindAwayFromTarget(HalfBlindModel):
+        def C(self, x):  # observable only near the target
+            x1 = np.asarray(x)[..., 0]
+            out = np.zeros(x1.shape + (1, 2))
+            out[..., 0, 0] = np.where(np.abs(x1) < 0.5, 1.0, 0.0)
+            return out
+
+    est = SDREKalmanFilter(BlindAwayFromTarget())
+    est.reset([2.0, 0.0], np.eye(2))
+    assert est.diagnostics["reset_gain_at_target"] is True
+    est.reset([0.1, 0.0], np.eye(2))
+    assert est.diagnostics["reset_gain_at_target"] is False
+
+
+# ------------------------------------------------------------------- validation, misc
+@pytest.mark.parametrize("name", NAMES)
+def test_bad_inputs_raise_clear_errors(name: str) -> None:
+    model = PendulumModel()
+    est = make_estimator(name, model)
+    with pytest.raises(RuntimeError, match="reset"):
+        est.update(np.zeros(1), np.zeros(1))
+    with pytest.raises(RuntimeError, match="reset"):
+        _ = est.mean
+    with pytest.raises(ValueError, match="mean must have shape"):
+        est.reset(np.zeros(3), np.eye(2))
+    with pytest.raises(ValueError, match="mean must be finite"):
+        est.reset([np.nan, 0.0], np.eye(2))
+    with pytest.raises(ValueError, match="cov must be positive semi-definite"):
+        est.reset(np.zeros(2), [[1.0, 2.0], [2.0, 1.0]])
+    with pytest.raises(ValueError, match="cov must be symmetric"):
+        est.reset(np.zeros(2), [[1.0, 0.5], [0.0, 1.0]])
+    est.reset([np.pi, 0.0], np.eye(2))
+    with pytest.raises(ValueError, match=r"u must have shape \(1,\)"):
+        est.update(np.zeros(2), np.zeros(1))
+    with pytest.raises(ValueError, match=r"u must have shape \(1,\)"):
+        est.update(0.0, np.zeros(1))
+    with pytest.raises(ValueError, match="u must be finite"):
+        est.update([np.inf], np.zeros(1))
+    with pytest.raises(ValueError, match="u must be a real numeric array"):
+        est.update(["a"], np.zeros(1))
+    with pytest.raises(ValueError, match=r"y must have shape \(1,\)"):
+        est.update(np.zeros(1), np.zeros((1, 1)))
+    with pytest.raises(ValueError, match="y must not be infinite"):
+        est.update(np.zeros(1), [-np.inf])
+    assert est.diagnostics["steps"] == 0  # nothing above advanced the filter
+    strict = make_estimator(name, model, nan_policy="raise")
+    strict.reset([np.pi, 0.0], np.eye(2))
+    with pytest.raises(ValueError, match="nan_policy='raise'"):
+        strict.update(np.zeros(1), [np.nan])
+    with pytest.raises(ValueError, match="process_cov must be positive semi-definite"):
+        make_estimator(name, model, process_cov=[[1.0, 2.0], [2.0, 1.0]])
+    with pytest.raises(ValueError, match="meas_cov must be positive definite"):
+        make_estimator(name, model, meas_cov=0.0)
+    with pytest.raises(ValueError, match=r"process_cov must have shape \(2, 2\)"):
+        make_estimator(name, model, process_cov=np.eye(3))
+    with pytest.raises(ValueError, match="nan_policy"):
+        make_estimator(name, model, nan_policy="ignore")
+    with pytest.raises(ValueError, match="model must be an sdre_gym.models.SDCModel"):
+        make_estimator(name, object())
+
+
+def test_estimator_specific_options_are_validated() -> None:
+    model = PendulumModel()
+    with pytest.raises(ValueError, match="n_particles"):
+        ParticleFilter(model, n_particles=1)
+    with pytest.raises(ValueError, match="n_particles"):
+        ParticleFilter(model, n_particles=10.5)
+    with pytest.raises(ValueError, match="resample_threshold"):
+        ParticleFilter(model, resample_threshold=1.5)
+    with pytest.raises(ValueError, match="min_log_likelihood"):
+        ParticleFilter(model, min_log_likelihood=0.0)
+    for cls in (SDREKalmanFilter, ExtendedKalmanFilter):
+        with pytest.raises(ValueError, match="substeps"):
+            cls(model, substeps=0)
+        with pytest.raises(ValueError, match="max_step"):
+            cls(model, max_step=2.5)
+        with pytest.raises(ValueError, match="max_substeps"):
+            cls(model, max_substeps=0)
+    with pytest.raises(ValueError, match="alpha"):
+        UnscentedKalmanFilter(model, alpha=0.0)
+    with pytest.raises(ValueError, match="unknown estimator 'kf'"):
+        make_estimator("kf", model)
+    assert isinstance(make_estimator("SDRE_KF", model), SDREKalmanFilter)
+
+
+def test_fixed_substeps_and_their_effect() -> None:
+    model = PendulumModel()
+    est = ExtendedKalmanFilter(model, substeps=4, **paper_tuning("pendulum"))
+    est.reset([np.pi + 0.5, 0.0], 1e-4 * np.eye(2))
+    est.update(np.zeros(1), np.array([np.pi + 0.5]))
+    assert est.diagnostics["substeps"] == 4
+    # without sub-steps the continuous EKF from P0 = I diverges (dt * |K| = 10)
+    bad = ExtendedKalmanFilter(model, substeps=1, **paper_tuning("pendulum"))
+    bad.reset([np.pi + 0.5, 0.0], np.eye(2))
+    with pytest.raises(FloatingPointError, match="diverged"):
+        for _ in range(200):
+            bad.update(np.zeros(1), np.array([np.pi + 0.5]))
+
+
+def test_paper_tuning() -> None:
+    t = paper_tuning("SDREPendulum-v0", "pf")
+    np.testing.assert_array_equal(t["process_cov"], 0.1 * np.eye(2))
+    np.testing.assert_array_equal(t["meas_cov"], [[0.1]])
+    assert t["n_particles"] == 500
+    assert "n_particles" not in paper_tuning("vanderpol", "ekf")
+    assert paper_tuning("vanderpol", "pf", n_particles=50)["n_particles"] == 50
+    with pytest.raises(ValueError, match="system"):
+        paper_tuning("cartpole")
+    with pytest.raises(ValueError, match="unknown estimator"):
+        paper_tuning("pendulum", "kf")
+
+
+def test_importing_the_estimators_does_not_import_filterpy() -> None:
+    code = (
+        "import sys, numpy as np\n"
+        "import sdre_gym, sdre_gym.estimators, sdre_gym.wrappers\n"
+        "assert 'filterpy' not in sys.modules and 'scipy.stats' not in sys.modules, 'eager import'\n"
+        "from sdre_gym.estimators import UnscentedKalmanFilter\n"
+        "from sdre_gym.models import PendulumModel\n"
+        "UnscentedKalmanFilter(PendulumModel())\n"
+        "assert 'filterpy' in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO_ROOT)
+
+
+def test_particle_filter_default_keeps_track_of_the_upright_pendulum() -> None:
+    """The default PF (process noise inflated 10x) does not lose track where the matched one does."""
+    from agents import SDREAgent
+
+    env = gym.make("SDREPendulum-v0", estimator="pf")
+    assert env.unwrapped is not env
+    pf = env.get_wrapper_attr("estimator")
+    np.testing.assert_array_equal(pf.process_cov, 10.0 * env.unwrapped.model.process_cov)
+    agent = SDREAgent.for_env(env)
+    for seed in range(10):
+        obs, info = env.reset(seed=seed)
+        for _ in range(600):
+            obs, _, terminated, _, info = env.step(agent.predict(obs)[0])
+            assert not terminated
+        assert np.abs(info["estimation_error"][0]) < 0.1, seed
+    with pytest.raises(ValueError, match="process_inflation"):
+        ParticleFilter(PendulumModel(), process_inflation=0.5)
