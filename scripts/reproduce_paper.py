@@ -126,12 +126,16 @@ def _timed(estimator: Any, clock: list[float]) -> None:
 
 
 def run_closed_loop(
-    system: str, filt: str, seed: int, steps: int, n_particles: int, record: bool = False
+    system: str, filt: str, seed: int, steps: int, n_particles: int, record: bool = False,
+    include_initial: bool = True,
 ) -> dict[str, Any]:
     """One closed-loop run: SDRE control on the filter's estimate.
 
+    :param include_initial: average the errors over all ``steps + 1`` samples
+        ``t = 0, dt, ..., T``, the prior estimate at ``t = 0`` included (default);
+        else over the ``steps`` post-update estimates only.
     :returns: per-state ``mse``/``mae`` of the estimate over the run (time-averaged
-        over the ``steps`` post-update estimates), ``final_error`` of the true state,
+        over the samples), ``final_error`` of the true state,
         the filter's update time, and (``record``) the trajectories ``t (T,)``,
         ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``.
     """
@@ -152,7 +156,7 @@ def run_closed_loop(
         if terminated:
             break
     X, XH = np.array(xs), np.array(xh)
-    err = X[1:] - XH[1:]
+    err = X - XH if include_initial else X[1:] - XH[1:]
     model = env.unwrapped.model
     out: dict[str, Any] = {
         "mse": (err**2).mean(axis=0).tolist(),
@@ -310,6 +314,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
     p.add_argument("--filters", nargs="+", default=list(FILTERS), choices=list(FILTERS))
     p.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder")
+    p.add_argument("--exclude-initial", action="store_true",
+                   help="average errors over t = dt..T only (default: t = 0..T, the prior estimate included)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no report on stdout")
     args = p.parse_args(argv)
@@ -334,6 +340,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "settings": {
             "runs": args.runs, "duration": args.duration, "dt": dt, "steps": steps,
             "n_particles": args.particles, "seed": args.seed, "filters": list(args.filters),
+            "error_samples": "t = dt..T" if args.exclude_initial else "t = 0..T (prior estimate at t = 0 included)",
             "controller": "SDRE on the estimate, model weights (pendulum Q=diag(10,10), R=0.1; "
                           "Van der Pol Q=I, R=0.1)",
             "tuning": {s: {f: {k: np.asarray(v).tolist() for k, v in
@@ -355,13 +362,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for filt in args.filters:
             runs = []
             for i in range(args.runs):
-                runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles, record=(i == 0)))
+                runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles, record=(i == 0),
+                                            include_initial=not args.exclude_initial))
                 progress.update(f"{system} {filt}")
             traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
             diag: dict[str, int] = {}
             for r in runs:
                 for k, v in r["diagnostics"].items():
-                    if isinstance(v, int | float):
+                    if isinstance(v, int):  # counters (and flags, counted); not e.g. the last ESS
                         diag[k] = diag.get(k, 0) + v
             per_filter[filt] = {
                 "mse": np.array([r["mse"] for r in runs]), "mae": np.array([r["mae"] for r in runs]),

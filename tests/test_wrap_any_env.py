@@ -36,3 +36,11 @@ def test_the_example_env_has_no_model() -> None:
     script = load_script()
     env = script.NoisyDuffing()
     assert not hasattr(env, "model") and not hasattr(env.unwrapped, "prior_mean")
+
+
+def test_readme_shows_the_script_verbatim() -> None:
+    readme = (SCRIPT.parents[1] / "README.md").read_text()
+    block = readme.split("<!-- wrap-any-env:start -->")[1].split("<!-- wrap-any-env:end -->")[0]
+    code = block.split("```python\n")[1].split("```")[0]
+    body = SCRIPT.read_text().split('"""', 2)[2].replace("from __future__ import annotations\n\n", "").strip()
+    assert code.strip() == body
