@@ -314,11 +314,13 @@ def test_ukf_and_discrete_ekf_are_the_exact_kalman_filter_on_a_linear_model() ->
 
 
 # ------------------------------------------------------------ paper systems, closed loop
-def _closed_loop(env_id: str, name: str, seed: int, steps: int, tuned: bool) -> tuple[np.ndarray, np.ndarray]:
+def _closed_loop(
+    env_id: str, name: str, seed: int, steps: int, tuned: bool, prior_mean: Any = None
+) -> tuple[np.ndarray, np.ndarray]:
     """SDRE control ``u = -K(x_hat)(x_hat - x*)`` on the estimate; per-step errors ``(T, n)`` and NEES ``(T,)``."""
     env = gym.make(env_id, max_episode_steps=steps)
     kwargs = paper_tuning(env_id, name) if tuned else {}
-    wrapped = EstimatedObservation(env, name, estimator_kwargs=kwargs)
+    wrapped = EstimatedObservation(env, name, estimator_kwargs=kwargs, prior_mean=prior_mean)
     model = env.unwrapped.model
     obs, _ = wrapped.reset(seed=seed)
     err, nees = np.empty((steps, model.n_state)), np.empty(steps)
@@ -363,8 +365,20 @@ def test_paper_systems_closed_loop_accuracy_and_nees(system: str, name: str) -> 
     # over the whole run, transient included, still below it (the SDRE-KF's frozen gain recovers
     # slowest from the Van der Pol prior's unit error: ~0.005 there, the paper's ordering)
     assert mse_full < MEAS_VAR, (system, name, mse_full)
+    if system == "pendulum":  # the pendulum prior is the true initial state: 10x below over the whole run
+        assert mse_full < MEAS_VAR / 10, (system, name, mse_full)
     measured = NEES_MEASURED[(system, name)]
     assert 0.5 * measured < nees < 2.0 * measured, (system, name, nees)
+
+
+@pytest.mark.parametrize("name", ["sdre-kf", "ekf", "pf", "ukf"])
+def test_vanderpol_from_the_mean_initial_state_is_10x_below_the_noise(name: str) -> None:
+    """With the paper's eq. (11) prior x_hat(0) = E[x(0)] = (1, 1), every filter's full-run MSE of x1,
+    20 seeds, 10 s, is at least 10x below the measurement-noise variance (measured, 20-seed means: SDRE-KF
+    6.0e-4, EKF 6.4e-4, PF 2.4e-4, UKF 2.1e-4)."""
+    mse = [(_closed_loop("SDREVanDerPol-v0", name, seed, 1000, tuned=True, prior_mean=[1.0, 1.0])[0][:, 0] ** 2).mean()
+           for seed in range(20)]
+    assert np.mean(mse) < MEAS_VAR / 10, (name, np.mean(mse))
 
 
 @pytest.mark.parametrize("name", ["sdre-kf", "ekf", "ukf", "dekf"])
