@@ -252,3 +252,15 @@ def test_make_estimated_env() -> None:
         make_estimated_env(SDREPendulumEnv, estimator_kwargs={"n_particles": 5})
     with pytest.raises(ValueError, match="env_cls_or_id"):
         make_estimated_env(42, "ekf")
+
+
+def test_default_prior_follows_the_reset_initial_state() -> None:
+    env = EstimatedObservation(gym.make("SDREPendulum-v0"), "ekf")
+    obs, _ = env.reset(seed=0, options={"initial_state": [np.pi - 0.3, 0.2]})
+    np.testing.assert_array_equal(obs, [np.pi - 0.3, 0.2])  # the estimate starts where the episode does
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(obs, [np.pi + 0.5, 0.0])  # back to the default initial state
+    # an explicit prior (Van der Pol's target) does not follow
+    vdp = EstimatedObservation(gym.make("SDREVanDerPol-v0"), "ekf")
+    obs, _ = vdp.reset(seed=0, options={"initial_state": [0.5, 0.5]})
+    np.testing.assert_array_equal(obs, [0.0, 0.0])

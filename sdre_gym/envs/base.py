@@ -24,6 +24,7 @@ paired comparisons of controllers and estimators.
 from __future__ import annotations
 
 import itertools
+import math
 from collections import deque
 from typing import Any, ClassVar
 
@@ -32,7 +33,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sdre_gym._validation import as_finite_array, check_covariance
-from sdre_gym.models.base import SDCModel
+from sdre_gym.models.base import SDCModel, scalar_twin
 
 __all__ = ["SDREEnv", "psd_factor"]
 
@@ -82,7 +83,8 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         a vector a diagonal) of a Gaussian randomisation of the initial state
         around ``initial_state``; symmetric PSD. Default 0: deterministic start.
     :param prior_mean: the documented belief ``(n,)`` an estimator starts with
-        (default: ``initial_state``), stored as ``self.prior_mean``.
+        (default: ``initial_state``, and then it follows a
+        ``reset(options={"initial_state": ...})``), stored as ``self.prior_mean``.
     :param prior_cov: covariance ``(n, n)`` of that belief (default ``I``),
         stored as ``self.prior_cov``.
     :param integrator: ``"rk4"`` (the paper's convention, default) or
@@ -152,6 +154,9 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         self.initial_state = self._check_state(initial_state, "initial_state")
         self.initial_state_cov = _as_cov(initial_state_cov, "initial_state_cov", n)
+        # Without an explicit prior_mean the prior is the mean initial state, and it follows
+        # reset(options={"initial_state": ...}) so that an estimator starts where the episode does.
+        self._prior_follows_initial = prior_mean is None
         self.prior_mean = (
             self.initial_state.copy()
             if prior_mean is None
@@ -204,6 +209,23 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         self._u_lo = float(self._action_low[0])
         self._u_hi = float(self._action_high[0])
         self._r00 = float(self._R[0, 0])
+
+        # --- the plain-float step of 2-state, 1-input, 1-output models (about 2x faster than numpy on
+        # 2-vectors); it performs the same floating-point operations as SDREVectorEnv, column by column
+        f2 = scalar_twin(model, "f_scalar", "f")
+        h2 = scalar_twin(model, "h_scalar", "h")
+        self._fast2 = (
+            n == 2 and m == 1 and p == 1 and not self._em and f2 is not None and h2 is not None
+            and type(model).flow is SDCModel.flow and not self._custom_region
+        )
+        self._f2, self._h2 = f2, h2
+        self._rk4_h = model.dt / model.substeps
+        self._rk4_k = model.substeps
+        wf = self._w_factor
+        self._w4 = tuple(wf.ravel().tolist()) if n == 2 else ()
+        self._v00 = float(self._v_factor[0, 0]) if p == 1 else 0.0
+        self._box = (*self._low_list, *self._high_list) if n == 2 else ()
+        self._obs_box = (self._obs_low_list[0], self._obs_high_list[0]) if p == 1 else (0.0, 0.0)
 
         # --- episode state (set by reset)
         self.state: np.ndarray = self.initial_state.copy()
@@ -310,6 +332,8 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         x0 = x_fixed if x_fixed is not None else self.initial_state + self._x0_factor.dot(xi[:n])
         y = self._clip_obs(self.model.h(x0) + self._v_factor.dot(xi[n:]))
         self.state = x0
+        if self._prior_follows_initial:
+            self.prior_mean = (x_fixed if x_fixed is not None else self.initial_state).copy()
         self._k = 0
         self._needs_reset = False
         self._last_u = np.zeros(self._m)
@@ -342,6 +366,8 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             raise RuntimeError(
                 "call reset() before step() (and again after a non-finite state ended the episode)"
             )
+        if self._fast2:
+            return self._step_fast2(action)
         a = action
         if type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != self._action_shape:
             a = self._coerce_action(a)
@@ -372,10 +398,16 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
 
         n = self._n
         xi = self.np_random.standard_normal(self._n_noise)
-        if self._em:
-            x_new = x + self.model.f(x, u) * self.dt + self._w_factor.dot(xi[:n])
+        if n == 2:  # the noise products written out, in the operation order of the vector env
+            z0, z1 = float(xi[0]), float(xi[1])
+            w00, w01, w10, w11 = self._w4
+            w = np.array((w00 * z0 + w01 * z1, w10 * z0 + w11 * z1))
         else:
-            x_new = self.model.flow(x, u) + self._w_factor.dot(xi[:n])
+            w = self._w_factor.dot(xi[:n])
+        if self._em:
+            x_new = x + self.model.f(x, u) * self.dt + w
+        else:
+            x_new = self.model.flow(x, u) + w
         v = self._v_factor.dot(xi[n:])
 
         self._k += 1
@@ -404,6 +436,62 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             "termination_reason": reason,
         }
         return y, reward, reason is not None, False, info
+
+    def _step_fast2(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """:meth:`step` of a 2-state, 1-input, 1-output model in plain floats (same results, same draws)."""
+        a = action
+        if type(a) is not np.ndarray or a.dtype != np.float64 or a.shape != self._action_shape:
+            a = self._coerce_action(a)
+        a0 = a.item()
+        if a0 - a0 != 0.0:  # NaN or inf
+            raise ValueError(f"action must be finite (no NaN or inf) with shape (1,), got {a!r}")
+        if not self._u_lo <= a0 <= self._u_hi:
+            a0 = min(max(a0, self._u_lo), self._u_hi)
+        x0, x1 = self.state.tolist()
+        e0 = x0 - self._xt0
+        e1 = x1 - self._xt1
+        q0, q1, q2, q3 = self._q2
+        state_cost = e0 * (q0 * e0 + q1 * e1) + e1 * (q2 * e0 + q3 * e1)
+        reward = -(state_cost + self._r00 * a0 * a0) * self.dt
+
+        z0, z1, z2 = self.np_random.standard_normal(3).tolist()
+        f0, f1 = SDCModel._rk4_scalar(self._f2, x0, x1, a0, self._rk4_h, self._rk4_k)
+        w00, w01, w10, w11 = self._w4
+        n0 = f0 + (w00 * z0 + w01 * z1)
+        n1 = f1 + (w10 * z0 + w11 * z1)
+        v = self._v00 * z2
+        self._k += 1
+        lo0, lo1, hi0, hi1 = self._box
+        if lo0 <= n0 <= hi0 and lo1 <= n1 <= hi1 and (
+            self._bounds_finite or (math.isfinite(n0) and math.isfinite(n1))
+        ):
+            reason = None
+            y0 = self._h2(n0, n1) + v
+        elif math.isfinite(n0) and math.isfinite(n1):
+            reason = "left_safe_region"
+            y0 = self._h2(n0, n1) + v
+        else:
+            reason = "non_finite_state"
+            self._needs_reset = True
+            y0 = float(np.nan_to_num(self._h2(x0, x1) + v))
+        olo, ohi = self._obs_box
+        if not olo <= y0 <= ohi:
+            y0 = min(max(y0, olo), ohi)
+        self.state = np.array((n0, n1))
+        u = np.array((a0,))
+        self._last_u = u
+        if self._trail is not None:
+            self._trail.append((n0, n1))
+            if self.render_mode == "human":
+                self.render()
+        info = {
+            "state": np.array((n0, n1)),
+            "action": np.array((a0,)),
+            "measurement": np.array((y0,)),
+            "t": self._k * self.dt,
+            "termination_reason": reason,
+        }
+        return np.array((y0,)), reward, reason is not None, False, info
 
     # -------------------------------------------------------------- rendering
     def render(self) -> np.ndarray | None:
