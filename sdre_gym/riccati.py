@@ -194,15 +194,22 @@ def companion_care_scalar(
     return p1, p2, p3
 
 
+#: Entries within this of the companion pattern count as it (quadrature-built SDC matrices
+#: give 0.9999999999999999 for the 1); the closed form then errs by about as much, relatively.
+_COMPANION_TOL = 1e-14
+
+
 def _is_companion(A: np.ndarray, B: np.ndarray) -> bool:
+    tol = _COMPANION_TOL
     if A.ndim == 2:
-        return A.shape == (2, 2) and B.shape == (2, 1) and A[0, 0] == 0.0 and A[0, 1] == 1.0 and B[0, 0] == 0.0
+        return (A.shape == (2, 2) and B.shape == (2, 1) and abs(A[0, 0]) <= tol and abs(A[0, 1] - 1.0) <= tol
+                and abs(B[0, 0]) <= tol * max(1.0, abs(B[1, 0])))
     return (
         A.shape[-2:] == (2, 2)
         and B.shape[-2:] == (2, 1)
-        and bool(np.all(A[..., 0, 0] == 0.0))
-        and bool(np.all(A[..., 0, 1] == 1.0))
-        and bool(np.all(B[..., 0, 0] == 0.0))
+        and bool(np.all(np.abs(A[..., 0, 0]) <= tol))
+        and bool(np.all(np.abs(A[..., 0, 1] - 1.0) <= tol))
+        and bool(np.all(np.abs(B[..., 0, 0]) <= tol * np.maximum(1.0, np.abs(B[..., 1, 0]))))
     )
 
 
@@ -229,14 +236,16 @@ def _companion_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray)
 
 def _is_observer_companion(A: np.ndarray, C: np.ndarray) -> bool:
     # Filter equation A S + S A' - S C' R^-1 C S + Q = 0, i.e. the CARE of (A', C').
+    tol = _COMPANION_TOL
     if A.ndim == 2:
-        return A.shape == (2, 2) and C.shape == (1, 2) and A[0, 0] == 0.0 and A[0, 1] == 1.0 and C[0, 1] == 0.0
+        return (A.shape == (2, 2) and C.shape == (1, 2) and abs(A[0, 0]) <= tol and abs(A[0, 1] - 1.0) <= tol
+                and abs(C[0, 1]) <= tol * max(1.0, abs(C[0, 0])))
     return (
         A.shape[-2:] == (2, 2)
         and C.shape[-2:] == (1, 2)
-        and bool(np.all(A[..., 0, 0] == 0.0))
-        and bool(np.all(A[..., 0, 1] == 1.0))
-        and bool(np.all(C[..., 0, 1] == 0.0))
+        and bool(np.all(np.abs(A[..., 0, 0]) <= tol))
+        and bool(np.all(np.abs(A[..., 0, 1] - 1.0) <= tol))
+        and bool(np.all(np.abs(C[..., 0, 1]) <= tol * np.maximum(1.0, np.abs(C[..., 0, 0]))))
     )
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import control
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.linalg import solve_continuous_are
 
 from sdre_gym.models import PendulumModel, VanDerPolModel
@@ -227,3 +229,37 @@ def test_rank_tests_use_a_scaled_tolerance():
 def test_bad_input_is_named(args, match):
     with pytest.raises(ValueError, match=match):
         solve_care(*args)
+
+
+def test_quadrature_built_companion_models_take_the_closed_form():
+    from sdre_gym.models import ODEModel
+    from sdre_gym.riccati import _is_companion
+
+    m = ODEModel(lambda x, u: np.array([x[1], -np.sin(x[0]) - 0.3 * x[1] + u[0]]), lambda x: x[:1],
+                 n_state=2, n_action=1, n_obs=1)
+    x = np.array([1.2, -0.4])
+    A, B = m.A(x), m.B(x)
+    assert _is_companion(A, B)
+    P = solve_care(A, B, np.eye(2), 0.1)
+    np.testing.assert_allclose(P, solve_continuous_are(A, B, np.eye(2), 0.1), rtol=1e-12)
+    assert not _is_companion(A + np.array([[1e-9, 0.0], [0.0, 0.0]]), B)
+
+
+@given(
+    a=st.floats(-20, 20), c=st.floats(-20, 20), b=st.floats(0.05, 10), q1=st.floats(0, 50), q2=st.floats(0.01, 50),
+    r=st.floats(0.01, 10),
+)
+@settings(max_examples=300, deadline=None)
+def test_closed_form_is_a_stabilising_solution_property(a, c, b, q1, q2, r):
+    A, B = np.array([[0.0, 1.0], [a, c]]), np.array([[0.0], [b]])
+    Q, R = np.diag([q1, q2]), np.array([[r]])
+    try:
+        P = solve_care(A, B, Q, R)
+    except RiccatiError:
+        # only where a closed-loop pole would sit (numerically) on the imaginary axis: the pole is
+        # -sqrt(a^2 + q1 b^2 / r), so a ~ 0 and q1 ~ 0
+        assert abs(a) < 1e-12 and q1 * b * b / r < 1e-24
+        return
+    assert np.abs(care_residual(A, B, Q, R, P)).max() <= 1e-9 * max(1.0, np.abs(P).max())
+    assert_stabilising(A, B, R, P)
+    assert np.all(np.linalg.eigvalsh(P) >= -1e-9 * np.abs(P).max())
