@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["EpisodeMetrics", "Predictor", "evaluate", "summarize", "DEFAULT_SETTLE_TOL"]
+__all__ = ["EpisodeMetrics", "Predictor", "evaluate", "summarize", "json_safe", "DEFAULT_SETTLE_TOL"]
 
 #: Settling band on the Euclidean state-error norm ``||x - x*||`` (state units). It sits
 #: above the noise floor of both paper systems under full-state SDRE control with the
@@ -182,3 +182,23 @@ def summarize(metrics: list[EpisodeMetrics]) -> dict[str, dict[str, Any]]:
         ci = (tolist(mean - 1.96 * se), tolist(mean + 1.96 * se))
         out[key] = {"mean": tolist(mean), "se": tolist(se), "ci95": ci, "n": n}
     return out
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by ``None`` and numpy values made plain.
+
+    ``json.dumps`` writes NaN and infinity as the non-standard tokens ``NaN`` and
+    ``Infinity``, which strict JSON parsers reject; results files go through this first
+    (a never-settled episode's ``settling_time`` becomes ``null``).
+    """
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

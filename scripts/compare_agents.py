@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from agents.baselines.jobs import BACKENDS, Job, run_jobs
-from agents.evaluation import EpisodeMetrics, summarize
+from agents.evaluation import EpisodeMetrics, json_safe, summarize
 from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant, variants_for
 
 __all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "main", "summarize_results"]
@@ -419,7 +419,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for r in rows:
             writer.writerow(_csv_row(r))
     slim_jobs = [{k: v for k, v in res.items() if k != "trajectories"} for res in results]
-    paths["json"].write_text(json.dumps({"config": config, "rows": rows, "jobs": slim_jobs}, indent=1, default=repr))
+    payload = json.loads(json.dumps({"config": config, "rows": rows, "jobs": slim_jobs}, default=repr))
+    paths["json"].write_text(json.dumps(json_safe(payload), indent=1, allow_nan=False))
     if not args.no_plot:
         paths["png"] = out / "compare.png"
         _plot(results, rows, paths["png"], args.reference)

@@ -56,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
+from agents.evaluation import json_safe  # noqa: E402
 from sdre_gym.estimators import paper_tuning  # noqa: E402
 from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
@@ -407,7 +408,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results[system] = sys_res
     progress.close()
     results["settings"]["wall_time_s"] = time.perf_counter() - t_start
-    (args.out / "results.json").write_text(json.dumps(results, indent=1))
+    (args.out / "results.json").write_text(json.dumps(json_safe(results), indent=1, allow_nan=False))
     with open(args.out / "results.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()

@@ -206,3 +206,13 @@ def test_sdre_on_the_sdre_kf_estimate_stabilises_under_noise(env_id):
         assert truncated
         assert np.sqrt(errs[-1]) < DEFAULT_SETTLE_TOL
         assert np.mean(errs[-200:]) < 0.01
+
+
+def test_json_safe_makes_strict_json():
+    import json
+
+    from agents.evaluation import json_safe
+
+    data = {"a": [1.0, math.nan, math.inf], "b": np.float64(-math.inf), "c": np.arange(2), "d": (0.5,)}
+    text = json.dumps(json_safe(data), allow_nan=False)
+    assert json.loads(text) == {"a": [1.0, None, None], "b": None, "c": [0, 1], "d": [0.5]}
