@@ -8,6 +8,7 @@ is the paper's nonlinear LQG.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -15,7 +16,8 @@ import numpy as np
 
 from sdre_gym._validation import check_covariance
 from sdre_gym.models import SDCModel
-from sdre_gym.riccati import RiccatiError, companion_care, companion_care_scalar, lqr_gain
+from sdre_gym.models.base import companion_functions
+from sdre_gym.riccati import RiccatiError, _companion_care_batch, companion_care_scalar, lqr_gain
 
 __all__ = ["SDREAgent", "LQRAgent"]
 
@@ -48,6 +50,10 @@ class _ModelPolicy:
         self.action_low = np.asarray(model.action_low if action_low is None else action_low, dtype=np.float64)
         self.action_high = np.asarray(model.action_high if action_high is None else action_high, dtype=np.float64)
         self.diagnostics: dict[str, int] = {"fallback_steps": 0}
+        self._scalar_ok = False  # subclasses with a plain-float _action_scalar set it
+
+    def _action_scalar(self, x0: float, x1: float) -> np.ndarray:  # pragma: no cover - see _scalar_ok
+        raise NotImplementedError
 
     @classmethod
     def for_env(cls, env: gym.Env, **kwargs: Any) -> _ModelPolicy:
@@ -57,7 +63,7 @@ class _ModelPolicy:
         :param kwargs: forwarded to the constructor (``Q``, ``R``, ``clip``, ...).
         """
         model = kwargs.pop("model", None) or _model_of(env)
-        space = env.action_space
+        space = getattr(env, "single_action_space", env.action_space)  # a vector env: one copy's bounds
         if isinstance(space, gym.spaces.Box):
             kwargs.setdefault("action_low", space.low)
             kwargs.setdefault("action_high", space.high)
@@ -95,6 +101,21 @@ class _ModelPolicy:
         :param deterministic: ignored (the policy is deterministic).
         :returns: ``(action (m,) or (N, m), state)``.
         """
+        obs = observation
+        if (
+            self._scalar_ok and type(obs) is np.ndarray and obs.dtype == np.float64 and obs.ndim == 1
+            and obs.shape[0] >= 2
+        ):
+            # one state of a 2-state, 1-input companion model: plain floats end to end
+            x0, x1 = obs[:2].tolist()
+            if x0 - x0 == 0.0 and x1 - x1 == 0.0:  # finite (NaN and inf fail)
+                return self._action_scalar(x0, x1), state
+        if self._scalar_ok and type(obs) is np.ndarray and obs.dtype == np.float64 and obs.ndim == 2 \
+                and obs.shape[1] >= 2:
+            # a batch of states of a 2-state companion model: one pass over contiguous columns
+            X = obs[:, :2].T.copy()
+            if math.isfinite(X.sum()):  # finite (NaN and inf propagate; an overflow takes the checks below)
+                return self._action_columns(X), state
         x, single = self._states(observation)
         return self.action(x), state
 
@@ -128,6 +149,9 @@ class SDREAgent(_ModelPolicy):
         u0 = np.zeros(model.n_action)
         self._K_target, _ = lqr_gain(model.jac_x(model.x_target, u0), model.jac_u(model.x_target, u0), self.Q, self.R)
         if self._fast:
+            self._coeffs, self._coeffs_scalar, _, _ = companion_functions(model)
+            self._kt0, self._kt1 = (float(v) for v in self._K_target[0])
+            self._scalar_ok = model.n_state == 2
             self._q = (float(self.Q[0, 0]), float(self.Q[0, 1]), float(self.Q[1, 1]))
             self._r = float(self.R[0, 0])
             self._x0 = float(model.x_target[0])
@@ -146,7 +170,7 @@ class SDREAgent(_ModelPolicy):
         m = self.model
         try:
             if self._fast:
-                a, c, b = m.companion_coeffs_scalar(float(x[0]), float(x[1]))
+                a, c, b = self._coeffs_scalar(float(x[0]), float(x[1]))
                 s = b * b / self._r
                 _, p2, p3 = companion_care_scalar(a, c, s, *self._q)
                 return np.array([[b / self._r * p2, b / self._r * p3]])
@@ -157,35 +181,70 @@ class SDREAgent(_ModelPolicy):
             return self._K_target.copy()
 
     def _gain_batch_fast(self, x: np.ndarray) -> np.ndarray:
-        a, c, b = self.model.companion_coeffs(x)
-        s = b * b / self._r
-        _, p2, p3 = companion_care(a, c, s, *self._q, check=False)
+        """:meth:`_gain_single` over a batch ``x (N, 2)``: the same operations and the same fallbacks."""
+        a, c, b = self._coeffs(x)
+        r = self._r
+        _, p2, p3, ok = _companion_care_batch(a, c, b * b / r, *self._q, need_p1=False)
         K = np.empty((x.shape[0], 1, 2))
-        with np.errstate(invalid="ignore", over="ignore"):
-            K[:, 0, 0] = b / self._r * p2
-            K[:, 0, 1] = b / self._r * p3
-            # closed loop [[0, 1], [a - s p2, c - s p3]] is Hurwitz iff both entries are negative
-            ok = np.all(np.isfinite(K[:, 0, :]), axis=-1) & (a - s * p2 < 0) & (c - s * p3 < 0)
-        bad = ~ok
-        if np.any(bad):
+        with np.errstate(invalid="ignore", over="ignore"):  # entries where ok is False are replaced below
+            K[:, 0, 0] = b / r * p2
+            K[:, 0, 1] = b / r * p3
+        if ok is not None and not ok.all():
+            bad = ~ok
             self.diagnostics["fallback_steps"] += int(bad.sum())
             K[bad] = self._K_target
         return K
 
+    def _action_scalar(self, x0: float, x1: float) -> np.ndarray:
+        """:meth:`action` of one state of a 2-state companion model in plain floats, ``(1,)``."""
+        e0, e1 = x0 - self._x0, x1 - self._x1
+        try:
+            a, c, b = self._coeffs_scalar(x0, x1)
+            _, p2, p3 = companion_care_scalar(a, c, b * b / self._r, *self._q)
+            u = -(b / self._r) * (p2 * e0 + p3 * e1)
+        except RiccatiError:
+            self.diagnostics["fallback_steps"] += 1
+            u = -(self._kt0 * e0 + self._kt1 * e1)
+        if self.clip:
+            u = min(max(u, self._lo), self._hi)
+        return np.array((u,))
+
+    def _action_batch(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`_action_scalar` elementwise over a batch ``x (N, 2)``: ``(N, 1)``, the same operations."""
+        return self._action_columns(np.ascontiguousarray(x.T))
+
+    def _action_columns(self, X: np.ndarray) -> np.ndarray:
+        """:meth:`_action_scalar` elementwise over states as columns ``X (2, N)``: ``(N, 1)``, the same operations.
+
+        The batched Riccati solve :func:`~sdre_gym.riccati.companion_care_batch` flags
+        exactly the states where the scalar solve raises; those fall back on the
+        target's LQR gain (counted in ``diagnostics["fallback_steps"]``).
+        """
+        a, c, b = self._coeffs(X.T)  # X.T[..., 0] is the contiguous row X[0]
+        r = self._r
+        q11, q12, q22 = self._q
+        _, p2, p3, ok = _companion_care_batch(a, c, b * b / r, q11, q12, q22, need_p1=False)
+        e0 = X[0] - self._x0
+        e1 = X[1] - self._x1
+        if ok is None:
+            u = -(b / r) * (p2 * e0 + p3 * e1)
+        else:  # some solves failed: their entries are replaced below
+            with np.errstate(invalid="ignore", over="ignore"):
+                u = -(b / r) * (p2 * e0 + p3 * e1)
+        if ok is not None and not ok.all():
+            bad = ~ok
+            self.diagnostics["fallback_steps"] += int(bad.sum())
+            u[bad] = -(self._kt0 * e0[bad] + self._kt1 * e1[bad])
+        if self.clip:
+            u = np.minimum(np.maximum(u, self._lo), self._hi)
+        return u.reshape(-1, 1)
+
     def action(self, x: np.ndarray) -> np.ndarray:
         """Control ``u = -K(x)(x - x*)`` (clipped when ``clip``), ``(m,)`` or ``(N, m)``."""
-        if x.ndim == 1 and self._fast:
-            x0, x1 = float(x[0]), float(x[1])
-            try:
-                a, c, b = self.model.companion_coeffs_scalar(x0, x1)
-                _, p2, p3 = companion_care_scalar(a, c, b * b / self._r, *self._q)
-                u = -(b / self._r) * (p2 * (x0 - self._x0) + p3 * (x1 - self._x1))
-            except RiccatiError:
-                self.diagnostics["fallback_steps"] += 1
-                u = -float(self._K_target[0] @ (x - self.model.x_target))
-            if self.clip:
-                u = min(max(u, self._lo), self._hi)
-            return np.array([u])
+        if self._fast and self._scalar_ok:
+            if x.ndim == 1:
+                return self._action_scalar(float(x[0]), float(x[1]))
+            return self._action_batch(x)
         K = self.gain(x)
         e = x - self.model.x_target
         u = -np.einsum("...ij,...j->...i", K, e)

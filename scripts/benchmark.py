@@ -1,20 +1,38 @@
-"""Benchmark: microseconds per step of each estimator's update, beside the raw env step.
+"""Benchmark: every figure beside its baseline from the same run, as a ratio; results as JSON.
 
-For each system the script measures, in one run on one machine:
+Baselines (measured in the same run, on the same machine):
 
-* ``env_step_us``: ``env.step`` of ``gym.make(<id>)`` (the bare env with its
-  Gymnasium wrappers), with a zero action;
-* per estimator, ``update_us``: ``estimator.update(u, y)`` replayed on a
-  recorded closed-loop run (full-state SDRE control, the paper's scenario and
-  noise), from the paper's prior with the paper's tuning, transient included;
-  ``wrapped_step_us``: ``step`` of ``gym.make(<id>, estimator=<name>)``;
-* the ratios of both to ``env_step_us``.
+* ``gym.make("Pendulum-v1").step`` with pre-generated actions (``pendulum_v1_step_us``);
+* ``gym.make_vec("Pendulum-v1", 16, vectorization_mode="sync")`` (Gymnasium's
+  ``SyncVectorEnv``) with pre-generated actions, in env-steps per second
+  (``sync_vector_steps_per_s``).
 
-Each figure is the best of ``--repeats`` passes over ``--steps`` steps (the
-least disturbed pass). BLAS threads are pinned to 1 before numpy is imported:
-2 x 2 algebra only loses time to threading. Results go to ``--out`` as JSON.
+Figures, per system (``SDREPendulum-v0``, ``SDREVanDerPol-v0``), all on the
+paper's scenario (a recorded closed loop: SDRE control on the SDRE-KF estimate,
+the paper's tuning and prior, transient included):
 
-Run: ``python scripts/benchmark.py [--steps 1000] [--repeats 5] [--out results/benchmark.json]``.
+* ``env_step_us``: ``step`` of ``gym.make(<id>)`` replaying the recorded actions;
+* per estimator, ``update_us`` (``estimator.update`` replaying the recorded
+  ``(u, y)``) and ``wrapped_step_us`` (``step`` of ``gym.make(<id>, estimator=...)``);
+* ``agent_predict_us``: ``SDREAgent.predict`` on the recorded estimates;
+* ``closed_loop_us``: one full closed-loop step, ``EstimatedObservation(sdre-kf)``
+  step plus ``SDREAgent.predict`` (two Riccati solves);
+* ``vector``: the native vector env at ``N = 1, 16, 256, 1024`` in env-steps per
+  second, raw (pre-generated actions) and with the SDRE-KF estimate and SDRE
+  actions for every copy (``gym.make_vec(<id>, N, estimator="sdre-kf")`` plus
+  the batched ``SDREAgent.predict``);
+* ``riccati``: ``scipy.linalg.solve_continuous_are`` against ``solve_care``'s
+  closed form (with and without its input validation), the plain-float
+  ``companion_care_scalar`` and the batched ``companion_care_batch`` (per state,
+  1024 at once), on the pendulum's SDC pair.
+
+Each time is the best of ``--repeats`` passes (the least disturbed pass). BLAS
+threads are pinned to 1 before numpy is imported: 2 x 2 algebra only loses time
+to threading (the default OpenBLAS threading made 2 x 2 solves 5x slower on 2
+cores). Results go to ``--out`` as JSON; ``scripts/soak.py`` merges a ``"soak"``
+entry into the same file.
+
+Run: ``python scripts/benchmark.py [--steps 2000] [--repeats 5] [--out results/benchmark.json]``.
 """
 
 from __future__ import annotations
@@ -29,6 +47,7 @@ import json  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -38,113 +57,346 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sdre_gym  # noqa: E402,F401  (registers the envs)
+from agents import SDREAgent  # noqa: E402
 from sdre_gym.estimators import ESTIMATORS, make_estimator, paper_tuning  # noqa: E402
-from sdre_gym.riccati import lqr_gain  # noqa: E402
+from sdre_gym.riccati import companion_care_batch, companion_care_scalar, solve_care  # noqa: E402
+from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
 SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
+VECTOR_SIZES = (1, 16, 256, 1024)
 
 
-def record_run(env_id: str, steps: int, seed: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Actions ``u_k`` and measurements ``y_{k+1}`` of a full-state SDRE closed loop, ``steps`` long."""
-    env = gym.make(env_id, max_episode_steps=steps + 1)
-    model = env.unwrapped.model
-    _, info = env.reset(seed=seed)
-    us, ys = [], []
-    x = info["state"]
-    for _ in range(steps):
-        K, _ = lqr_gain(model.A(x), model.B(x), model.Q, model.R, validate=False)
-        y, _, terminated, _, info = env.step(-K @ (x - model.x_target))
-        us.append(info["action"])
-        ys.append(y)
-        x = info["state"]
-        if terminated:
-            break
-    env.close()
-    return us, ys
+def best_of(fn: Callable[[int], float], repeats: int) -> float:
+    """The smallest of ``fn(r)`` over ``r = 0 .. repeats - 1`` (each returns seconds per item)."""
+    return min(fn(r) for r in range(repeats))
 
 
-def time_env_step(env_id: str, steps: int, repeats: int, seed: int, **make_kwargs: Any) -> float:
-    """Best-of-``repeats`` microseconds per ``env.step`` (zero action) of ``gym.make(env_id, **make_kwargs)``."""
-    env = gym.make(env_id, max_episode_steps=steps + 1, **make_kwargs)
-    action = np.zeros(env.action_space.shape)
-    best = float("inf")
-    for r in range(repeats):
+# --------------------------------------------------------------------------- baselines
+def time_pendulum_v1(steps: int, repeats: int, seed: int) -> float:
+    """Best-of-``repeats`` microseconds per ``gym.make("Pendulum-v1").step`` with pre-generated actions."""
+    env = gym.make("Pendulum-v1", max_episode_steps=steps + 1)
+    rng = np.random.default_rng(seed)
+    actions = [rng.uniform(-2.0, 2.0, (1,)).astype(np.float32) for _ in range(steps)]
+
+    def one(r: int) -> float:
         env.reset(seed=seed + r)
+        step = env.step
         t0 = time.perf_counter()
-        for _ in range(steps):
-            _, _, terminated, _, _ = env.step(action)
-            if terminated:
-                env.reset()
-        best = min(best, (time.perf_counter() - t0) / steps)
+        for a in actions:
+            step(a)
+        return (time.perf_counter() - t0) / steps
+
+    us = best_of(one, repeats) * 1e6
     env.close()
-    return best * 1e6
+    return us
+
+
+def time_vector(venv: Any, actions: list[np.ndarray], repeats: int, seed: int) -> float:
+    """Best-of-``repeats`` env-steps per second of ``venv.step`` over pre-generated ``actions``."""
+
+    def one(r: int) -> float:
+        venv.reset(seed=seed + r)
+        step = venv.step
+        t0 = time.perf_counter()
+        for a in actions:
+            step(a)
+        return (time.perf_counter() - t0) / len(actions)
+
+    return venv.num_envs / best_of(one, repeats)
+
+
+def time_sync_pendulum_v1(steps: int, repeats: int, seed: int, num_envs: int = 16) -> float:
+    """Env-steps per second of Gymnasium's ``SyncVectorEnv`` over ``Pendulum-v1``."""
+    venv = gym.make_vec("Pendulum-v1", num_envs, vectorization_mode="sync")
+    rng = np.random.default_rng(seed)
+    actions = [rng.uniform(-2.0, 2.0, (num_envs, 1)).astype(np.float32) for _ in range(steps)]
+    out = time_vector(venv, actions, repeats, seed)
+    venv.close()
+    return out
+
+
+# ------------------------------------------------------------------------ single env
+def record_run(env_id: str, steps: int, seed: int) -> dict[str, list[np.ndarray]]:
+    """The paper's closed loop (SDRE on the SDRE-KF estimate, paper tuning): actions, measurements, estimates."""
+    system = env_id_system(env_id)
+    env = EstimatedObservation(gym.make(env_id, max_episode_steps=steps + 1), "sdre-kf",
+                               estimator_kwargs=paper_tuning(system, "sdre-kf"))
+    agent = SDREAgent.for_env(env)
+    obs, info = env.reset(seed=seed)
+    out: dict[str, list[np.ndarray]] = {"u": [], "y": [], "obs": []}
+    for _ in range(steps):
+        out["obs"].append(obs)
+        action, _ = agent.predict(obs)
+        obs, _, terminated, _, info = env.step(action)
+        out["u"].append(info["action"])
+        out["y"].append(info["measurement"])
+        if terminated:
+            obs, info = env.reset()
+    env.close()
+    return out
+
+
+def env_id_system(env_id: str) -> str:
+    return next(k for k, v in SYSTEMS.items() if v == env_id)
+
+
+def time_env_step(env_id: str, actions: list[np.ndarray], repeats: int, seed: int, **make_kwargs: Any) -> float:
+    """Best-of-``repeats`` microseconds per ``step`` of ``gym.make(env_id, **make_kwargs)`` over ``actions``."""
+    env = gym.make(env_id, max_episode_steps=len(actions) + 1, **make_kwargs)
+
+    def one(r: int) -> float:
+        env.reset(seed=seed + r)
+        step = env.step
+        t0 = time.perf_counter()
+        for a in actions:
+            if step(a)[2]:
+                env.reset()
+        return (time.perf_counter() - t0) / len(actions)
+
+    us = best_of(one, repeats) * 1e6
+    env.close()
+    return us
 
 
 def time_updates(estimator: Any, prior: tuple[np.ndarray, np.ndarray], us: list, ys: list, repeats: int) -> float:
     """Best-of-``repeats`` microseconds per ``estimator.update`` over the recorded ``(u, y)``."""
-    best = float("inf")
-    for r in range(repeats):
+
+    def one(r: int) -> float:
         estimator.reset(prior[0], prior[1], seed=r)
         update = estimator.update
         t0 = time.perf_counter()
         for u, y in zip(us, ys, strict=True):
             update(u, y)
-        best = min(best, (time.perf_counter() - t0) / len(us))
-    return best * 1e6
+        return (time.perf_counter() - t0) / len(us)
+
+    return best_of(one, repeats) * 1e6
 
 
+def time_predict(agent: SDREAgent, observations: list[np.ndarray], repeats: int) -> float:
+    """Best-of-``repeats`` microseconds per ``agent.predict``."""
+
+    def one(r: int) -> float:
+        predict = agent.predict
+        t0 = time.perf_counter()
+        for o in observations:
+            predict(o)
+        return (time.perf_counter() - t0) / len(observations)
+
+    return best_of(one, repeats) * 1e6
+
+
+def time_closed_loop(env_id: str, steps: int, repeats: int, seed: int) -> float:
+    """Best-of-``repeats`` microseconds per closed-loop step: ``EstimatedObservation(sdre-kf)`` + ``SDREAgent``."""
+    system = env_id_system(env_id)
+    env = EstimatedObservation(gym.make(env_id, max_episode_steps=steps + 1), "sdre-kf",
+                               estimator_kwargs=paper_tuning(system, "sdre-kf"))
+    agent = SDREAgent.for_env(env)
+
+    def one(r: int) -> float:
+        obs, _ = env.reset(seed=seed + r)
+        step, predict = env.step, agent.predict
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            obs, _, terminated, _, _ = step(predict(obs)[0])
+            if terminated:
+                obs, _ = env.reset()
+        return (time.perf_counter() - t0) / steps
+
+    us = best_of(one, repeats) * 1e6
+    env.close()
+    return us
+
+
+# ---------------------------------------------------------------------------- vector
+def time_vector_closed_loop(env_id: str, num_envs: int, steps: int, repeats: int, seed: int) -> float:
+    """Env-steps per second of the batched loop: SDRE-KF estimates and SDRE actions for every copy."""
+    system = env_id_system(env_id)
+    venv = gym.make_vec(env_id, num_envs=num_envs, estimator="sdre-kf",
+                        estimator_kwargs=paper_tuning(system, "sdre-kf"))
+    agent = SDREAgent.for_env(venv)
+
+    def one(r: int) -> float:
+        obs, _ = venv.reset(seed=seed + r)
+        step, predict = venv.step, agent.predict
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            obs = step(predict(obs)[0])[0]
+        return (time.perf_counter() - t0) / steps
+
+    out = num_envs / best_of(one, repeats)
+    venv.close()
+    return out
+
+
+def vector_rows(env_id: str, sizes: list[int], steps: int, repeats: int, seed: int,
+                baseline: float) -> list[dict[str, Any]]:
+    rows = []
+    for N in sizes:
+        rng = np.random.default_rng(seed)
+        venv = gym.make_vec(env_id, num_envs=N)
+        actions = [rng.uniform(-2.0, 2.0, (N, 1)) for _ in range(steps)]
+        raw = time_vector(venv, actions, repeats, seed)
+        venv.close()
+        full = time_vector_closed_loop(env_id, N, steps, repeats, seed)
+        rows.append({
+            "num_envs": N,
+            "raw_steps_per_s": raw, "raw_ratio_to_sync16": raw / baseline,
+            "sdre_kf_sdre_steps_per_s": full, "sdre_kf_sdre_ratio_to_sync16": full / baseline,
+        })
+    return rows
+
+
+# --------------------------------------------------------------------------- riccati
+def riccati_rows(repeats: int, n: int = 2000) -> dict[str, Any]:
+    """``solve_continuous_are`` against the closed forms on the pendulum's SDC pair at ``n`` states."""
+    from scipy.linalg import solve_continuous_are
+
+    from sdre_gym.models import PendulumModel
+
+    model = PendulumModel()
+    rng = np.random.default_rng(0)
+    xs = model.x_target + rng.uniform(-1.0, 1.0, (n, 2))
+    As, Bs = model.A(xs), model.B(xs)
+    Q, R = model.Q, model.R
+    a, c, b = model.companion_coeffs(xs)
+    s = b * b / float(R[0, 0])
+    q = (float(Q[0, 0]), float(Q[0, 1]), float(Q[1, 1]))
+    k = min(n, 200)
+
+    def per_item(fn: Callable[[], Any], items: int) -> float:
+        def one(r: int) -> float:
+            t0 = time.perf_counter()
+            fn()
+            return (time.perf_counter() - t0) / items
+
+        return best_of(one, repeats) * 1e6
+
+    scipy_us = per_item(lambda: [solve_continuous_are(As[i], Bs[i], Q, R) for i in range(k)], k)
+    auto_us = per_item(lambda: [solve_care(As[i], Bs[i], Q, R) for i in range(n)], n)
+    raw_us = per_item(lambda: [solve_care(As[i], Bs[i], Q, R, validate=False) for i in range(n)], n)
+    scalar_us = per_item(lambda: [companion_care_scalar(ai, ci, si, *q)
+                                  for ai, ci, si in zip(a.tolist(), c.tolist(), s.tolist(), strict=True)], n)
+    m = min(n, 1024)
+    batch_us = per_item(lambda: companion_care_batch(a[:m], c[:m], s[:m], *q), m)
+    err = max(float(np.abs(solve_care(As[i], Bs[i], Q, R) - solve_continuous_are(As[i], Bs[i], Q, R)).max())
+              for i in range(0, n, max(1, n // 20)))
+    return {
+        "scipy_care_us": scipy_us,
+        "solve_care_us": auto_us, "solve_care_speedup": scipy_us / auto_us,
+        "solve_care_unvalidated_us": raw_us, "solve_care_unvalidated_speedup": scipy_us / raw_us,
+        "companion_care_scalar_us": scalar_us, "companion_care_scalar_speedup": scipy_us / scalar_us,
+        "companion_care_batch_us_per_state": batch_us, "companion_care_batch_speedup": scipy_us / batch_us,
+        "batch_size": m, "max_abs_difference_to_scipy": err,
+    }
+
+
+# ------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the benchmark, print a table, write JSON; returns the results dict.
+    """Run the benchmark, print the tables, write JSON; returns the results dict.
 
     :param argv: command-line arguments (``None``: ``sys.argv[1:]``).
     """
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=1000, help="steps per timed pass (default 1000)")
+    parser.add_argument("--steps", type=int, default=2000, help="steps per timed pass (default 2000)")
     parser.add_argument("--repeats", type=int, default=5, help="timed passes; the best counts (default 5)")
     parser.add_argument("--systems", nargs="+", choices=sorted(SYSTEMS), default=sorted(SYSTEMS))
     parser.add_argument("--estimators", nargs="+", choices=sorted(ESTIMATORS), default=list(ESTIMATORS))
     parser.add_argument("--n-particles", type=int, default=500, help="PF particles (default: the paper's 500)")
+    parser.add_argument("--vector-sizes", nargs="*", type=int, default=list(VECTOR_SIZES),
+                        help="vector env sizes (default 1 16 256 1024; none: skip the vector section)")
+    parser.add_argument("--vector-steps", type=int, default=300, help="steps per timed vector pass (default 300)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/benchmark.json"))
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.repeats < 1:
-        parser.error("--steps and --repeats must be >= 1")
+    if args.steps < 1 or args.repeats < 1 or args.vector_steps < 1:
+        parser.error("--steps, --vector-steps and --repeats must be >= 1")
 
     results: dict[str, Any] = {
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
             "python": platform.python_version(),
             "numpy": np.__version__,
+            "gymnasium": gym.__version__,
             "threads": {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
         },
+        "baseline": {},
         "systems": {},
+        "vector": {},
     }
+    base_us = time_pendulum_v1(args.steps, args.repeats, args.seed)
+    results["baseline"]["pendulum_v1_step_us"] = base_us
+    print(f"baseline: gym.make('Pendulum-v1').step {base_us:.2f} us (pre-generated actions)")
     for system in args.systems:
         env_id = SYSTEMS[system]
-        env_us = time_env_step(env_id, args.steps, args.repeats, args.seed)
-        us, ys = record_run(env_id, args.steps, args.seed)
+        rec = record_run(env_id, args.steps, args.seed)
+        env_us = time_env_step(env_id, rec["u"], args.repeats, args.seed)
         base = gym.make(env_id).unwrapped
         prior = (base.prior_mean, base.prior_cov)
-        row: dict[str, Any] = {"env_id": env_id, "env_step_us": env_us, "estimators": {}}
-        print(f"\n{system} ({env_id}): env.step {env_us:8.1f} us")
-        print(f"  {'estimator':9s} {'update us':>10s} {'x env.step':>10s} {'wrapped step us':>16s} {'x env.step':>10s}")
+        row: dict[str, Any] = {"env_id": env_id, "env_step_us": env_us,
+                               "env_step_ratio_to_pendulum_v1": env_us / base_us, "estimators": {}}
+        print(f"\n{system} ({env_id}); ratios: x env.step of this env, and x Pendulum-v1's step")
+        print(f"  {'':24s} {'us':>9s} {'x env':>7s} {'x Pv1':>7s}")
+        print(f"  {'env.step (raw)':24s} {env_us:9.2f} {1.0:7.2f} {env_us / base_us:7.2f}")
         for name in args.estimators:
             kwargs = paper_tuning(system, name, n_particles=args.n_particles)
-            upd_us = time_updates(make_estimator(name, base.model, **kwargs), prior, us, ys, args.repeats)
-            wrapped_us = time_env_step(env_id, args.steps, args.repeats, args.seed, estimator=name,
+            upd_us = time_updates(make_estimator(name, base.model, **kwargs), prior, rec["u"], rec["y"], args.repeats)
+            wrapped_us = time_env_step(env_id, rec["u"], args.repeats, args.seed, estimator=name,
                                        estimator_kwargs=kwargs)
             row["estimators"][name] = {
                 "update_us": upd_us,
                 "update_ratio_to_env_step": upd_us / env_us,
                 "wrapped_step_us": wrapped_us,
                 "wrapped_ratio_to_env_step": wrapped_us / env_us,
+                "wrapped_ratio_to_pendulum_v1": wrapped_us / base_us,
             }
-            print(f"  {name:9s} {upd_us:10.1f} {upd_us / env_us:10.2f} {wrapped_us:16.1f} {wrapped_us / env_us:10.2f}")
+            print(f"  {name + ' update':24s} {upd_us:9.2f} {upd_us / env_us:7.2f} {upd_us / base_us:7.2f}")
+            print(f"  {name + ' wrapped step':24s} {wrapped_us:9.2f} {wrapped_us / env_us:7.2f} "
+                  f"{wrapped_us / base_us:7.2f}")
+        agent = SDREAgent.for_env(gym.make(env_id))
+        pred_us = time_predict(agent, rec["obs"], args.repeats)
+        loop_us = time_closed_loop(env_id, args.steps, args.repeats, args.seed)
+        row.update(agent_predict_us=pred_us, agent_ratio_to_pendulum_v1=pred_us / base_us,
+                   closed_loop_us=loop_us, closed_loop_ratio_to_pendulum_v1=loop_us / base_us)
+        print(f"  {'SDREAgent.predict':24s} {pred_us:9.2f} {pred_us / env_us:7.2f} {pred_us / base_us:7.2f}")
+        print(f"  {'closed loop (sdre-kf)':24s} {loop_us:9.2f} {loop_us / env_us:7.2f} {loop_us / base_us:7.2f}")
         results["systems"][system] = row
 
+    if args.vector_sizes:
+        sync = time_sync_pendulum_v1(args.vector_steps, args.repeats, args.seed)
+        results["baseline"]["sync_vector_steps_per_s"] = sync
+        print(f"\nbaseline: SyncVectorEnv(Pendulum-v1, N=16) {sync:,.0f} env-steps/s")
+        print(f"  {'':22s} {'N':>5s} {'raw steps/s':>13s} {'x sync16':>8s} {'sdre-kf+sdre /s':>16s} {'x sync16':>8s}")
+        for system in args.systems:
+            rows = vector_rows(SYSTEMS[system], args.vector_sizes, args.vector_steps, args.repeats, args.seed, sync)
+            results["vector"][system] = rows
+            for r in rows:
+                print(f"  {SYSTEMS[system]:22s} {r['num_envs']:5d} {r['raw_steps_per_s']:13,.0f} "
+                      f"{r['raw_ratio_to_sync16']:8.1f} {r['sdre_kf_sdre_steps_per_s']:16,.0f} "
+                      f"{r['sdre_kf_sdre_ratio_to_sync16']:8.1f}")
+
+    ric = riccati_rows(args.repeats, n=max(20, min(2000, args.steps)))
+    results["riccati"] = ric
+    print("\nRiccati (pendulum SDC pair), us per solve; speed-up against scipy.linalg.solve_continuous_are")
+    print(f"  {'scipy solve_continuous_are':34s} {ric['scipy_care_us']:9.2f} {1.0:7.1f}")
+    for key, label in (("solve_care", "solve_care (closed form)"),
+                       ("solve_care_unvalidated", "solve_care(validate=False)"),
+                       ("companion_care_scalar", "companion_care_scalar"),
+                       ("companion_care_batch", f"companion_care_batch (/{ric['batch_size']})")):
+        us = ric[f"{key}_us"] if key != "companion_care_batch" else ric["companion_care_batch_us_per_state"]
+        print(f"  {label:34s} {us:9.2f} {ric[f'{key}_speedup']:7.1f}")
+    print(f"  max |P - P_scipy| = {ric['max_abs_difference_to_scipy']:.2e}")
+
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.out.exists():  # keep a soak summary written by scripts/soak.py
+        try:
+            previous = json.loads(args.out.read_text())
+        except (OSError, ValueError):
+            previous = {}
+        if "soak" in previous:
+            results["soak"] = previous["soak"]
     args.out.write_text(json.dumps(results, indent=2))
     print(f"\nwrote {args.out}")
     return results

@@ -13,6 +13,13 @@ below), ``results.csv`` (one row per system x filter x state), ``report.md``
 (the tables beside the paper's, standard errors, paired comparisons, compute
 time), and the paper's Figures 1-6 as PNGs.
 
+``--backend batched`` (default) runs each filter's ``--runs`` runs as one batch:
+a native vector env (``rng="per-env"``, copy ``i`` seeded ``seed + i``), the
+batched filter of :mod:`sdre_gym.estimators.batched` and the SDRE agent on the
+whole batch. It gives the sequential path's numbers (``--backend sequential``,
+one single env per run): the same bits for the SDRE-KF, EKF and PF, the UKF to
+~1e-12 (the sequential UKF is filterpy's, the batched one numpy's).
+
 ``results.json``::
 
     results[system][metric][filter] -> [value per state]     system: "pendulum" | "vanderpol"
@@ -21,6 +28,7 @@ time), and the paper's Figures 1-6 as PNGs.
     results[system]["mse_se"|"mae_se"][filter] -> [standard error per state]
     results[system]["paired"][metric]["A vs B"] -> {"diff": [...], "se": [...], "frac_A_better": [...]}
     results[system]["time_per_step_us"][filter] -> mean wall time of one filter update, in microseconds
+                                                   (--backend batched: one batch update / runs)
     results[system]["runs"][filter] -> {"mse": [[per state] per run], "mae": [...], "final_error": [...]}
     results["paper"][system][metric][filter] -> the paper's published values (Tables I-IV; no UKF)
     results["settings"] -> every setting used
@@ -174,6 +182,82 @@ def run_closed_loop(
     return out
 
 
+def run_batched(
+    system: str, filt: str, seed: int, runs: int, steps: int, n_particles: int, record: bool = True,
+    include_initial: bool = True,
+) -> list[dict[str, Any]]:
+    """``runs`` closed-loop runs as one batch: a native vector env and a batched estimator.
+
+    Copy ``i`` is run ``seed + i`` of :func:`run_closed_loop`: the env's ``rng="per-env"``
+    layout seeds copy ``i`` as a single env reset with ``seed + i``, the batched filter
+    seeds its copy as the single wrapper would, and the SDRE agent acts on the whole
+    batch. The results equal the sequential runs bit for bit for the SDRE-KF, the EKF
+    and the PF, and to ~1e-12 for the UKF (numpy's and filterpy's sums differ in order;
+    tests/test_reproduce.py). A copy that terminates stops contributing at that step,
+    as the sequential run stops. ``update_time`` is the batched update's wall time
+    divided by ``runs``.
+
+    :param include_initial: as :func:`run_closed_loop`.
+    :returns: one dict per run with the keys of :func:`run_closed_loop` (trajectories for run 0
+        when ``record``).
+    """
+    from sdre_gym.vector_wrappers import EstimatedVectorObservation
+
+    venv = gym.make_vec(SYSTEMS[system], num_envs=runs, rng="per-env", max_episode_steps=steps)
+    kwargs = paper_tuning(system, filt, n_particles=n_particles)
+    wrapped = EstimatedVectorObservation(venv, filt, estimator_kwargs=kwargs)
+    est = wrapped.estimator
+    clock = [0.0, 0]
+    _timed(est, clock)
+    agent = SDREAgent.for_env(wrapped)
+    model = venv.unwrapped.model
+    obs, info = wrapped.reset(seed=seed)
+    alive = np.ones(runs, dtype=bool)
+    terminated_any = np.zeros(runs, dtype=bool)
+    err0 = info["state"] - obs
+    sq = err0**2 if include_initial else np.zeros_like(err0)
+    ab = np.abs(err0) if include_initial else np.zeros_like(err0)
+    count = np.full(runs, 1.0 if include_initial else 0.0)
+    last_state = info["state"].copy()
+    diag_final = {k: np.array(v, dtype=float) for k, v in est.diagnostics.items()}
+    trace = {"x": [info["state"][0].copy()], "xhat": [obs[0].copy()], "y": [float(info["measurement"][0, 0])]}
+    for _ in range(steps):
+        action, _ = agent.predict(obs)
+        obs, _, terminated, _, info = wrapped.step(action)
+        err = info["state"] - obs
+        sq[alive] += err[alive] ** 2
+        ab[alive] += np.abs(err[alive])
+        count[alive] += 1
+        last_state[alive] = info["state"][alive]
+        for k, v in diag_final.items():
+            v[alive] = est.diagnostics[k][alive]
+        if record and alive[0]:
+            trace["x"].append(info["state"][0].copy())
+            trace["xhat"].append(obs[0].copy())
+            trace["y"].append(float(info["measurement"][0, 0]))
+        ended = alive & terminated
+        terminated_any |= ended
+        alive &= ~ended
+        if not alive.any():
+            break
+    out = []
+    for i in range(runs):
+        r: dict[str, Any] = {
+            "mse": (sq[i] / count[i]).tolist(),
+            "mae": (ab[i] / count[i]).tolist(),
+            "final_error": float(np.linalg.norm(last_state[i] - model.x_target)),
+            "terminated": bool(terminated_any[i]),
+            "update_time": clock[0] / max(clock[1], 1) / runs,
+            "diagnostics": {k: (float(v[i]) if k == "ess" else int(v[i])) for k, v in diag_final.items()},
+        }
+        if record and i == 0:
+            r["t"] = np.arange(len(trace["x"])) * model.dt
+            r["x"], r["xhat"], r["y"] = np.array(trace["x"]), np.array(trace["xhat"]), np.array(trace["y"])
+        out.append(r)
+    venv.close()
+    return out
+
+
 def reference_trajectory(system: str, steps: int) -> np.ndarray:
     """Noise-free, full-state SDRE trajectory ``(steps + 1, n)`` from the paper's initial state."""
     env = gym.make(SYSTEMS[system], max_episode_steps=steps)
@@ -319,6 +403,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="average errors over t = dt..T only (default: t = 0..T, the prior estimate included)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no report on stdout")
+    p.add_argument("--backend", choices=("batched", "sequential"), default="batched",
+                   help="batched: each filter's runs as one vector env + batched filter (default, fast); "
+                        "sequential: one single env per run (the same numbers; the UKF to ~1e-12)")
     args = p.parse_args(argv)
     if args.runs < 1:
         p.error("--runs must be >= 1")
@@ -341,6 +428,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "settings": {
             "runs": args.runs, "duration": args.duration, "dt": dt, "steps": steps,
             "n_particles": args.particles, "seed": args.seed, "filters": list(args.filters),
+            "backend": args.backend,
             "error_samples": "t = dt..T" if args.exclude_initial else "t = 0..T (prior estimate at t = 0 included)",
             "controller": "SDRE on the estimate, model weights (pendulum Q=diag(10,10), R=0.1; "
                           "Van der Pol Q=I, R=0.1)",
@@ -361,11 +449,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         per_filter: dict[str, dict[str, Any]] = {}
         traces[system] = {}
         for filt in args.filters:
-            runs = []
-            for i in range(args.runs):
-                runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles, record=(i == 0),
-                                            include_initial=not args.exclude_initial))
-                progress.update(f"{system} {filt}")
+            if args.backend == "batched":
+                runs = run_batched(system, filt, args.seed, args.runs, steps, args.particles,
+                                   include_initial=not args.exclude_initial)
+                for _ in range(args.runs):
+                    progress.update(f"{system} {filt}")
+            else:
+                runs = []
+                for i in range(args.runs):
+                    runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles,
+                                                record=(i == 0), include_initial=not args.exclude_initial))
+                    progress.update(f"{system} {filt}")
             traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
             diag: dict[str, int] = {}
             for r in runs:

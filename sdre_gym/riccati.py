@@ -54,6 +54,7 @@ __all__ = [
     "care_residual",
     "companion_care",
     "companion_care_scalar",
+    "companion_care_batch",
 ]
 
 _EPS = np.finfo(np.float64).eps
@@ -197,6 +198,85 @@ def companion_care_scalar(
 #: Entries within this of the companion pattern count as it (quadrature-built SDC matrices
 #: give 0.9999999999999999 for the 1); the closed form then errs by about as much, relatively.
 _COMPANION_TOL = 1e-14
+
+
+def companion_care_batch(
+    a: np.ndarray, c: np.ndarray, s: np.ndarray, q11: Any, q12: Any, q22: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`companion_care_scalar` elementwise over arrays, with a mask where the scalar would raise.
+
+    The same floating-point operations in the same order as the scalar twin, so
+    entry ``i`` equals ``companion_care_scalar(a[i], ...)`` bit for bit (the
+    batched estimators and agents rely on it to match their single twins);
+    where the scalar raises :class:`RiccatiError` the mask is ``False`` and the
+    values are unspecified. A branch (``a > 0`` or not, ``c > 0`` or not) is
+    evaluated for all entries only when the entries disagree, and the scalar's
+    tolerance tests run entrywise only when a bound over the batch cannot
+    settle them.
+
+    :param a, c: companion entries, arrays of one shape ``(...)``.
+    :param s: ``b^2 / r >= 0``, same shape. :param q11, q12, q22: weights (floats or arrays).
+    :returns: ``(p1, p2, p3, ok)``; ``ok`` is a boolean array ``(...)``.
+    """
+    p1, p2, p3, ok = _companion_care_batch(a, c, s, q11, q12, q22)
+    return p1, p2, p3, (np.ones(np.shape(p2), dtype=bool) if ok is None else ok)
+
+
+def _companion_care_batch(
+    a: np.ndarray, c: np.ndarray, s: np.ndarray, q11: Any, q12: Any, q22: Any,
+    a_range: tuple[float, float] | None = None, c_range: tuple[float, float] | None = None,
+    need_p1: bool = True,
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`companion_care_batch` with ``ok = None`` meaning "every entry is valid" (no mask built).
+
+    :param a_range, c_range: ``(min, max)`` of ``a`` and ``c`` when the caller has them already.
+    :param need_p1: ``False``: return ``p1 = None`` (SDRE control needs only ``p2``, ``p3``); the
+        scalar's finiteness test on ``p1`` is then settled by bounds on ``p2``, ``p3`` where it can be.
+    """
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        d = np.sqrt(a * a + s * q11)
+        a_min, a_max = (float(a.min()), float(a.max())) if a_range is None else a_range
+        if a_min > 0.0:  # the branches: one side for every entry, or both and a select
+            p2 = (a + d) / s
+        elif not a_max > 0.0:
+            p2 = q11 / (d - a)
+        else:
+            p2 = np.where(a > 0.0, (a + d) / s, q11 / (d - a))
+        r2 = q22 + 2.0 * p2
+        e = np.sqrt(c * c + s * r2)
+        c_min, c_max = (float(c.min()), float(c.max())) if c_range is None else c_range
+        if c_min > 0.0:
+            p3 = (c + e) / s
+        elif not c_max > 0.0:
+            p3 = r2 / (e - c)
+        else:
+            p3 = np.where(c > 0.0, (c + e) / s, r2 / (e - c))
+        # the scalar's tests: d, e > tol = 1e-13 (1 + |a| + |c|); B = 0 with an unstable A; finiteness
+        # of p1 (finite only if p2 and p3 are). Bounds over the batch settle them in the common case:
+        # tol <= 1e-13 (1 + max|a| + max|c|) (rounding is monotone), max|a| = max(-min a, max a).
+        ma, mc = max(-a_min, a_max), max(-c_min, c_max)
+        tol_max = 1e-13 * (1.0 + ma + mc)
+        sure = d.min() > tol_max and e.min() > tol_max and float(s.min()) > 0.0
+        if need_p1:
+            p1 = s * p2 * p3 - a * p3 - c * p2
+            if not (isinstance(q12, float) and q12 == 0.0):  # x - 0.0 is x
+                p1 = p1 - q12
+            if sure and math.isfinite(p1.sum()):
+                return p1, p2, p3, None
+        else:
+            p1 = None
+            # |p1| <= s |p2| |p3| + |a| |p3| + |c| |p2| + |q12|: finite when that bound is
+            m2, m3 = max(-float(p2.min()), float(p2.max())), max(-float(p3.min()), float(p3.max()))
+            ms = float(s.max())
+            bound = ms * m2 * m3 + ma * m3 + mc * m2 + float(np.max(np.abs(q12)))
+            if sure and bound < 1e300:
+                return None, p2, p3, None
+            p1 = s * p2 * p3 - a * p3 - c * p2 - q12
+        tol = 1e-13 * (1.0 + np.abs(a) + np.abs(c))
+        ok = (d > tol) & (e > tol)
+        ok &= ~(((a > 0.0) | (c > 0.0)) & (s <= 0.0))
+        ok &= np.isfinite(p1) & np.isfinite(p2) & np.isfinite(p3)
+    return (p1 if need_p1 else None), p2, p3, ok
 
 
 def _is_companion(A: np.ndarray, B: np.ndarray) -> bool:

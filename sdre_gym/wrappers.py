@@ -132,6 +132,7 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         self._act_low = np.asarray(act_space.low, dtype=np.float64)
         self._act_high = np.asarray(act_space.high, dtype=np.float64)
+        self._act_shape = self._act_low.shape
 
         self._prior_mean = None if prior_mean is None else as_finite_array(prior_mean, "prior_mean", (n,))
         self._prior_cov = None if prior_cov is None else check_covariance(prior_cov, "prior_cov", n)
@@ -166,13 +167,17 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _augment(self, info: dict[str, Any], mean: np.ndarray) -> dict[str, Any]:
         info["estimate_cov"] = self.estimator.cov
-        if "state" in info:
-            info["estimation_error"] = np.asarray(info["state"], dtype=np.float64) - mean
+        state = info.get("state")
+        if state is not None:
+            state = state if type(state) is np.ndarray else np.asarray(state, dtype=np.float64)
+            info["estimation_error"] = state - mean
         return info
 
     def _applied_action(self, action: Any, info: dict[str, Any]) -> np.ndarray:
         applied = info.get("action")
         if applied is not None:
+            if type(applied) is np.ndarray and applied.dtype == np.float64 and applied.shape == self._act_shape:
+                return applied
             return np.asarray(applied, dtype=np.float64).reshape(self._act_low.shape)
         a = np.asarray(action, dtype=np.float64).reshape(self._act_low.shape)
         return np.minimum(np.maximum(a, self._act_low), self._act_high)
@@ -195,8 +200,9 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         """Step the env, then update the estimator with the applied action and the new measurement."""
         y, reward, terminated, truncated, info = self.env.step(action)
-        mean = self.estimator.update(self._applied_action(action, info), y)
-        return self._observation(), reward, terminated, truncated, self._augment(dict(info), mean)
+        mean = self.estimator.update(self._applied_action(action, info), y)  # a fresh copy of the estimate
+        obs = self._observation() if self.include_covariance else mean
+        return obs, reward, terminated, truncated, self._augment(dict(info), mean)
 
 
 def make_estimated_env(

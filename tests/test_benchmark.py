@@ -14,7 +14,8 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     out = tmp_path / "sub" / "bench.json"
-    results = module.main(["--steps", "5", "--repeats", "1", "--n-particles", "20", "--out", str(out)])
+    results = module.main(["--steps", "5", "--repeats", "1", "--n-particles", "20", "--vector-sizes", "1", "4",
+                           "--vector-steps", "3", "--out", str(out)])
     on_disk = json.loads(out.read_text())
     assert on_disk == json.loads(json.dumps(results))
     assert set(on_disk["systems"]) == {"pendulum", "vanderpol"}
@@ -25,3 +26,23 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
             assert est["update_us"] > 0 and est["wrapped_step_us"] > 0
             assert abs(est["update_ratio_to_env_step"] - est["update_us"] / row["env_step_us"]) < 1e-9
     assert on_disk["machine"]["threads"]["OMP_NUM_THREADS"] == "1"
+    base = on_disk["baseline"]
+    assert base["pendulum_v1_step_us"] > 0 and base["sync_vector_steps_per_s"] > 0
+    for row in on_disk["systems"].values():
+        assert abs(row["env_step_ratio_to_pendulum_v1"] - row["env_step_us"] / base["pendulum_v1_step_us"]) < 1e-9
+        assert row["agent_predict_us"] > 0 and row["closed_loop_us"] > 0
+        assert abs(row["closed_loop_ratio_to_pendulum_v1"] - row["closed_loop_us"] / base["pendulum_v1_step_us"]) < 1e-9
+    for rows in on_disk["vector"].values():
+        assert [r["num_envs"] for r in rows] == [1, 4]
+        for r in rows:
+            assert r["raw_steps_per_s"] > 0 and r["sdre_kf_sdre_steps_per_s"] > 0
+            ratio = r["sdre_kf_sdre_steps_per_s"] / base["sync_vector_steps_per_s"]
+            assert abs(r["sdre_kf_sdre_ratio_to_sync16"] - ratio) < 1e-9
+    ric = on_disk["riccati"]
+    assert ric["scipy_care_us"] > 0 and ric["max_abs_difference_to_scipy"] < 1e-6
+    # a soak summary already in the file survives a new benchmark run
+    on_disk["soak"] = {"summary": "x"}
+    out.write_text(json.dumps(on_disk))
+    module.main(["--steps", "3", "--repeats", "1", "--n-particles", "10", "--systems", "pendulum",
+                 "--estimators", "sdre-kf", "--vector-sizes", "--out", str(out)])
+    assert json.loads(out.read_text())["soak"] == {"summary": "x"}

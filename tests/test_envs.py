@@ -515,3 +515,35 @@ def test_make_in_fresh_interpreter_and_cheap_import() -> None:
     )
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "ok"
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_plain_float_step_equals_the_array_step(env_id: str) -> None:
+    """The plain-float step of the 2-state models gives the array step's results bit for bit, info included,
+    and a subclass overriding h without its float twin takes the array path."""
+    actions = np.stack([0.8 * np.sin(0.07 * np.arange(200))], axis=1)
+    kwargs = dict(process_cov=[[0.02, 0.01], [0.01, 0.03]])
+    fast, slow = make(env_id, **kwargs), make(env_id, **kwargs)
+    assert fast._fast2
+    slow._fast2 = False
+    for env in (fast, slow):
+        env.reset(seed=9)
+    for a in actions:
+        out_f, out_s = fast.step(a), slow.step(a)
+        np.testing.assert_array_equal(out_f[0], out_s[0])
+        assert out_f[1:4] == out_s[1:4]
+        for key in ("state", "action", "measurement"):
+            np.testing.assert_array_equal(out_f[4][key], out_s[4][key])
+        assert out_f[4]["t"] == out_s[4]["t"] and out_f[4]["termination_reason"] == out_s[4]["termination_reason"]
+
+    model_cls = type(fast.model)
+
+    class Shifted(model_cls):  # h changed, h_scalar not: the float twin must not be trusted
+        def h(self, x):
+            return np.asarray(x, dtype=np.float64)[..., :1] + 1.0
+
+    env = SDREEnv(Shifted(), initial_state=fast.initial_state)
+    assert not env._fast2
+    obs, _ = env.reset(seed=0, options={"initial_state": fast.initial_state})
+    obs, *_ = env.step(np.zeros(1))
+    assert abs(obs[0] - env.state[0] - 1.0) < 0.5  # the measurement went through the overridden h (+1)

@@ -201,3 +201,30 @@ def test_companion_coefficients_match_the_matrices(cls):
     np.testing.assert_allclose(np.stack([a, c, b]), np.stack([A[:, 1, 0], A[:, 1, 1], B[:, 1, 0]]), rtol=1e-15)
     for i in range(50):
         np.testing.assert_allclose(m.companion_coeffs_scalar(*x[i]), (a[i], c[i], b[i]), rtol=1e-14)
+
+
+def test_fast_twins_are_trusted_only_where_they_mirror_the_array_methods():
+    from sdre_gym.models.base import companion_functions, scalar_twin
+
+    m = PendulumModel()
+    assert scalar_twin(m, "f_scalar", "f") is not None and scalar_twin(m, "h_columns", "h") is not None
+    x = np.array([[np.pi + 0.3, 0.2], [np.pi - 1.0, -0.5], [np.pi, 0.0]])
+    coeffs, coeffs_scalar, output, output_scalar = companion_functions(m)
+    for i, xi in enumerate(x):  # the float twins equal the array methods bit for bit
+        assert coeffs_scalar(*xi) == tuple(float(v[i]) for v in coeffs(x))
+        assert output_scalar(*xi) == float(output(x)[i]) == 1.0
+        f0, f1 = m.f_columns(x[:, 0], x[:, 1], 0.3)
+        assert m.f_scalar(*xi, 0.3) == (f0[i], f1[i]) == tuple(m.f(xi, np.array([0.3])))
+
+    class Stiffer(PendulumModel):  # a new A without new companion twins: theirs would be stale
+        def A(self, x):
+            out = super().A(x)
+            out[..., 1, 0] *= 2.0
+            return out
+
+    s = Stiffer()
+    assert scalar_twin(s, "companion_coeffs_scalar", "A", "B", "companion_coeffs") is None
+    coeffs, coeffs_scalar, _, _ = companion_functions(s)
+    np.testing.assert_allclose(coeffs(x)[0], s.A(x)[:, 1, 0])
+    assert coeffs_scalar(*x[0])[0] == pytest.approx(2.0 * m.companion_coeffs_scalar(*x[0])[0])
+    assert scalar_twin(s, "f_scalar", "f") is not None  # f untouched: its twin still holds

@@ -80,3 +80,28 @@ def test_bad_arguments_are_rejected():
         repro.parse_args(["--runs", "0"])
     with pytest.raises(SystemExit):
         repro.parse_args(["--duration", "-1"])
+
+
+def test_batched_backend_gives_the_sequential_numbers(small_run, tmp_path):
+    """The default batched backend equals the sequential one: bit for bit for the SDRE-KF, EKF and PF
+    (with the env's per-env RNG layout, each batched copy is the sequential run), the UKF to ~1e-12
+    (numpy against filterpy). The traces behind the figures agree too."""
+    repro, batched, _ = small_run
+    sequential = repro.main(["--runs", "3", "--duration", "2", "--particles", "200", "--out", str(tmp_path),
+                             "--quiet", "--no-figures", "--backend", "sequential"])
+    assert batched["settings"]["backend"] == "batched" and sequential["settings"]["backend"] == "sequential"
+    for system in ("pendulum", "vanderpol"):
+        for filt in ("sdre-kf", "ekf", "pf", "ukf"):
+            a, b = batched[system]["runs"][filt], sequential[system]["runs"][filt]
+            for key in ("mse", "mae", "final_error"):
+                if filt == "ukf":
+                    np.testing.assert_allclose(a[key], b[key], rtol=1e-9, atol=1e-15)
+                else:
+                    assert a[key] == b[key], (system, filt, key)
+            assert batched[system]["diagnostics"][filt] == sequential[system]["diagnostics"][filt]
+            assert batched[system]["terminated"][filt] == sequential[system]["terminated"][filt]
+    for system in ("pendulum", "vanderpol"):
+        run = repro.run_batched(system, "sdre-kf", 0, 2, 50, 100)[0]
+        ref = repro.run_closed_loop(system, "sdre-kf", 0, 50, 100, record=True)
+        for key in ("x", "xhat", "y"):
+            np.testing.assert_array_equal(run[key], ref[key])

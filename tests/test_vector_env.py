@@ -131,3 +131,42 @@ def test_kwargs_reach_the_model_and_bad_input_is_named():
         venv.step(np.array([[np.nan], [0.0]]))
     with pytest.raises(ValueError, match="rng"):
         gym.make_vec("SDREPendulum-v0", num_envs=2, rng="global")
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_column_fast_path_equals_the_general_path_and_the_single_env(env_id):
+    """The (N,) column step and the (N, n) batched-flow step agree bit for bit, with correlated
+    process noise and a randomised initial state (the written-out noise products), and each copy
+    still equals the single env."""
+    kwargs = dict(process_cov=[[0.02, 0.01], [0.01, 0.03]], initial_state_cov=[[0.04, 0.01], [0.01, 0.02]])
+    N, T, horizon = 3, 120, 50
+    actions = np.random.default_rng(5).uniform(-2, 2, (T, N, 1))
+    runs = []
+    for fast in (True, False):
+        venv = gym.make_vec(env_id, num_envs=N, rng="per-env", max_episode_steps=horizon, **kwargs)
+        assert venv.unwrapped._fast
+        venv.unwrapped._fast = fast
+        obs, info = venv.reset(seed=3)
+        out = [(obs, info["state"], np.zeros(N))]
+        for a in actions:
+            obs, r, _, _, info = venv.step(a)
+            out.append((obs, info["state"], r))
+        runs.append(out)
+    for (o1, x1, r1), (o2, x2, r2) in zip(*runs, strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(x1, x2)
+        np.testing.assert_array_equal(r1, r2)
+    for i in range(N):
+        env = gym.make(env_id, max_episode_steps=horizon, **kwargs)
+        obs, info = env.reset(seed=3 + i)
+        np.testing.assert_array_equal(runs[0][0][1][i], info["state"])
+        done = False
+        for t, a in enumerate(actions):
+            if done:
+                obs, info = env.reset()
+                done = False
+            else:
+                obs, _, te, tr, info = env.step(a[i])
+                done = te or tr
+            np.testing.assert_array_equal(runs[0][t + 1][0][i], obs)
+            np.testing.assert_array_equal(runs[0][t + 1][1][i], info["state"])

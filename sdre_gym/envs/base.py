@@ -109,6 +109,13 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
 
     Subclasses set ``default_initial_state`` and may override :meth:`_draw`
     (the picture) and :meth:`_observation_bounds`.
+
+    **Speed.** For 2-state, 1-input, 1-output models with trusted plain-float
+    twins (``f_scalar``, ``h_scalar``; see :func:`~sdre_gym.models.base.scalar_twin`)
+    and the default integrator, flow and safe region, :meth:`step` runs in Python
+    floats (about 5 us here, half of ``Pendulum-v1``'s step), with the same
+    floating-point operations as the column fast path of
+    :class:`~sdre_gym.envs.vector.SDREVectorEnv`, so the two agree bit for bit.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
@@ -329,7 +336,14 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
                 x_fixed = self._check_state(options["initial_state"], "initial_state")
         n = self._n
         xi = self.np_random.standard_normal(self._n_noise)
-        x0 = x_fixed if x_fixed is not None else self.initial_state + self._x0_factor.dot(xi[:n])
+        if x_fixed is not None:
+            x0 = x_fixed
+        elif n == 2:  # the products written out, in the operation order of the vector env
+            f = self._x0_factor
+            z0, z1 = float(xi[0]), float(xi[1])
+            x0 = self.initial_state + np.array((f[0, 0] * z0 + f[0, 1] * z1, f[1, 0] * z0 + f[1, 1] * z1))
+        else:
+            x0 = self.initial_state + self._x0_factor.dot(xi[:n])
         y = self._clip_obs(self.model.h(x0) + self._v_factor.dot(xi[n:]))
         self.state = x0
         if self._prior_follows_initial:
@@ -478,15 +492,14 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         if not olo <= y0 <= ohi:
             y0 = min(max(y0, olo), ohi)
         self.state = np.array((n0, n1))
-        u = np.array((a0,))
-        self._last_u = u
+        u = self._last_u = np.array((a0,))
         if self._trail is not None:
             self._trail.append((n0, n1))
             if self.render_mode == "human":
                 self.render()
         info = {
             "state": np.array((n0, n1)),
-            "action": np.array((a0,)),
+            "action": u,  # fresh every step; the env never reads it back
             "measurement": np.array((y0,)),
             "t": self._k * self.dt,
             "termination_reason": reason,

@@ -5,6 +5,11 @@ Every estimator is an :class:`Estimator`: ``reset(mean, cov, seed=None)``, then
 over the interval, ``y`` the measurement at its end), with ``mean``, ``cov``
 and ``diagnostics``. Build one by name with :func:`make_estimator`.
 
+Batched twins that run one filter per copy of a vector env, over a leading env
+axis, are in :mod:`sdre_gym.estimators.batched` (``make_batched_estimator``);
+:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` runs them beside
+the native vector envs.
+
 Noise parameters
 ----------------
 Every filter takes ``process_cov`` (its ``Q``) and ``meas_cov`` (its ``R``,

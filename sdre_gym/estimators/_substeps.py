@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-__all__ = ["check_substep_options", "next_step"]
+import numpy as np
+
+__all__ = ["check_substep_options", "next_step", "next_step_batch"]
 
 
 def check_substep_options(substeps: Any, max_step: Any, max_substeps: Any) -> tuple[int | None, float, int]:
@@ -50,3 +52,23 @@ def next_step(t_left: float, dt: float, rho: float, max_step: float, max_substep
     if h >= t_left - 1e-9 * dt:
         return t_left
     return h
+
+
+def next_step_batch(t_left: Any, dt: float, rho: np.ndarray, max_step: float, max_substeps: int) -> Any:
+    """:func:`next_step` elementwise: the same operations, so entry ``i`` equals the scalar's bit for bit.
+
+    :param t_left: time left, s: a float (the first sub-step of every copy) or an array like ``rho``.
+    :param rho: rate bounds ``(k,)``, 1/s.
+    :returns: the sub-steps ``(k,)`` (a float ``t_left`` when every copy finishes in this one).
+    """
+    floor = dt / max_substeps
+    if (rho > 0.0).all() and np.isfinite(rho).all():  # the common case: two ufuncs and a comparison
+        h = np.maximum(max_step / rho, floor)
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = np.where(rho > 0.0, np.maximum(max_step / rho, floor), t_left)
+        h = np.where(np.isfinite(rho), h, floor)
+    full = h >= t_left - 1e-9 * dt
+    if full.all():
+        return t_left
+    return np.where(full, t_left, h)

@@ -44,11 +44,17 @@ SeedLike = int | np.random.SeedSequence | np.random.Generator | None
 _NAN_POLICIES = ("skip", "raise")
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _all_finite(a: np.ndarray) -> bool:
     """``np.isfinite(a).all()``, without numpy's per-call overhead for the small vectors of a step."""
-    if a.size <= 16:
+    size = a.size
+    if size <= 16:
+        if size == 1:
+            return math.isfinite(a.item())
         # a sum of finite floats is finite unless it overflows; NaN and inf propagate
-        return math.isfinite(sum(a.ravel().tolist())) or bool(np.isfinite(a).all())
+        return math.isfinite(sum(a.tolist() if a.ndim == 1 else a.ravel().tolist())) or bool(np.isfinite(a).all())
     return bool(np.isfinite(a).all())
 
 
@@ -78,6 +84,7 @@ class Estimator(ABC):
         self.nan_policy = nan_policy
         self.n_state, self.n_action, self.n_obs = model.n_state, model.n_action, model.n_obs
         self.dt = float(model.dt)
+        self._u_shape, self._y_shape = (self.n_action,), (self.n_obs,)
         self._x: np.ndarray | None = None
         self._P: np.ndarray | None = None
         self.diagnostics: dict[str, Any] = self._new_diagnostics()
@@ -116,8 +123,12 @@ class Estimator(ABC):
         """
         if self._x is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) before update(u, y)")
-        u = self._check_action(u)
-        y = self._check_measurement(y)
+        # common case first: float64 arrays of the right shape with finite entries (a few attribute
+        # reads); anything else goes through the full checks and their error messages
+        if not (type(u) is np.ndarray and u.dtype is _F64 and u.shape == self._u_shape and _all_finite(u)):
+            u = self._check_action(u)
+        if not (type(y) is np.ndarray and y.dtype is _F64 and y.shape == self._y_shape and _all_finite(y)):
+            y = self._check_measurement(y)
         diag = self.diagnostics
         diag["steps"] += 1
         if y is None:

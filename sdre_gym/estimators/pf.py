@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.models.base import SDCModel
+from sdre_gym.models.base import SDCModel, scalar_twin
 
 __all__ = [
     "ParticleFilter",
@@ -126,6 +126,17 @@ class ParticleFilter(Estimator):
     :class:`numpy.random.Generator`, so the same seed gives the same estimate
     bit for bit, and the global numpy RNG is never touched.
 
+    **Layout and speed.** The particles are kept as contiguous columns ``(n, N)``;
+    for 2-state, 1-input models with a column twin (``f_columns``: both paper
+    systems) the RK4 flow runs on the columns directly. Per step the filter draws
+    ``standard_normal((n, N))`` and, when it resamples, one uniform. The step is
+    the one-copy case of :meth:`_step_batch`, the kernel of
+    :class:`~sdre_gym.estimators.batched.BatchedParticleFilter` (the same
+    floating-point operations, so a batched copy equals this filter bit for bit).
+    About 70-80 us per update with 500 particles here, of which ~11 us are the
+    1000 normal draws and ~30 us the RK4 flow (4 ``sin`` of 500 and ~40 small
+    array operations): numpy's per-call cost, not the arithmetic, dominates.
+
     **Degenerate steps.** When every likelihood vanishes (all log-likelihoods
     ``-inf``) or the best particle is absurdly unlikely (max log-likelihood
     below ``min_log_likelihood``, default -500: a residual above ~31.6
@@ -142,13 +153,16 @@ class ParticleFilter(Estimator):
     ``ess`` (effective sample size of the last step, not a counter).
 
     **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
-    paper's tuning and prior, 500 particles, 10 s, seeds 0-19;
-    measurement-noise variance 0.01): MSE of the measured state 0.00061
-    (pendulum) / 0.0011 (Van der Pol), 0.00052 / 0.00039 after the first 2 s.
-    Time-averaged NEES, mean over seeds [range]: 0.25 [0.17, 0.36]
-    (pendulum), 1.1 [0.18, 3.6] (Van der Pol: a few seeds impoverish during
-    the transient and recover by t = 3 s; 2000 particles cut the settled MSE
-    4x).
+    paper's tuning and prior, 500 particles, the default ``resample_threshold =
+    0.5``, 10 s, seeds 0-19; measurement-noise variance 0.01): MSE of the
+    measured state 0.00058 (pendulum) / 0.0011 (Van der Pol), 0.00048 / 0.00036
+    after the first 2 s. Time-averaged NEES, mean over seeds [range]: 0.24
+    [0.17, 0.35] (pendulum), 1.1 [0.17, 4.7] (Van der Pol: a few seeds
+    impoverish during the transient and recover by t = 3 s; 2000 particles cut
+    the settled MSE 4x). It resamples on 2-3% of the steps. Resampling at every
+    step (``resample_threshold=1``, the paper's list) gave the same accuracy
+    (settled pendulum MSE 0.00048 over 260 seeds either way) but one lost track
+    in 260 pendulum runs against none with 0.5; it also costs ~8 us per step.
 
     **Fragility with the matched noise, and the default.** With the matched,
     tiny process noise (``process_inflation=1``) the per-step spread ``dt sqrt(Sigma_w)`` is 0.001: it cannot
@@ -172,8 +186,8 @@ class ParticleFilter(Estimator):
     :param process_inflation: factor on the model's process noise when
         ``process_cov`` is not given, in ``[1, inf)`` (default 10, see above).
     :param resample_threshold: resample when the effective sample size is
-        below ``resample_threshold * N``; ``1.0`` (default, as the paper) means
-        every step, ``0.0`` never.
+        below ``resample_threshold * N`` (default 0.5, see "Measured"); ``1.0``
+        means every step (the paper's list), ``0.0`` never.
     :param seed: seed of the filter's generator (int, SeedSequence, Generator or None).
     :param min_log_likelihood: degeneracy threshold on the largest
         log-likelihood (``-1/2`` squared Mahalanobis distance), in ``[-inf, 0)``;
@@ -190,7 +204,7 @@ class ParticleFilter(Estimator):
         n_particles: int = 500,
         process_cov: Any = None,
         meas_cov: Any = None,
-        resample_threshold: float = 1.0,
+        resample_threshold: float = 0.5,
         seed: SeedLike = None,
         *,
         process_inflation: float = 10.0,
@@ -219,15 +233,21 @@ class ParticleFilter(Estimator):
         self.min_log_likelihood = mll
         Qd = self.process_cov * self.dt**2
         off_diag = Qd - np.diag(np.diag(Qd))
-        # diagonal noise: scale standard normals per column (cheaper than a matrix product)
+        # diagonal noise: scale standard normals per state (cheaper than a matrix product)
         self._noise_std = self.dt * np.sqrt(np.diag(self.process_cov)) if not off_diag.any() else None
         self._noise_factor = psd_sqrt(Qd)
         self._R_inv_factor = np.linalg.inv(np.linalg.cholesky(self.meas_cov))
         self._rng = np.random.default_rng(seed)
-        self._particles: np.ndarray | None = None
+        P = self.n_particles
+        self._uniform_log_w = np.full(P, -np.log(P))
+        self._uniform_w = np.full(P, 1.0 / P)
+        # the propagation on contiguous columns (2-state, 1-input models with a trusted column twin)
+        fcol = scalar_twin(model, "f_columns", "f")
+        self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1
+                              and type(model).flow is SDCModel.flow) else None
+        self._hcol = scalar_twin(model, "h_columns", "h") if p == 1 else None
+        self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
         self._log_w: np.ndarray | None = None
-        self._uniform_log_w = np.full(self.n_particles, -np.log(self.n_particles))
-        self._uniform_w = np.full(self.n_particles, 1.0 / self.n_particles)
         self._w: np.ndarray | None = None
 
     def _new_diagnostics(self) -> dict[str, Any]:
@@ -238,9 +258,9 @@ class ParticleFilter(Estimator):
     @property
     def particles(self) -> np.ndarray:
         """The current particles ``(N, n)`` (a copy; after the last resampling)."""
-        if self._particles is None:
+        if self._X2 is None:
             raise RuntimeError("call reset(mean, cov) first")
-        return self._particles.copy()
+        return self._X2.T.copy()
 
     @property
     def weights(self) -> np.ndarray:
@@ -249,60 +269,226 @@ class ParticleFilter(Estimator):
             raise RuntimeError("call reset(mean, cov) first")
         return self._w.copy()
 
+    def _initial_particles(self, rng: np.random.Generator, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """Particles ``(n, N)`` (contiguous) drawn from the prior ``N(mean, cov)`` with ``rng`` (the reset draw)."""
+        z = rng.standard_normal((self.n_particles, self.n_state))
+        return np.ascontiguousarray((mean + z @ psd_sqrt(cov).T).T)
+
     def _reset(self, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        z = self._rng.standard_normal((self.n_particles, self.n_state))
-        self._particles = mean + z @ psd_sqrt(cov).T
+        self._X2 = self._initial_particles(self._rng, mean, cov)
         self._log_w, self._w = self._uniform_log_w, self._uniform_w
-        self._x, self._P = weighted_moments(self._particles, self._w)
-
-    def _draw_noise(self) -> np.ndarray:
-        z = self._rng.standard_normal((self.n_particles, self.n_state))
-        if self._noise_std is not None:
-            return z * self._noise_std
-        return z @ self._noise_factor.T
+        m, C, _ = self._moments(self._X2[None], self._w[None])
+        self._x, self._P = m[0], C[0]
 
     def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
+        # one copy of _step_batch in 1-D arrays and Python scalars: the same floating-point operations
+        # (so the batched filter matches it bit for bit) without the per-copy mask bookkeeping
         diag = self.diagnostics
-        X = pf_predict(self.model, self._particles, u, self._draw_noise())
+        n, N = self.n_state, self.n_particles
+        X = self._X2
+        Z = self._rng.standard_normal((n, N))
+        self._scale_noise(Z[None])
+        if self._fcol is not None:
+            k = self.model.substeps
+            x0, x1 = SDCModel._rk4_columns(self._fcol, X[0], X[1], u.item(0), self.model.dt / k, k)
+            X = np.empty((n, N))
+            np.add(x0, Z[0], out=X[0])
+            np.add(x1, Z[1], out=X[1])
+        else:
+            X = np.ascontiguousarray((self.model.flow(X.T, u) + Z.T).T)
         prior_log_w = log_w = self._log_w
         bad = None
+        n_bad = 0
         if not math.isfinite(X.sum()):  # cheap test; find the culprits only when needed
-            bad = ~np.isfinite(X).all(axis=1)
+            bad = ~np.isfinite(X).all(axis=0)
             n_bad = int(bad.sum())
-            if n_bad == self.n_particles:
+            if n_bad == N:
                 raise FloatingPointError("ParticleFilter: every particle became non-finite in the prediction")
             if n_bad:
                 diag["nonfinite_particles"] += n_bad
-                X[bad] = 0.0
+                X[:, bad] = 0.0
                 log_w = log_w.copy()
                 log_w[bad] = -np.inf
             else:  # the sum overflowed, no particle is bad
                 bad = None
         if y is not None:
-            ll = pf_log_likelihood(y - self.model.h(X), self._R_inv_factor)
+            ll = self._log_likelihood(X[None], y[None])[0]
             if bad is not None:
                 ll[bad] = -np.inf
-            if math.isnan(ll.max()):
+            ll_max = ll.max()
+            if math.isnan(ll_max):
                 ll[np.isnan(ll)] = -np.inf
+                ll_max = ll.max()
             candidate = log_w + ll
             # every likelihood vanishes, or the best particle is absurdly unlikely: skip the correction
-            if ll.max() >= self.min_log_likelihood and candidate.max() > -np.inf:
+            if ll_max >= self.min_log_likelihood and candidate.max() > -np.inf:
                 log_w = candidate
             else:
                 diag["degenerate_steps"] += 1
         if log_w is prior_log_w:  # no correction and no dead particle: the weights are unchanged
             w = self._w
         else:
-            log_w, w = normalise_log_weights(log_w)
-        self._x, self._P = weighted_moments(X, w)
-        ess = 1.0 / float(w @ w)
-        diag["ess"] = ess
+            lw = log_w[None]
+            mx = lw.max(axis=1, keepdims=True)
+            wn = np.exp(lw - mx)
+            total = wn.sum(axis=1, keepdims=True)
+            wn /= total
+            log_w, w = (lw - (mx + np.log(total)))[0], wn[0]
+        mean, cov, ess = self._moments(X[None], w[None])
+        self._x, self._P = mean[0], cov[0]
+        ess_f = float(ess[0])
+        diag["ess"] = ess_f
         if log_w is not prior_log_w and (
-            bad is not None or self.resample_threshold >= 1.0 or ess < self.resample_threshold * self.n_particles
+            n_bad or self.resample_threshold >= 1.0 or ess_f < self.resample_threshold * N
         ):
-            X = X.take(systematic_resample_indices(w, self._rng.random()), axis=0)
+            X = X[:, systematic_resample_indices(w, self._rng.random())]
             log_w, w = self._uniform_log_w, self._uniform_w
             diag["resampling_steps"] += 1
-        self._particles, self._log_w, self._w = X, log_w, w
+        self._X2, self._log_w, self._w = X, log_w, w
+
+    # ------------------------------------------------------------ the batch kernel
+    def _scale_noise(self, Z: np.ndarray) -> None:
+        """Standard normals ``Z (E, n, N)`` -> per-step process increments ``dt w``, in place."""
+        if self._noise_std is not None:
+            for j in range(Z.shape[1]):
+                Z[:, j] *= self._noise_std[j]
+        elif Z.shape[1] == 2:
+            F = self._noise_factor
+            z0, z1 = Z[:, 0].copy(), Z[:, 1].copy()
+            Z[:, 0] = F[0, 0] * z0 + F[0, 1] * z1
+            Z[:, 1] = F[1, 0] * z0 + F[1, 1] * z1
+        else:
+            Z[:] = np.einsum("ij,ejk->eik", self._noise_factor, Z)
+
+    def _log_likelihood(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Update step: ``log p(y | x_i^-) = -1/2 |y - h(x_i^-)|^2_{R^-1}`` for particles ``X (E, n, N)``,
+        measurements ``y (E, p)``; ``(E, N)`` (NaN where a residual is NaN)."""
+        if self._hcol is not None:
+            z = (y[:, :1] - self._hcol(X[:, 0], X[:, 1])) * self._R_inv_factor[0, 0]
+            return -0.5 * (z * z)
+        r = y[:, None, :] - np.asarray(self.model.h(X.transpose(0, 2, 1)))
+        if r.shape[2] == 1:
+            z = r[:, :, 0] * self._R_inv_factor[0, 0]
+            return -0.5 * (z * z)
+        zz = r @ self._R_inv_factor.T
+        return -0.5 * np.einsum("eij,eij->ei", zz, zz)
+
+    def _moments(self, X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Estimation step over copies: weighted means ``(E, n)``, covariances ``(E, n, n)`` and ESS ``(E,)``.
+
+        One stacked matrix product per quantity (numpy calls BLAS per copy with the
+        same shapes, so a copy's result does not depend on how many are stacked).
+        """
+        wc = w[:, :, None]
+        mean = (X @ wc)[:, :, 0]
+        d = X - mean[:, :, None]
+        cov = (d * w[:, None, :]) @ d.transpose(0, 2, 1)
+        ess = 1.0 / (w[:, None, :] @ wc)[:, 0, 0]
+        return mean, cov, ess
+
+    def _step_batch(
+        self,
+        X: np.ndarray,
+        log_w: np.ndarray,
+        w: np.ndarray,
+        u: np.ndarray,
+        y: np.ndarray,
+        has_y: np.ndarray,
+        Z: np.ndarray,
+        uniforms: Any,
+    ) -> dict[str, np.ndarray]:
+        """One filter step for ``E`` independent copies, in place: paper eqs. (12)-(13).
+
+        :param X: particles ``(E, n, N)``, updated in place (prediction, then resampling).
+        :param log_w: normalised log-weights ``(E, N)``, updated in place.
+        :param w: weights ``(E, N)``, updated in place.
+        :param u: actions ``(E, m)``. :param y: measurements ``(E, p)`` (rows without one: ignored).
+        :param has_y: ``(E,)``: the copy has a measurement this step.
+        :param Z: standard normals ``(E, n, N)`` for the process noise (scaled in place).
+        :param uniforms: ``uniforms(rows) -> (len(rows),)`` uniforms in [0, 1) for the systematic
+            resampling of those copies, drawn after the noise (the single filter's stream order).
+        :returns: per-copy ``mean (E, n)``, ``cov (E, n, n)``, ``ess (E,)`` and the counter
+            increments ``degenerate_steps``, ``resampling_steps``, ``nonfinite_particles`` ``(E,)``.
+        :raises FloatingPointError: when every particle of a copy became non-finite.
+        """
+        E, n, N = X.shape
+        # prediction, eq. (13): x_i^- = Phi_dt(x_i^+, u) + dt w_i
+        self._scale_noise(Z)
+        if self._fcol is not None:
+            model = self.model
+            k = model.substeps
+            x0, x1 = SDCModel._rk4_columns(self._fcol, X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
+            np.add(x0, Z[:, 0], out=X[:, 0])
+            np.add(x1, Z[:, 1], out=X[:, 1])
+        else:
+            flowed = self.model.flow(X.transpose(0, 2, 1), u[:, None, :]) + Z.transpose(0, 2, 1)
+            X[:] = flowed.transpose(0, 2, 1)
+        changed = np.zeros(E, dtype=bool)
+        n_bad = np.zeros(E, dtype=np.int64)
+        bad = None
+        if not math.isfinite(X.sum()):  # cheap test; find the culprits only when needed
+            bad = ~np.isfinite(X).all(axis=1)
+            n_bad = bad.sum(axis=1)
+            if (n_bad == N).any():
+                raise FloatingPointError(
+                    f"ParticleFilter: every particle became non-finite in the prediction "
+                    f"(copies {np.flatnonzero(n_bad == N).tolist()[:10]})"
+                )
+            if n_bad.any():
+                X.transpose(0, 2, 1)[bad] = 0.0
+                log_w[bad] = -np.inf
+                changed = n_bad > 0
+            else:  # the sum overflowed, no particle is bad
+                bad = None
+        # update: log q_i = -1/2 |y - h(x_i^-)|^2_{R^-1}
+        degenerate = np.zeros(E, dtype=bool)
+        corrected = np.zeros(E, dtype=bool)
+        if has_y.any():
+            ll = self._log_likelihood(X, y)
+            if bad is not None:
+                ll[bad] = -np.inf
+            ll_max = ll.max(axis=1)
+            if math.isnan(ll_max.sum()):
+                ll[np.isnan(ll)] = -np.inf
+                ll_max = ll.max(axis=1)
+            candidate = log_w + ll
+            # every likelihood vanishes, or the best particle is absurdly unlikely: skip the correction
+            corrected = has_y & (ll_max >= self.min_log_likelihood) & (candidate.max(axis=1) > -np.inf)
+            degenerate = has_y & ~corrected
+            if corrected.all():
+                log_w[:] = candidate
+            elif corrected.any():
+                log_w[corrected] = candidate[corrected]
+            changed = changed | corrected
+        # normalisation in log space, for the copies whose weights changed
+        if changed.any():
+            rows = slice(None) if changed.all() else changed
+            lw = log_w[rows]
+            mx = lw.max(axis=1, keepdims=True)
+            wn = np.exp(lw - mx)
+            total = wn.sum(axis=1, keepdims=True)
+            wn /= total
+            log_w[rows] = lw - (mx + np.log(total))
+            w[rows] = wn
+        # estimation: weighted moments before resampling
+        mean, cov, ess = self._moments(X, w)
+        # systematic resampling
+        thr = self.resample_threshold
+        if thr >= 1.0:
+            resample = changed
+        else:
+            resample = changed & ((n_bad > 0) | (ess < thr * N))
+        if resample.any():
+            rows_idx = np.flatnonzero(resample)
+            for r, u0 in zip(rows_idx.tolist(), uniforms(rows_idx).tolist(), strict=True):
+                take = systematic_resample_indices(w[r], u0)
+                X[r] = X[r][:, take]
+            log_w[rows_idx] = self._uniform_log_w
+            w[rows_idx] = self._uniform_w
+        return {
+            "mean": mean, "cov": cov, "ess": ess,
+            "degenerate_steps": degenerate.astype(np.int64), "resampling_steps": resample.astype(np.int64),
+            "nonfinite_particles": n_bad,
+        }

@@ -29,7 +29,7 @@ import numpy as np
 from sdre_gym._validation import check_positive
 from sdre_gym.estimators._substeps import check_substep_options, next_step
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.models.base import SDCModel
+from sdre_gym.models.base import SDCModel, companion_functions, scalar_twin
 from sdre_gym.riccati import RiccatiError, companion_care_scalar, is_observable, kalman_gain
 
 __all__ = [
@@ -147,9 +147,13 @@ class SDREKalmanFilter(Estimator):
     ``held_gain_steps``, ``held_gain_substeps``, ``riccati_failures`` and
     ``unobservable_substeps`` (sub-steps), ``reset_gain_at_target`` (bool).
 
-    **Speed.** For models with ``companion_form`` (both paper systems) the gain
-    is the closed form :func:`companion_filter_gain` in Python floats, the
-    same formula ``riccati.kalman_gain`` uses; other models go through
+    **Speed.** For models with ``companion_form`` (both paper systems) the whole
+    update runs in Python floats: the model's ``companion_coeffs_scalar``,
+    ``companion_output_scalar`` and ``h_scalar`` twins (see
+    :func:`~sdre_gym.models.base.companion_functions`) and the closed form
+    :func:`companion_filter_gain`, the same formula ``riccati.kalman_gain`` uses
+    (about 4-6 us per update here, against ~1 us per numpy call on 2-vectors).
+    ``cov`` is built from the gain only when read. Other models go through
     :func:`filter_gain` (``riccati.kalman_gain(..., validate=False)``) and
     :func:`sdre_gym.riccati.is_observable`.
 
@@ -200,10 +204,15 @@ class SDREKalmanFilter(Estimator):
         self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
         self.observability_rtol = check_positive(observability_rtol, "observability_rtol")
         self._fast = bool(model.companion_form) and n == 2 and p == 1 and self.n_action == 1
+        if self._fast:
+            _, self._coeffs_scalar, _, self._output_scalar = companion_functions(model)
+            h2 = scalar_twin(model, "h_scalar", "h")
+            self._h_scalar = h2 if h2 is not None else self._h_generic
         W = self.process_cov
         self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1])) if self._fast else None
         self._r = float(self.meas_intensity[0, 0])
         self._xt = model.x_target.copy()
+        self._xt0, self._xt1 = (float(v) for v in self._xt[:2]) if n >= 2 else (0.0, 0.0)
         self._L: np.ndarray | None = None  # last valid gain (n, p)
         self._S: np.ndarray | None = None
         self._gain_f: tuple[float, float, float, float, float] | None = None
@@ -226,24 +235,29 @@ class SDREKalmanFilter(Estimator):
         return self._L.copy()
 
     # ------------------------------------------------------------------ gains
+    def _h_generic(self, x0: float, x1: float) -> float:
+        return self.model.h(np.array((x0, x1))).item(0)
+
     def _try_gain_fast(
-        self, x: np.ndarray
-    ) -> tuple[float, float, float, tuple[float, float, float, float, float] | None]:
-        """``(a, c, g, gain or None)`` at ``x`` for the companion fast path."""
-        model = self.model
-        A = model.A(x)
-        a, c = A.item(2), A.item(3)
-        g = model.C(x).item(0)
+        self, x0: float, x1: float
+    ) -> tuple[float, float, float, float, tuple[float, float, float, float, float] | None]:
+        """``(a, c, b, g, gain or None)`` at ``(x0, x1)`` for the companion fast path (plain floats).
+
+        ``A = [[0, 1], [a, c]]``, ``B = [0, b]'``, ``C = [g, 0]`` from the model's
+        companion coefficients (:func:`~sdre_gym.models.base.companion_functions`).
+        """
+        a, c, b = self._coeffs_scalar(x0, x1)
+        g = self._output_scalar(x0, x1)
         diag = self.diagnostics
         if not companion_observable(a, c, g, self.observability_rtol):
             diag["unobservable_substeps"] += 1
-            return a, c, g, None
+            return a, c, b, g, None
         w11, w12, w22 = self._w
         try:
-            return a, c, g, companion_filter_gain(a, c, g, w11, w12, w22, self._r)
+            return a, c, b, g, companion_filter_gain(a, c, g, w11, w12, w22, self._r)
         except RiccatiError:
             diag["riccati_failures"] += 1
-            return a, c, g, None
+            return a, c, b, g, None
 
     def _try_gain(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
         """``(A, C, L or None, S or None)`` at ``x`` (general path)."""
@@ -266,7 +280,7 @@ class SDREKalmanFilter(Estimator):
         at_target = None
         for point in (mean, self._xt):
             if self._fast:
-                gf = self._try_gain_fast(point)[3]
+                gf = self._try_gain_fast(float(point[0]), float(point[1]))[4]
                 found = gf is not None
                 if found:
                     self._gain_f = gf
@@ -286,21 +300,30 @@ class SDREKalmanFilter(Estimator):
         self.diagnostics = self._new_diagnostics()  # the failures above belong to no update
         self.diagnostics["reset_gain_at_target"] = at_target
         self._x = mean
-        self._P = self._cov_from_gain()
+        self._P = None  # the covariance is the ARE solution at the estimate, built on demand by ``cov``
 
     def _cov_from_gain(self) -> np.ndarray:
         if self._fast:
             _, _, s11, s12, s22 = self._gain_f
-            return np.array([[s11, s12], [s12, s22]])
+            S = np.empty((2, 2))
+            S[0, 0], S[0, 1], S[1, 0], S[1, 1] = s11, s12, s12, s22
+            return S
         return self._S.copy()
+
+    @property
+    def cov(self) -> np.ndarray:
+        """The ARE solution ``S (n, n)`` at the estimate (a copy); see the class docstring."""
+        if self._x is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
+        return self._cov_from_gain()
 
     # ----------------------------------------------------------------- update
     def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
+        # the covariance is built from the gain on demand (the ``cov`` property), not every step
         if self._fast:
             self._update_fast(u, y)
         else:
             self._update_general(u, y)
-        self._P = self._cov_from_gain()
 
     def _update_general(self, u: np.ndarray, y: np.ndarray | None) -> None:
         model, dt, diag = self.model, self.dt, self.diagnostics
@@ -330,29 +353,40 @@ class SDREKalmanFilter(Estimator):
             diag["held_gain_substeps"] += held
 
     def _update_fast(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        # n = 2, p = m = 1, companion A and C = [g, 0]: eq. (15) in Python floats.
-        model, dt, diag = self.model, self.dt, self.diagnostics
-        x0, x1 = self._x.item(0), self._x.item(1)
-        xt0, xt1 = self._xt.item(0), self._xt.item(1)
+        # n = 2, p = m = 1, companion A = [[0, 1], [a, c]], B = [0, b]', C = [g, 0]: eq. (15) in Python
+        # floats, the gain of _try_gain_fast inlined (numpy costs ~1 us per call on 2-vectors)
+        dt, diag = self.dt, self.diagnostics
+        x0, x1 = self._x.tolist()
+        xt0, xt1 = self._xt0, self._xt1
         u0 = u.item(0)
         yv = None if y is None else y.item(0)
-        x = self._x
+        coeffs, output, h_of = self._coeffs_scalar, self._output_scalar, self._h_scalar
+        w11, w12, w22 = self._w
+        r, rtol = self._r, self.observability_rtol
         t_left = dt
         held = 0
         while t_left > 0.0:
-            a, c, g, gf = self._try_gain_fast(x)
+            a, c, b = coeffs(x0, x1)
+            g = output(x0, x1)
+            gf = None
+            if companion_observable(a, c, g, rtol):  # paper eq. (16)
+                try:
+                    gf = companion_filter_gain(a, c, g, w11, w12, w22, r)  # eq. (15), lines 2-3
+                except RiccatiError:
+                    diag["riccati_failures"] += 1
+            else:
+                diag["unobservable_substeps"] += 1
             if gf is None:
                 held += 1
                 gf = self._gain_f
             else:
                 self._gain_f = gf
             l1, l2 = gf[0], gf[1]
-            Bm = model.B(x)
             e0, e1 = x0 - xt0, x1 - xt1
-            d0 = e1 + Bm.item(0) * u0  # A row 0 = [0, 1]
-            d1 = a * e0 + c * e1 + Bm.item(1) * u0
+            d0 = e1  # eq. (15), line 1: A row 0 = [0, 1], B row 0 = 0
+            d1 = a * e0 + c * e1 + b * u0
             if yv is not None:
-                innov = yv - model.h(x).item(0)
+                innov = yv - h_of(x0, x1)
                 d0 += l1 * innov
                 d1 += l2 * innov
                 rho = max(1.0 + abs(l1 * g), abs(a - l2 * g) + abs(c))
@@ -361,10 +395,9 @@ class SDREKalmanFilter(Estimator):
             h = dt / self.substeps if self.substeps else next_step(t_left, dt, rho, self.max_step, self.max_substeps)
             x0 += h * d0
             x1 += h * d1
-            x = np.array((x0, x1))
             t_left = t_left - h if h < t_left else 0.0
             diag["substeps"] += 1
-        self._x = x
+        self._x = np.array((x0, x1))
         if held:
             diag["held_gain_steps"] += 1
             diag["held_gain_substeps"] += held

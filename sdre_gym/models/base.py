@@ -29,7 +29,9 @@ import numpy as np
 
 from sdre_gym._validation import as_finite_array, check_covariance, check_positive
 
-__all__ = ["SDCModel"]
+__all__ = ["SDCModel", "scalar_twin", "companion_functions"]
+
+_TWO = np.array(2.0)
 
 
 class SDCModel(ABC):
@@ -97,6 +99,8 @@ class SDCModel(ABC):
         if np.any((self.x_target < self.state_low) | (self.x_target > self.state_high)):
             raise ValueError("x_target must lie inside [state_low, state_high]")
         self.u_target = np.zeros(m)
+        #: the trusted plain-float drift (see :func:`scalar_twin`), or None
+        self._f2 = scalar_twin(self, "f_scalar", "f")
 
     @staticmethod
     def _bound(value: Any, name: str, n: int) -> np.ndarray:
@@ -154,6 +158,20 @@ class SDCModel(ABC):
         a, c, b = self.companion_coeffs(np.array([x0, x1]))
         return float(a), float(c), float(b)
 
+    def companion_output(self, x: np.ndarray) -> np.ndarray:
+        """``g`` with ``C(x) = [g, 0]`` (companion models with one output only), shape ``(...)``.
+
+        Vectorised over leading axes, like :meth:`companion_coeffs`; the SDRE-KF
+        fast paths use it to skip building ``(..., 1, 2)`` arrays.
+        """
+        if not self.companion_form:
+            raise NotImplementedError(f"{type(self).__name__} is not in companion form")
+        return np.asarray(self.C(x))[..., 0, 0]
+
+    def companion_output_scalar(self, x0: float, x1: float) -> float:
+        """Plain-float twin of :meth:`companion_output` for one state ``(x0, x1)``."""
+        return float(self.companion_output(np.array([x0, x1])))
+
     # ------------------------------------------------------------ derived tools
     def error(self, x: np.ndarray) -> np.ndarray:
         """State error ``x - x*`` (``(..., n)``)."""
@@ -179,7 +197,7 @@ class SDCModel(ABC):
         h = dt / k
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
-        f2 = self.f_scalar
+        f2 = self._f2 if "_f2" in self.__dict__ else scalar_twin(self, "f_scalar", "f")
         if f2 is not None and x.shape == (2,) and u.shape == (1,):
             return np.array(self._rk4_scalar(f2, float(x[0]), float(x[1]), float(u[0]), h, k))
         f = self.f
@@ -197,8 +215,26 @@ class SDCModel(ABC):
     #: array path to rounding (``math.sin`` and ``np.sin`` may differ in the last bit).
     f_scalar: Any = None
 
+    #: Optional plain-float measurement ``h_scalar(x0, x1) -> y0`` of a 2-state,
+    #: 1-output model (the env's and the filters' scalar fast paths use it).
+    h_scalar: Any = None
+
+    #: Optional *column* twins of a 2-state, 1-input (1-output) model:
+    #: ``f_columns(x0, x1, u0) -> (dx0, dx1)`` and ``h_columns(x0, x1) -> y0`` on
+    #: arrays of one shape (columns of a batch, e.g. ``(N,)`` or ``(N, particles)``),
+    #: performing elementwise exactly the floating-point operations of :meth:`f` /
+    #: :meth:`h` (and of ``f_scalar``/``h_scalar``). The vector env, the batched
+    #: estimators and the particle filter use them on contiguous columns instead of
+    #: ``(N, 2)`` arrays (about 2x fewer memory passes).
+    f_columns: Any = None
+    h_columns: Any = None
+
     @staticmethod
-    def _rk4_scalar(f2: Any, x0: float, x1: float, u0: float, h: float, k: int) -> tuple[float, float]:
+    def _rk4_scalar(f2: Any, x0: Any, x1: Any, u0: Any, h: float, k: int) -> tuple[Any, Any]:
+        """RK4 of a 2-state drift ``f2(x0, x1, u0)``; plain floats, or arrays with a column twin.
+
+        The operation order is that of :meth:`flow`, so floats and arrays give the same bits.
+        """
         h2, h6 = 0.5 * h, h / 6.0
         for _ in range(k):
             a0, a1 = f2(x0, x1, u0)
@@ -207,6 +243,25 @@ class SDCModel(ABC):
             d0, d1 = f2(x0 + h * c0, x1 + h * c1, u0)
             x0 = x0 + h6 * (a0 + 2.0 * b0 + 2.0 * c0 + d0)
             x1 = x1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
+        return x0, x1
+
+    @staticmethod
+    def _rk4_columns(f2: Any, x0: np.ndarray, x1: np.ndarray, u0: Any, h: float, k: int) -> tuple[Any, Any]:
+        """:meth:`_rk4_scalar` on columns (arrays, e.g. ``(N,)``) with a column twin ``f2 = f_columns``.
+
+        The same operations in the same order, so each entry equals the plain-float
+        result bit for bit; the constants are 0-d arrays (numpy converts a Python
+        float operand on every call, which costs a third of a small array operation).
+        """
+        hh, h2, h6 = np.array(h), np.array(0.5 * h), np.array(h / 6.0)
+        two = _TWO
+        for _ in range(k):
+            a0, a1 = f2(x0, x1, u0)
+            b0, b1 = f2(x0 + h2 * a0, x1 + h2 * a1, u0)
+            c0, c1 = f2(x0 + h2 * b0, x1 + h2 * b1, u0)
+            d0, d1 = f2(x0 + hh * c0, x1 + hh * c1, u0)
+            x0 = x0 + h6 * (a0 + two * b0 + two * c0 + d0)
+            x1 = x1 + h6 * (a1 + two * b1 + two * c1 + d1)
         return x0, x1
 
     def sdc_residual(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -234,3 +289,69 @@ class SDCModel(ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dt={self.dt}, n_state={self.n_state})"
+
+
+def _defining_class(cls: type, name: str) -> type | None:
+    for klass in cls.__mro__:
+        if name in vars(klass):
+            return klass
+    return None
+
+
+def scalar_twin(model: SDCModel, twin: str, *array_methods: str) -> Any:
+    """The model's fast twin ``twin`` (e.g. ``"h_scalar"``) when it can be trusted, else ``None``.
+
+    A twin is trusted when the class that defines it is the class, or a subclass
+    of every class, that defines the array methods it mirrors: a user's
+    subclass of :class:`~sdre_gym.models.PendulumModel` that overrides ``h``
+    but not ``h_scalar`` gets ``None`` (and the callers take the array path),
+    never a stale twin. The base-class defaults of the companion twins (which go
+    through the array methods) are always trusted.
+
+    :param model: the model.
+    :param twin: attribute name of the fast twin.
+    :param array_methods: names of the methods the twin must agree with.
+    :returns: the bound twin, or ``None``.
+    """
+    fn = getattr(model, twin, None)
+    if fn is None:
+        return None
+    cls = type(model)
+    owner = _defining_class(cls, twin)
+    if owner is None or owner is SDCModel:
+        return fn
+    for name in array_methods:
+        defined = _defining_class(cls, name)
+        if defined is not None and not issubclass(owner, defined):
+            return None
+    return fn
+
+
+def companion_functions(model: SDCModel) -> tuple[Any, Any, Any, Any]:
+    """The companion-form coefficient functions of ``model`` that agree with its ``A``, ``B``, ``C``.
+
+    :returns: ``(coeffs, coeffs_scalar, output, output_scalar)``:
+        ``coeffs(x (..., 2)) -> (a, c, b)`` arrays ``(...)``,
+        ``coeffs_scalar(x0, x1) -> (a, c, b)`` floats, ``output(x) -> g (...)`` and
+        ``output_scalar(x0, x1) -> g`` with ``A = [[0, 1], [a, c]]``, ``B = [0, b]'``,
+        ``C = [g, 0]``. The model's own (fast) versions where :func:`scalar_twin`
+        trusts them, else generic ones that read ``A``, ``B``, ``C``.
+    """
+    coeffs = scalar_twin(model, "companion_coeffs", "A", "B")
+    if coeffs is None:
+        def coeffs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return SDCModel.companion_coeffs(model, x)
+    coeffs_scalar = scalar_twin(model, "companion_coeffs_scalar", "A", "B", "companion_coeffs")
+    if coeffs_scalar is None:
+        def coeffs_scalar(x0: float, x1: float) -> tuple[float, float, float]:
+            a, c, b = coeffs(np.array([x0, x1]))
+            return float(a), float(c), float(b)
+    output = scalar_twin(model, "companion_output", "C")
+    if output is None:
+        def output(x: np.ndarray) -> np.ndarray:
+            return SDCModel.companion_output(model, x)
+    output_scalar = scalar_twin(model, "companion_output_scalar", "C", "companion_output")
+    if output_scalar is None:
+        def output_scalar(x0: float, x1: float) -> float:
+            return float(output(np.array([x0, x1])))
+    return coeffs, coeffs_scalar, output, output_scalar

@@ -26,6 +26,8 @@ from sdre_gym.models.base import SDCModel
 
 __all__ = ["PendulumModel"]
 
+_EPS = float(np.finfo(np.float64).eps)
+
 
 class PendulumModel(SDCModel):
     """Simple pendulum with viscous friction, regulated to the upright.
@@ -94,6 +96,7 @@ class PendulumModel(SDCModel):
         self._g_l = self.g / self.l
         self._k_m = self.k / self.m
         self._b = 1.0 / (self.m * self.l**2)
+        self._ngl0, self._km0, self._b0 = np.array(-self._g_l), np.array(self._k_m), np.array(self._b)
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -108,8 +111,17 @@ class PendulumModel(SDCModel):
         """:meth:`f` of one state in plain floats (``(theta, omega, T) -> (omega, omega')``)."""
         return x1, -self._g_l * math.sin(x0) - self._k_m * x1 + self._b * u0
 
+    def f_columns(self, x0: np.ndarray, x1: np.ndarray, u0: Any) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`f` on columns (arrays of one shape), the same operations elementwise."""
+        # 0-d array constants: the values of -g/l, k/m, b as in f, without numpy's per-call float conversion
+        return x1, self._ngl0 * np.sin(x0) - self._km0 * x1 + self._b0 * u0
+
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., :1].copy()
+
+    def h_columns(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        """:meth:`h` on columns: the angle column itself (not a copy)."""
+        return x0
 
     def A(self, x: np.ndarray) -> np.ndarray:
         e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
@@ -120,14 +132,38 @@ class PendulumModel(SDCModel):
         return out
 
     def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(a, c, b)`` of ``A(x)``, ``B``; ``a = (g/l) np.sinc(e/pi)`` written out (``t = pi (e/pi)``,
+        ``sin(t)/t``, ``t = eps`` at 0: np.sinc's operations, a third cheaper than the call)."""
         e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
-        a = self._g_l * np.sinc(e / np.pi)
+        t = np.pi * (e / np.pi)
+        zero = t == 0.0
+        if zero.any():
+            t = np.where(zero, _EPS, t)
+        a = self._g_l * (np.sin(t) / t)
         return a, np.full_like(a, -self._k_m), np.full_like(a, self._b)
 
     def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
-        e = x0 - math.pi
-        a = self._g_l * (math.sin(e) / e if e != 0.0 else 1.0)
-        return a, -self._k_m, self._b
+        """:meth:`companion_coeffs` of one state in plain floats.
+
+        ``sin(e)/e`` is evaluated as ``np.sinc(e/pi)`` does it (``t = pi (e/pi)``,
+        ``sin(t)/t``, ``t = eps`` at 0), so the scalar, the vectorised and the matrix
+        forms agree bit for bit wherever ``math.sin`` and ``np.sin`` do.
+        """
+        t = math.pi * ((x0 - math.pi) / math.pi)
+        if t == 0.0:
+            t = _EPS
+        return self._g_l * (math.sin(t) / t), -self._k_m, self._b
+
+    def companion_output(self, x: np.ndarray) -> np.ndarray:
+        """``g = 1`` (``C = [1, 0]``), shape ``(...)``."""
+        return np.ones(np.shape(x)[:-1])
+
+    def companion_output_scalar(self, x0: float, x1: float) -> float:
+        return 1.0
+
+    def h_scalar(self, x0: float, x1: float) -> float:
+        """:meth:`h` of one state in plain floats: the angle."""
+        return x0
 
     def B(self, x: np.ndarray) -> np.ndarray:
         lead = np.asarray(x).shape[:-1]

@@ -21,6 +21,8 @@ from sdre_gym.models.base import SDCModel
 
 __all__ = ["VanDerPolModel"]
 
+_ONE = np.array(1.0)
+
 
 class VanDerPolModel(SDCModel):
     """Van der Pol oscillator ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``.
@@ -73,6 +75,7 @@ class VanDerPolModel(SDCModel):
             action_high=max_action,
             substeps=substeps,
         )
+        self._mu0 = np.array(self.mu)
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -87,8 +90,16 @@ class VanDerPolModel(SDCModel):
         """:meth:`f` of one state in plain floats."""
         return x1, -x0 - self.mu * (1.0 - x0 * x0) * x1 + x0 * u0
 
+    def f_columns(self, x0: np.ndarray, x1: np.ndarray, u0: Any) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`f` on columns (arrays of one shape), the same operations elementwise."""
+        return x1, -x0 - self._mu0 * (_ONE - x0 * x0) * x1 + x0 * u0
+
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., :1].copy()
+
+    def h_columns(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        """:meth:`h` on columns: the ``x1`` column itself (not a copy)."""
+        return x0
 
     def A(self, x: np.ndarray) -> np.ndarray:
         x1 = np.asarray(x, dtype=np.float64)[..., 0]
@@ -104,6 +115,17 @@ class VanDerPolModel(SDCModel):
 
     def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
         return -1.0, -self.mu * (1.0 - x0 * x0), x0
+
+    def companion_output(self, x: np.ndarray) -> np.ndarray:
+        """``g = 1`` (``C = [1, 0]``), shape ``(...)``."""
+        return np.ones(np.shape(x)[:-1])
+
+    def companion_output_scalar(self, x0: float, x1: float) -> float:
+        return 1.0
+
+    def h_scalar(self, x0: float, x1: float) -> float:
+        """:meth:`h` of one state in plain floats: ``x1``."""
+        return x0
 
     def B(self, x: np.ndarray) -> np.ndarray:
         x1 = np.asarray(x, dtype=np.float64)[..., 0]

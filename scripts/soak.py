@@ -1,0 +1,196 @@
+"""Soak test (not a unit test): ~10^6 env-steps per estimator through the batched path, with the SDRE agent.
+
+For each system and each estimator, ``--num-envs`` copies of the native vector
+env (``gym.make_vec(<id>, N, estimator=<name>)``: the batched estimator in
+:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`) run ``--steps``
+steps of the closed loop ``action = SDREAgent.predict(estimate)``, with
+randomised initial states and next-step autoresets every
+``--episode-steps`` steps (so every copy runs several episodes). It reports:
+
+* non-finite values: any observation (estimate), estimate covariance or action
+  that is NaN or inf (there must be none), and any ``FloatingPointError``;
+* fallbacks: the batched estimator's counters summed over copies and episodes
+  (held gains, Riccati failures, degenerate steps, ...), the agent's
+  ``fallback_steps``, terminations and truncations;
+* memory, over the first and over the last ``--window`` steps: the resident set
+  size (``VmRSS``, which the allocator moves by a MiB or two either way), and
+  from ``tracemalloc`` the peak of the traced Python/numpy allocations (the
+  working set of a step) and what the window allocated and still holds (a leak
+  shows there as growth; there must be none);
+* wall time and env-steps per second.
+
+The particle filter runs with ``--pf-particles`` particles (default 100: 1024 x
+500 particles would take minutes; the algorithm is the same). The discrete EKF
+has no vectorised batch (a :class:`~sdre_gym.estimators.batched.LoopedEstimator`
+steps 1024 single filters in Python, ~6k env-steps/s), so it runs
+``--looped-steps`` steps (default 100: 10^5 env-steps). A one-line
+summary per run and an overall line are printed and merged as the ``"soak"``
+entry into ``--out`` (default ``results/benchmark.json``, the benchmark's file).
+
+Run: ``python scripts/soak.py [--num-envs 1024] [--steps 1000] [--systems pendulum vanderpol]``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import resource  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import sdre_gym  # noqa: E402,F401  (registers the envs)
+from agents import SDREAgent  # noqa: E402
+from sdre_gym.estimators import ESTIMATORS, paper_tuning  # noqa: E402
+
+SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
+
+
+def rss_mib() -> float:
+    """Current resident set size of this process in MiB (``VmRSS``; ``ru_maxrss`` where /proc is missing)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def soak_one(system: str, name: str, num_envs: int, steps: int, episode_steps: int, window: int,
+             pf_particles: int, seed: int) -> dict[str, Any]:
+    """One system x estimator soak; returns its counters, memory figures and timing."""
+    kwargs = paper_tuning(system, name, n_particles=pf_particles)
+    venv = gym.make_vec(SYSTEMS[system], num_envs=num_envs, max_episode_steps=episode_steps,
+                        initial_state_cov=0.05, estimator=name, estimator_kwargs=kwargs)
+    agent = SDREAgent.for_env(venv)
+    est = venv.estimator
+    obs, info = venv.reset(seed=seed)
+    bad = {"observation": 0, "estimate_cov": 0, "action": 0}
+    ends = {"terminated": 0, "truncated": 0}
+    memory: dict[str, Any] = {}
+    error = None
+    t0 = time.perf_counter()
+    done_steps = 0
+    try:
+        for k in range(steps):
+            if k == 0 or k == steps - window:
+                tracemalloc.start()
+                tracemalloc.reset_peak()
+                memory["start" if k == 0 else "end"] = {"rss_mib": rss_mib()}
+            action, _ = agent.predict(obs)
+            obs, _, terminated, truncated, info = venv.step(action)
+            done_steps += 1
+            bad["observation"] += int((~np.isfinite(obs)).any(axis=1).sum())
+            bad["estimate_cov"] += int((~np.isfinite(info["estimate_cov"])).any(axis=(1, 2)).sum())
+            bad["action"] += int((~np.isfinite(action)).any(axis=1).sum())
+            ends["terminated"] += int(terminated.sum())
+            ends["truncated"] += int(truncated.sum())
+            if k == window - 1 or k == steps - 1:
+                current, peak = tracemalloc.get_traced_memory()
+                tracemalloc.stop()
+                m = memory["start" if k == window - 1 else "end"]
+                m["traced_peak_mib"] = peak / 2**20  # the largest working set within the window
+                m["traced_retained_mib"] = current / 2**20  # allocated in the window and still held
+    except FloatingPointError as exc:  # reported, not raised: the soak's job is to find it
+        error = str(exc)
+        if tracemalloc.is_tracing():
+            tracemalloc.stop()
+    wall = time.perf_counter() - t0
+    venv.close()
+    counters = {k: int(v) for k, v in est.totals().items()}
+    out = {
+        "system": system, "estimator": name, "num_envs": num_envs, "steps": done_steps,
+        "env_steps": done_steps * num_envs, "episode_steps": episode_steps,
+        "particles": pf_particles if name == "pf" else None,
+        "non_finite": bad, "floating_point_error": error, "episode_ends": ends,
+        "estimator_counters": counters, "agent_fallback_steps": int(agent.diagnostics["fallback_steps"]),
+        "memory": memory, "wall_s": wall, "env_steps_per_s": done_steps * num_envs / wall,
+    }
+    out["ok"] = error is None and not any(bad.values())
+    return out
+
+
+def one_line(r: dict[str, Any]) -> str:
+    c = r["estimator_counters"]
+    fallbacks = {k: v for k, v in c.items() if k in ("held_gain_steps", "riccati_failures", "unobservable_substeps",
+                                                      "degenerate_steps", "nonfinite_particles", "cov_repairs",
+                                                      "reset_gain_at_target") and v}
+    m = r["memory"]
+    nan = float("nan")
+    mem = (f"rss {m['start']['rss_mib']:.1f}->{m['end']['rss_mib']:.1f} MiB, traced peak "
+           f"{m['start'].get('traced_peak_mib', nan):.2f}->{m['end'].get('traced_peak_mib', nan):.2f} MiB, retained "
+           f"{m['start'].get('traced_retained_mib', nan):.2f}->{m['end'].get('traced_retained_mib', nan):.2f} MiB"
+           ) if "end" in m else "memory: incomplete"
+    pf = f" ({r['particles']} particles)" if r["particles"] else ""
+    return (f"{r['system']}/{r['estimator']}{pf}: {r['env_steps']:,} env-steps, "
+            f"{'OK' if r['ok'] else 'FAIL'}, non-finite {sum(r['non_finite'].values())}, "
+            f"fallbacks {fallbacks or 0}, agent fallbacks {r['agent_fallback_steps']}, "
+            f"ends {r['episode_ends']}, {mem}, {r['env_steps_per_s']:,.0f} steps/s")
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the soak, print one line per run, merge the summary into ``--out``; returns the summary."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--num-envs", type=int, default=1024)
+    p.add_argument("--steps", type=int, default=1000, help="steps per run (default 1000: ~10^6 env-steps)")
+    p.add_argument("--episode-steps", type=int, default=250, help="max_episode_steps: autoreset period")
+    p.add_argument("--window", type=int, default=50, help="steps of each memory window")
+    p.add_argument("--pf-particles", type=int, default=100, help="particles of the PF soak (default 100)")
+    p.add_argument("--looped-steps", type=int, default=100,
+                   help="steps of the looped (not vectorised) discrete EKF soak (default 100)")
+    p.add_argument("--systems", nargs="+", choices=sorted(SYSTEMS), default=sorted(SYSTEMS))
+    p.add_argument("--estimators", nargs="+", choices=sorted(ESTIMATORS), default=list(ESTIMATORS))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results/benchmark.json"))
+    args = p.parse_args(argv)
+    if min(args.num_envs, args.steps, args.episode_steps, args.window, args.looped_steps) < 1 \
+            or 2 * args.window > args.steps:
+        p.error("--num-envs, --steps, --episode-steps, --window, --looped-steps must be >= 1, --steps >= 2 --window")
+    runs = []
+    for system in args.systems:
+        for name in args.estimators:
+            steps = min(args.steps, args.looped_steps) if name == "dekf" else args.steps
+            window = min(args.window, max(1, steps // 2))
+            episode = min(args.episode_steps, max(1, steps // 2))  # a short run still resets
+            r = soak_one(system, name, args.num_envs, steps, episode, window, args.pf_particles, args.seed)
+            runs.append(r)
+            print(one_line(r), flush=True)
+    total = sum(r["env_steps"] for r in runs)
+    ok = all(r["ok"] for r in runs)
+    growth = max((r["memory"]["end"]["rss_mib"] - r["memory"]["start"]["rss_mib"]) for r in runs
+                 if "end" in r["memory"]) if runs else 0.0
+    summary_line = (f"soak {'OK' if ok else 'FAIL'}: {total:,} env-steps over {len(runs)} runs "
+                    f"({args.num_envs} copies x {args.steps} steps, autoreset every {args.episode_steps}); "
+                    f"non-finite {sum(sum(r['non_finite'].values()) for r in runs)}; "
+                    f"max RSS growth first->last window {growth:+.1f} MiB")
+    print(summary_line)
+    summary = {"summary": summary_line, "ok": ok, "settings": {k: (str(v) if isinstance(v, Path) else v)
+                                                                for k, v in vars(args).items()},
+               "runs": runs, "lines": [one_line(r) for r in runs]}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        data = json.loads(args.out.read_text()) if args.out.exists() else {}
+    except (OSError, ValueError):
+        data = {}
+    data["soak"] = summary
+    args.out.write_text(json.dumps(data, indent=2))
+    print(f"merged the soak summary into {args.out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,193 @@
+"""Vector wrappers: a vector env whose observation is the state estimate of every copy.
+
+:class:`EstimatedVectorObservation` is the batched twin of
+:class:`~sdre_gym.wrappers.EstimatedObservation`: it runs one
+:mod:`batched estimator <sdre_gym.estimators.batched>` over all copies of a
+vector env whose observations are measurements ``(N, p)``::
+
+    venv = gym.make_vec("SDREPendulum-v0", num_envs=1024)          # obs (1024, 1)
+    venv = EstimatedVectorObservation(venv, "sdre-kf")              # obs (1024, 2)
+    venv = gym.make_vec("SDREPendulum-v0", num_envs=1024, estimator="sdre-kf")   # the same, one call
+
+    agent = SDREAgent.for_env(venv)                                 # acts on the (N, n) batch
+    obs, info = venv.reset(seed=0)
+    obs, reward, terminated, truncated, info = venv.step(agent.predict(obs)[0])
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector.utils import batch_space
+
+from sdre_gym._validation import as_finite_array, check_covariance
+from sdre_gym.estimators.batched import BatchedEstimator, make_batched_estimator
+from sdre_gym.models.base import SDCModel
+from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY
+
+__all__ = ["EstimatedVectorObservation"]
+
+
+class EstimatedVectorObservation(VectorWrapper):
+    """Replace a vector env's measurements ``(N, p)`` by state estimates ``(N, n)`` (or ``(N, 2n)``).
+
+    Per copy, exactly what :class:`~sdre_gym.wrappers.EstimatedObservation` does
+    for a single env: ``step`` updates the copy's estimator with the action the
+    env applied (``info["action"]`` when the env reports it, else the clipped
+    action) and the new measurement; ``reset`` starts every estimator from the
+    prior, and the first observation is the estimator's mean after that reset.
+
+    **Autoreset** (Gymnasium's ``NEXT_STEP`` mode, the sdre-gym vector envs'):
+    a copy that ended at step ``t`` is reset by the env at step ``t + 1``; its
+    estimator is then reset to the prior too (without a seed: a particle
+    filter keeps its generator, as the single wrapper's ``reset()`` does) and is
+    not updated with that step's reset measurement.
+
+    **Seeding** as the single wrapper, per copy: with the env's ``rng="per-env"``
+    layout (copy ``i`` seeded ``seed + i``) copy ``i``'s estimator gets
+    ``SeedSequence(seed + i, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, so copy ``i``
+    equals the single wrapper reset with ``seed + i``: bit for bit for the
+    SDRE-KF, EKF and PF, to ~1e-12 for the UKF (tests/test_vector_wrappers.py).
+    With ``rng="shared"`` the batched PF draws from one generator seeded
+    ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``.
+
+    **info** gains ``"measurement" (N, p)`` (the env's observation, which the
+    estimate replaces), ``"estimate_cov" (N, n, n)`` and, where the env reports
+    ``"state" (N, n)``, ``"estimation_error" (N, n)`` = state - estimate.
+
+    :param env: a vector env with Box observations ``(N, p)`` and actions ``(N, m)``,
+        autoreset mode ``NEXT_STEP``.
+    :param estimator: a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``, ``"ukf"``,
+        ``"dekf"``), built with ``env.unwrapped.model`` and ``estimator_kwargs``; or a ready
+        :class:`~sdre_gym.estimators.batched.BatchedEstimator` with ``num_envs == env.num_envs``.
+    :param include_covariance: append each copy's ``diag(cov)`` to its observation.
+    :param prior_mean: prior mean ``(n,)`` (default ``env.unwrapped.prior_mean``).
+    :param prior_cov: prior covariance ``(n, n)`` (default ``env.unwrapped.prior_cov``).
+    :param estimator_kwargs: constructor keywords when ``estimator`` is a name (the PF's
+        ``rng`` defaults to the env's ``rng_layout``).
+    :raises ValueError: on mismatched spaces, an unsupported autoreset mode, or no prior.
+    """
+
+    def __init__(
+        self,
+        env: VectorEnv,
+        estimator: str | BatchedEstimator,
+        *,
+        include_covariance: bool = False,
+        prior_mean: Any = None,
+        prior_cov: Any = None,
+        estimator_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__(env)
+        N = env.num_envs
+        base = env.unwrapped
+        mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        if mode != AutoresetMode.NEXT_STEP:
+            raise ValueError(f"the env's autoreset mode must be NEXT_STEP, got {mode}")
+        if isinstance(estimator, str):
+            model = getattr(base, "model", None)
+            if not isinstance(model, SDCModel):
+                raise ValueError(
+                    f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`; "
+                    "pass a BatchedEstimator instance instead"
+                )
+            kwargs = dict(estimator_kwargs or {})
+            if estimator.strip().lower() == "pf" and "rng" not in kwargs:
+                kwargs["rng"] = getattr(base, "rng_layout", "per-env")
+            estimator = make_batched_estimator(estimator, model, N, **kwargs)
+        elif isinstance(estimator, BatchedEstimator):
+            if estimator_kwargs:
+                raise ValueError("estimator_kwargs only apply when estimator is a name")
+            if estimator.num_envs != N:
+                raise ValueError(f"the estimator has {estimator.num_envs} copies, the env {N}")
+        else:
+            raise ValueError(f"estimator must be a name or a BatchedEstimator, got {type(estimator).__name__}")
+        self.estimator = estimator
+        self.include_covariance = bool(include_covariance)
+        n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
+        obs_space = getattr(env, "single_observation_space", None)
+        act_space = getattr(env, "single_action_space", None)
+        if not isinstance(obs_space, spaces.Box) or obs_space.shape != (p,):
+            raise ValueError(f"the env's single observation space must be a Box of shape ({p},), got {obs_space}")
+        if not isinstance(act_space, spaces.Box) or act_space.shape != (m,):
+            raise ValueError(f"the env's single action space must be a Box of shape ({m},), got {act_space}")
+        self._act_low = np.asarray(act_space.low, dtype=np.float64)
+        self._act_high = np.asarray(act_space.high, dtype=np.float64)
+        prior_mean = getattr(base, "prior_mean", None) if prior_mean is None else prior_mean
+        prior_cov = getattr(base, "prior_cov", None) if prior_cov is None else prior_cov
+        if prior_mean is None or prior_cov is None:
+            raise ValueError(f"no prior: {type(base).__name__} has no prior_mean/prior_cov; pass them")
+        self._prior_mean = as_finite_array(prior_mean, "prior_mean", (n,))
+        self._prior_cov = check_covariance(prior_cov, "prior_cov", n)
+        dim = 2 * n if self.include_covariance else n
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float64)
+        self.observation_space = batch_space(self.single_observation_space, N)
+        self._prev_done = np.zeros(N, dtype=bool)
+
+    # ------------------------------------------------------------------ helpers
+    def _estimator_seeds(self, seed: int | list[int] | None) -> Any:
+        if seed is None:
+            return None
+        N = self.num_envs
+        per_env = getattr(self.env.unwrapped, "rng_layout", "per-env") == "per-env"
+        shared_pf = getattr(self.estimator, "rng_layout", None) == "shared"
+        if isinstance(seed, int | np.integer):
+            if shared_pf or not per_env:
+                return np.random.SeedSequence(int(seed), spawn_key=(ESTIMATOR_SPAWN_KEY,))
+            seeds = [int(seed) + i for i in range(N)]
+        else:
+            seeds = [int(s) for s in seed]
+            if shared_pf:
+                return np.random.SeedSequence(seeds[0], spawn_key=(ESTIMATOR_SPAWN_KEY,))
+        return [np.random.SeedSequence(s, spawn_key=(ESTIMATOR_SPAWN_KEY,)) for s in seeds]
+
+    def _observation(self, mean: np.ndarray) -> np.ndarray:
+        if self.include_covariance:
+            return np.concatenate((mean, np.diagonal(self.estimator.cov, axis1=1, axis2=2)), axis=1)
+        return mean
+
+    def _augment(self, info: dict[str, Any], mean: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+        info = dict(info)
+        info["measurement"] = y
+        info["estimate_cov"] = self.estimator.cov
+        state = info.get("state")
+        if state is not None and np.shape(state) == mean.shape:
+            info["estimation_error"] = np.asarray(state, dtype=np.float64) - mean
+        return info
+
+    def _applied_action(self, actions: Any, info: dict[str, Any]) -> np.ndarray:
+        applied = info.get("action")
+        N, m = self.num_envs, self._act_low.shape[0]
+        if applied is not None:
+            return np.asarray(applied, dtype=np.float64).reshape(N, m)
+        a = np.asarray(actions, dtype=np.float64).reshape(N, m)
+        return np.minimum(np.maximum(a, self._act_low), self._act_high)
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset the env and every copy's estimator (see the class docstring for the seeding).
+
+        :returns: ``(estimates (N, n) or (N, 2n), info)``.
+        """
+        y, info = self.env.reset(seed=seed, options=options)
+        mean = self.estimator.reset(self._prior_mean, self._prior_cov, seed=self._estimator_seeds(seed))
+        self._prev_done[:] = False
+        return self._observation(mean), self._augment(info, mean, y)
+
+    def step(self, actions: Any) -> tuple[np.ndarray, Any, Any, Any, dict[str, Any]]:
+        """Step the env, update the estimators of the copies that were not reset, reset the others."""
+        y, reward, terminated, truncated, info = self.env.step(actions)
+        u = self._applied_action(actions, info)
+        done = self._prev_done
+        if done.any():
+            self.estimator.update(u, y, active=~done)
+            mean = self.estimator.reset(self._prior_mean, self._prior_cov, mask=done.copy())
+        else:
+            mean = self.estimator.update(u, y)
+        self._prev_done = np.logical_or(terminated, truncated)
+        return self._observation(mean), reward, terminated, truncated, self._augment(info, mean, y)
