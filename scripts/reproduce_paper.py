@@ -28,6 +28,7 @@ one single env per run): the same bits for the SDRE-KF, EKF and PF, the UKF to
     results[system]["mse_se"|"mae_se"][filter] -> [standard error per state]
     results[system]["paired"][metric]["A vs B"] -> {"diff": [...], "se": [...], "frac_A_better": [...]}
     results[system]["time_per_step_us"][filter] -> mean wall time of one filter update, in microseconds
+                                                   (batched backend: per run, the batch's time / runs)
                                                    (--backend batched: one batch update / runs)
     results[system]["runs"][filter] -> {"mse": [[per state] per run], "mae": [...], "final_error": [...]}
     results["paper"][system][metric][filter] -> the paper's published values (Tables I-IV; no UKF)
@@ -325,8 +326,10 @@ def write_report(results: dict[str, Any], path: Path) -> str:
                 z = val["diff"][j] / val["se"][j] if val["se"][j] and math.isfinite(val["se"][j]) else math.nan
                 lines.append(f"| {key} | {lab} | {_fmt(val['diff'][j])} | {_fmt(val['se'][j])} | {z:+.1f} | "
                              f"{100 * val['frac_A_better'][j]:.0f}% of runs |")
+        unit = ("µs per step and run (one batched update over all runs, divided by the runs)"
+                if s.get("backend") == "batched" else "µs per step (one run)")
         lines += ["", f"### {system}: compute per filter update (the paper reports none)", "",
-                  "| filter | µs per step |", "|---|---|"]
+                  f"| filter | {unit} |", "|---|---|"]
         for f in s["filters"]:
             lines.append(f"| {f} | {r['time_per_step_us'][f]:.1f} |")
         lines.append("")
