@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sdc_test_models import HalfBlindModel
 
 from sdre_gym.estimators import (
     DiscreteExtendedKalmanFilter,
@@ -46,49 +47,6 @@ def assert_same(a: Any, b: Any) -> None:
         np.testing.assert_array_equal(a, b)
     else:  # pragma: no cover - SIMD numpy builds
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
-
-
-class HalfBlind(SDCModel):
-    """Companion model whose output ``C(x) = [max(x1, 0), 0]`` vanishes for ``x1 <= 0`` (unobservable)."""
-
-    n_state, n_action, n_obs = 2, 1, 1
-    companion_form = True
-
-    def __init__(self) -> None:
-        super().__init__(dt=0.01, process_cov=0.01 * np.eye(2), meas_cov=0.01, Q=np.eye(2), R=1.0,
-                         x_target=np.zeros(2), state_low=-10, state_high=10, action_low=-5, action_high=5)
-
-    def f(self, x, u):
-        x = np.asarray(x)
-        return np.stack([x[..., 1], -x[..., 0] - x[..., 1] + np.asarray(u)[..., 0]], axis=-1)
-
-    def h(self, x):
-        x1 = np.asarray(x)[..., :1]
-        return np.maximum(x1, 0.0) * x1
-
-    def A(self, x):
-        return np.broadcast_to(np.array([[0.0, 1.0], [-1.0, -1.0]]), np.shape(x)[:-1] + (2, 2)).copy()
-
-    def B(self, x):
-        return np.broadcast_to(np.array([[0.0], [1.0]]), np.shape(x)[:-1] + (2, 1)).copy()
-
-    def C(self, x):
-        x1 = np.asarray(x)[..., 0]
-        out = np.zeros(x1.shape + (1, 2))
-        out[..., 0, 0] = np.maximum(x1, 0.0)
-        return out
-
-    def jac_x(self, x, u):
-        return self.A(x)
-
-    def jac_u(self, x, u):
-        return self.B(x)
-
-    def jac_h(self, x):
-        x1 = np.asarray(x)[..., 0]
-        out = np.zeros(x1.shape + (1, 2))
-        out[..., 0, 0] = 2.0 * np.maximum(x1, 0.0)
-        return out
 
 
 def data(N: int, T: int, y_centre: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +115,7 @@ def test_sdre_kf_and_ekf_equal_the_single_filters(system: str, kwargs: dict, nam
 
 
 def test_sdre_kf_holds_each_copys_gain_where_unobservable() -> None:
-    model = HalfBlind()
+    model = HalfBlindModel()
     N = 4
     batched = BatchedSDREKalmanFilter(model, N)
     singles = [SDREKalmanFilter(model) for _ in range(N)]
@@ -351,7 +309,7 @@ def test_divergence_names_the_copies() -> None:
                 est.update(np.zeros((2, 1)), np.full((2, 1), np.pi + 0.5))
 
 
-class UnstableWhereBVanishes(HalfBlind):
+class UnstableWhereBVanishes(HalfBlindModel):
     """``A = [[0, 1], [1, -1]]`` (unstable), ``B = [0, 1 - x1]'``: not stabilisable at ``x1 = 1``."""
 
     def f(self, x, u):
