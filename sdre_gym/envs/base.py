@@ -246,6 +246,15 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         self._clock: Any = None
 
     # ----------------------------------------------------------------- helpers
+    @staticmethod
+    def _model_from(model: SDCModel | None, model_cls: type[SDCModel], model_kwargs: dict[str, Any]) -> SDCModel:
+        """``model`` as given, else ``model_cls(**model_kwargs)``; both at once is a ValueError."""
+        if model is not None and model_kwargs:
+            raise ValueError(
+                f"pass either model or model keywords, not both (got model and {sorted(model_kwargs)})"
+            )
+        return model_cls(**model_kwargs) if model is None else model
+
     @property
     def t(self) -> float:
         """Time of ``self.state`` in seconds since the last reset."""

@@ -150,12 +150,7 @@ class SDREPendulumEnv(SDREEnv):
         """:param model_kwargs: keywords of :class:`PendulumModel` (``m``, ``l``, ``k``,
         ``g``, ``dt``, ``process_cov``, ``meas_cov``, ``Q``, ``R``, ``max_torque``,
         ...); not allowed together with ``model``. Other parameters: :class:`SDREEnv`."""
-        if model is not None and model_kwargs:
-            raise ValueError(
-                f"pass either model or model keywords, not both (got model and {sorted(model_kwargs)})"
-            )
-        if model is None:
-            model = PendulumModel(**model_kwargs)
+        model = self._model_from(model, PendulumModel, model_kwargs)
         super().__init__(
             model,
             initial_state=initial_state,

@@ -143,12 +143,7 @@ class SDREVanDerPolEnv(SDREEnv):
         ``process_cov``, ``meas_cov``, ``Q``, ``R``, ``max_action``, ...); not
         allowed together with ``model``. ``prior_mean`` defaults to the target
         ``model.x_target``. Other parameters: :class:`SDREEnv`."""
-        if model is not None and model_kwargs:
-            raise ValueError(
-                f"pass either model or model keywords, not both (got model and {sorted(model_kwargs)})"
-            )
-        if model is None:
-            model = VanDerPolModel(**model_kwargs)
+        model = self._model_from(model, VanDerPolModel, model_kwargs)
         super().__init__(
             model,
             initial_state=initial_state,
