@@ -230,8 +230,8 @@ def _companion_care_batch(
     """:func:`companion_care_batch` with ``ok = None`` meaning "every entry is valid" (no mask built).
 
     :param a_range, c_range: ``(min, max)`` of ``a`` and ``c`` when the caller has them already.
-    :param need_p1: ``False``: return ``p1 = None`` (SDRE control needs only ``p2``, ``p3``); the
-        scalar's finiteness test on ``p1`` is then settled by bounds on ``p2``, ``p3`` where it can be.
+    :param need_p1: ``False``: return ``p1 = None`` (SDRE control needs only ``p2``, ``p3``; the
+        scalar's finiteness test on ``p1`` still applies).
     """
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         d = np.sqrt(a * a + s * q11)
@@ -257,21 +257,13 @@ def _companion_care_batch(
         ma, mc = max(-a_min, a_max), max(-c_min, c_max)
         tol_max = 1e-13 * (1.0 + ma + mc)
         sure = d.min() > tol_max and e.min() > tol_max and float(s.min()) > 0.0
-        if need_p1:
-            p1 = s * p2 * p3 - a * p3 - c * p2
-            if not (isinstance(q12, float) and q12 == 0.0):  # x - 0.0 is x
-                p1 = p1 - q12
-            if sure and math.isfinite(p1.sum()):
-                return p1, p2, p3, None
-        else:
-            p1 = None
-            # |p1| <= s |p2| |p3| + |a| |p3| + |c| |p2| + |q12|: finite when that bound is
-            m2, m3 = max(-float(p2.min()), float(p2.max())), max(-float(p3.min()), float(p3.max()))
-            ms = float(s.max())
-            bound = ms * m2 * m3 + ma * m3 + mc * m2 + float(np.max(np.abs(q12)))
-            if sure and bound < 1e300:
-                return None, p2, p3, None
-            p1 = s * p2 * p3 - a * p3 - c * p2 - q12
+        # p1 even when the caller does not need it: its finiteness test (one sum) costs less than
+        # bounding it by the extremes of p2, p3 and s (five reductions)
+        p1 = s * p2 * p3 - a * p3 - c * p2
+        if not (isinstance(q12, float) and q12 == 0.0):  # x - 0.0 is x
+            p1 = p1 - q12
+        if sure and math.isfinite(p1.sum()):
+            return (p1 if need_p1 else None), p2, p3, None
         tol = 1e-13 * (1.0 + np.abs(a) + np.abs(c))
         ok = (d > tol) & (e > tol)
         ok &= ~(((a > 0.0) | (c > 0.0)) & (s <= 0.0))

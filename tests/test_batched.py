@@ -175,12 +175,13 @@ class Exploding(PendulumModel):
         return out
 
 
+@pytest.mark.parametrize("integrator", ["heun", "rk4"])
 @pytest.mark.parametrize("system", list(PRIORS))
-def test_per_env_particle_filter_equals_the_single_filter(system: str) -> None:
+def test_per_env_particle_filter_equals_the_single_filter(system: str, integrator: str) -> None:
     model_cls, x0 = PRIORS[system]
     model = model_cls()
     N = len(x0)
-    tuning = paper_tuning(system, "pf", n_particles=200)
+    tuning = {**paper_tuning(system, "pf", n_particles=200), "integrator": integrator}
     seeds = [np.random.SeedSequence(100 + i) for i in range(N)]
     batched = BatchedParticleFilter(model, N, **tuning)
     singles = [ParticleFilter(model, **tuning) for _ in range(N)]

@@ -29,7 +29,7 @@ from sdre_gym.estimators import (
 )
 from sdre_gym.estimators import sdre_kf as sdre_kf_module
 from sdre_gym.estimators.ekf import flow_jacobian
-from sdre_gym.estimators.pf import systematic_resample_indices
+from sdre_gym.estimators.pf import heun_columns, heun_flow, systematic_resample_indices
 from sdre_gym.estimators.sdre_kf import companion_filter_gain, companion_observable
 from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel, numerical_jacobian
 from sdre_gym.models.base import SDCModel
@@ -365,6 +365,48 @@ def test_particle_filter_is_reproducible_bit_for_bit() -> None:
     assert np.array_equal(run(1, reset_seed=123), run(2, reset_seed=123))  # the reset seed wins
     after = np.random.get_state()
     assert all(np.array_equal(x, y) for x, y in zip(state[1:3], after[1:3], strict=True))  # global RNG untouched
+
+
+@pytest.mark.parametrize("model", [PendulumModel(), VanDerPolModel()], ids=["pendulum", "vanderpol"])
+def test_heun_propagation_is_second_order_and_the_same_on_rows_and_columns(model: SDCModel) -> None:
+    rng = np.random.default_rng(4)
+    x = np.array([model.x_target[0], 0.0]) + 0.7 * rng.standard_normal((300, 2))
+    u = rng.uniform(-1.0, 1.0, (300, 1))
+    cols = heun_columns(model.f_columns, x[:, 0], x[:, 1], u[:, 0], model.dt, 1)
+    np.testing.assert_array_equal(np.stack(cols, axis=1), heun_flow(model, x, u))  # one arithmetic, any layout
+
+    def err(h: float) -> float:  # global error over 0.5 s against a fine RK4 reference
+        steps = round(0.5 / h)
+        ref = model.flow(x, u, dt=0.5, substeps=2000)
+        x0, x1 = heun_columns(model.f_columns, x[:, 0], x[:, 1], u[:, 0], h, steps)
+        return float(np.abs(np.stack((x0, x1), axis=1) - ref).max())
+
+    ratio = err(0.02) / err(0.01)
+    assert 3.5 < ratio < 4.5, ratio  # 2nd order: halving the step quarters the error
+    # one sample interval at dt = 0.01 s: the Heun step is within ~1e-5 of the RK4 flow, two orders of
+    # magnitude below the PF's per-step process noise (dt sqrt(0.1) = 3.2e-3 with the paper's tuning)
+    assert np.abs(heun_flow(model, x, u) - model.flow(x, u)).max() < 3e-5
+
+
+def test_particle_filter_integrator_choice() -> None:
+    class OwnFlow(PendulumModel):  # a model with its own discretisation keeps it by default
+        def flow(self, x, u, dt=None, substeps=None):
+            return super().flow(x, u, dt, substeps)
+
+    assert ParticleFilter(PendulumModel()).integrator == "heun"
+    assert ParticleFilter(OwnFlow()).integrator == "rk4"
+    with pytest.raises(ValueError, match="integrator must be one of"):
+        ParticleFilter(PendulumModel(), integrator="euler")
+    # the generic path (no column twin) runs the same arithmetic as the column path
+    model, us, ys = VanDerPolModel(), *simulate(VanDerPolModel(), 60, 3, [1.0, 0.0])[:2]
+    for integrator in ("heun", "rk4"):
+        fast = ParticleFilter(model, n_particles=200, seed=5, integrator=integrator)
+        slow = ParticleFilter(model, n_particles=200, seed=5, integrator=integrator)
+        slow._fcol = None
+        fast.reset([0.0, 0.0], np.eye(2))
+        slow.reset([0.0, 0.0], np.eye(2))
+        for u, y in zip(us, ys, strict=True):
+            np.testing.assert_allclose(fast.update(u, y), slow.update(u, y), rtol=0, atol=1e-12)
 
 
 def test_systematic_resampling_matches_filterpy() -> None:

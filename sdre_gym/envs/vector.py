@@ -23,7 +23,8 @@ reward 0 and ``terminated = truncated = False``.
     single env's for that seed, bit for bit (tested), at the cost of ``N`` small
     draws per step.
 ``"shared"`` (default, fast)
-    one generator draws one ``(N, n + p)`` block per step. Each copy's noise has
+    one generator draws one ``(n + p, N)`` block per step (row ``j``: normal
+    ``j`` of every copy). Each copy's noise has
     exactly the single env's distribution, but not its realisation: trajectories
     match the single env *in distribution* (tested statistically).
 """
@@ -167,8 +168,8 @@ class SDREVectorEnv(VectorEnv):
     def _normals(self) -> np.ndarray:
         """``(N, n + p)`` standard normals for one reset or step of every copy."""
         k = self._n + self._p
-        if self._gens is None:
-            return self.np_random.standard_normal((self.num_envs, k))
+        if self._gens is None:  # drawn as (n + p, N): each normal's column is contiguous
+            return self.np_random.standard_normal((k, self.num_envs)).T
         out = np.empty((self.num_envs, k))
         for g, row in zip(self._gens, out, strict=True):
             g.standard_normal(out=row)

@@ -15,8 +15,9 @@ continuous-time filters (SDRE-KF, EKF) integrate their ODE over the interval
 with explicit Euler sub-steps, using ``u_k`` and the end-of-interval
 measurement ``y_{k+1}`` held constant over the interval; the innovation
 ``y_{k+1} - h(x_hat(tau))`` is re-evaluated at every sub-step. The
-discrete-time filters (PF, UKF, discrete EKF) predict with the RK4 flow and
-then correct with ``y_{k+1}``.
+discrete-time filters (PF, UKF, discrete EKF) predict with the RK4 flow (the
+PF by default with Heun's method, see :class:`~sdre_gym.estimators.ParticleFilter`)
+and then correct with ``y_{k+1}``.
 
 Missing measurements: a ``y`` containing NaN means "no measurement this step"
 when ``nan_policy="skip"`` (the default): the filter only predicts and

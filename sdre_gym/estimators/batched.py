@@ -775,7 +775,7 @@ class BatchedParticleFilter(BatchedEstimator):
 
     The step is :meth:`ParticleFilter._step_batch <sdre_gym.estimators.ParticleFilter>`,
     the kernel whose one-copy specialisation is the single filter's update: the
-    prediction with the model's RK4 flow (on contiguous particle columns where
+    prediction with the filter's ``integrator`` (on contiguous particle columns where
     the model has ``f_columns``), log-space weights, the degenerate-step and
     dead-particle rules, the weighted moments and systematic resampling, all
     per copy.
@@ -790,7 +790,7 @@ class BatchedParticleFilter(BatchedEstimator):
 
     :param model: the SDC model. :param num_envs: ``N``.
     :param n_particles, process_cov, meas_cov, resample_threshold, process_inflation,
-        min_log_likelihood, nan_policy: as :class:`~sdre_gym.estimators.ParticleFilter`.
+        min_log_likelihood, integrator, nan_policy: as :class:`~sdre_gym.estimators.ParticleFilter`.
     :param seed: ``"per-env"``: an int or SeedSequence spawned into ``N`` children, or a
         list of ``N`` seeds; ``"shared"``: the one generator's seed.
     :param rng: ``"per-env"`` or ``"shared"``.
@@ -812,6 +812,7 @@ class BatchedParticleFilter(BatchedEstimator):
         rng: str = "per-env",
         process_inflation: float = 10.0,
         min_log_likelihood: float = -500.0,
+        integrator: str | None = None,
         nan_policy: str = "skip",
     ) -> None:
         super().__init__(model, num_envs, nan_policy=nan_policy)
@@ -820,11 +821,13 @@ class BatchedParticleFilter(BatchedEstimator):
         #: the single filter whose parameters, validation and step kernel every copy shares
         self.template = ParticleFilter(
             model, n_particles, process_cov, meas_cov, resample_threshold, None,
-            process_inflation=process_inflation, min_log_likelihood=min_log_likelihood, nan_policy=nan_policy,
+            process_inflation=process_inflation, min_log_likelihood=min_log_likelihood, integrator=integrator,
+            nan_policy=nan_policy,
         )
         t = self.template
         self.n_particles, self.process_cov, self.meas_cov = t.n_particles, t.process_cov, t.meas_cov
         self.resample_threshold, self.min_log_likelihood = t.resample_threshold, t.min_log_likelihood
+        self.integrator = t.integrator
         self.rng_layout = rng
         self._gens: list[np.random.Generator] | None = None
         self._rng: np.random.Generator | None = None

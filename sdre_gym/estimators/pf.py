@@ -25,6 +25,9 @@ from sdre_gym.models.base import SDCModel, scalar_twin
 
 __all__ = [
     "ParticleFilter",
+    "INTEGRATORS",
+    "heun_columns",
+    "heun_flow",
     "pf_predict",
     "pf_log_likelihood",
     "normalise_log_weights",
@@ -53,6 +56,36 @@ def psd_sqrt(cov: np.ndarray) -> np.ndarray:
     except np.linalg.LinAlgError:
         w, V = np.linalg.eigh(cov)
         return V * np.sqrt(np.clip(w, 0.0, None))
+
+
+#: the particle propagations ``ParticleFilter(integrator=...)`` offers
+INTEGRATORS = ("heun", "rk4")
+
+
+def heun_columns(f2: Any, x0: Any, x1: Any, u0: Any, h: float, k: int) -> tuple[Any, Any]:
+    """Heun's method (explicit trapezoid, 2nd order) on columns with a column twin ``f2 = f_columns``.
+
+    ``k`` steps of ``h`` seconds: ``k1 = f(x)``, ``k2 = f(x + h k1)``, ``x <- x + h/2 (k1 + k2)``.
+    Elementwise operations only, so an entry does not depend on the shape it is computed in.
+    """
+    hh, h2 = np.array(h), np.array(0.5 * h)
+    for _ in range(k):
+        a0, a1 = f2(x0, x1, u0)
+        b0, b1 = f2(x0 + hh * a0, x1 + hh * a1, u0)
+        x0 = x0 + h2 * (a0 + b0)
+        x1 = x1 + h2 * (a1 + b1)
+    return x0, x1
+
+
+def heun_flow(model: SDCModel, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Heun's method over one sample interval (the model's ``dt`` in ``substeps`` steps) on ``x (..., n)``."""
+    k = model.substeps
+    h = model.dt / k
+    for _ in range(k):
+        k1 = model.f(x, u)
+        k2 = model.f(x + h * k1, u)
+        x = x + (0.5 * h) * (k1 + k2)
+    return x
 
 
 def pf_predict(model: SDCModel, particles: np.ndarray, u: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -118,24 +151,42 @@ def systematic_resample_indices(weights: np.ndarray, u0: float) -> np.ndarray:
 class ParticleFilter(Estimator):
     """Bootstrap particle filter (paper Sec. III-B), vectorised over particles.
 
-    Propagation uses the model's RK4 flow on all particles at once plus the
-    per-step increment ``dt w``, ``w ~ N(0, process_cov)`` (the env's
-    convention). Log-likelihoods are Gaussian in ``y - h(x)``; weights live in
-    log space and are normalised with log-sum-exp. Systematic resampling is one
-    ``np.searchsorted`` with a uniform from the filter's own
+    Propagation moves all particles at once over the sample interval with the
+    filter's ``integrator`` and adds the per-step increment ``dt w``, ``w ~ N(0,
+    process_cov)`` (the env's convention). Log-likelihoods are Gaussian in ``y -
+    h(x)``; weights live in log space, shifted to a maximum of 0 before they are
+    exponentiated (so they cannot all underflow) and then normalised. Systematic
+    resampling is one ``np.searchsorted`` with a uniform from the filter's own
     :class:`numpy.random.Generator`, so the same seed gives the same estimate
     bit for bit, and the global numpy RNG is never touched.
 
+    **Propagation.** The paper only says that the PF "requires discretization
+    of the system dynamics". ``integrator="heun"`` (the default for models that
+    use the base class's RK4 ``flow``) takes Heun's method, the explicit
+    trapezoid: two evaluations of ``f`` per step instead of RK4's four. Over one
+    0.01 s interval it stays within ~1e-5 of the RK4 flow
+    (tests/test_estimators.py). That is two orders of magnitude below the
+    filter's own per-step process noise (``dt sqrt(0.1) = 3.2e-3`` with the
+    paper's tuning). Over 200 paired reproduction runs (``reproduce_paper.py
+    --runs 200``) the PF's MSE and MAE with Heun differ from RK4's by at most
+    1.3 standard errors, and in 600 pendulum runs (seeds 1000-1599) each lost
+    track in 2. Heun is 17-28% cheaper per update. ``integrator="rk4"``
+    propagates with the model's ``flow``: the env's own RK4, or a model's own
+    discretisation (the default for models that override ``flow``).
+
     **Layout and speed.** The particles are kept as contiguous columns ``(n, N)``;
     for 2-state, 1-input models with a column twin (``f_columns``: both paper
-    systems) the RK4 flow runs on the columns directly. Per step the filter draws
-    ``standard_normal((n, N))`` and, when it resamples, one uniform. The step is
-    the one-copy case of :meth:`_step_batch`, the kernel of
-    :class:`~sdre_gym.estimators.batched.BatchedParticleFilter` (the same
-    floating-point operations, so a batched copy equals this filter bit for bit).
-    About 70-80 us per update with 500 particles here, of which ~11 us are the
-    1000 normal draws and ~30 us the RK4 flow (4 ``sin`` of 500 and ~40 small
-    array operations): numpy's per-call cost, not the arithmetic, dominates.
+    systems) the propagation runs on the columns directly. Per step the filter
+    draws ``standard_normal((n, N))`` into a preallocated buffer and, when it
+    resamples, one uniform. The step is the one-copy case of
+    :meth:`_step_batch`, the kernel of
+    :class:`~sdre_gym.estimators.batched.BatchedParticleFilter`: the same
+    floating-point operations, so a batched copy equals this filter bit for bit.
+    With 500 particles an update takes about 45-52 us here (RK4: 60-64 us). Of
+    that, ~11-13 us are the 1000 normal draws and ~16 us the Heun step (2
+    ``sin`` of 500 and ~18 small array operations). The other ~20 small
+    operations cost ~0.4 us each: numpy's per-call cost, not the arithmetic,
+    dominates (``scripts/benchmark.py``).
 
     **Degenerate steps.** When every likelihood vanishes (all log-likelihoods
     ``-inf``) or the best particle is absurdly unlikely (max log-likelihood
@@ -154,13 +205,16 @@ class ParticleFilter(Estimator):
 
     **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
     paper's tuning and prior, 500 particles, the default ``resample_threshold =
-    0.5``, 10 s, seeds 0-19; measurement-noise variance 0.01): MSE of the
-    measured state 0.00058 (pendulum) / 0.0011 (Van der Pol), 0.00048 / 0.00036
-    after the first 2 s. Time-averaged NEES, mean over seeds [range]: 0.24
-    [0.17, 0.35] (pendulum), 1.1 [0.17, 4.7] (Van der Pol: a few seeds
-    impoverish during the transient and recover by t = 3 s; 2000 particles cut
-    the settled MSE 4x). It resamples on 2-3% of the steps. Resampling at every
-    step (``resample_threshold=1``, the paper's list) gave the same accuracy
+    0.5``, Heun propagation, 10 s, seeds 0-19; measurement-noise variance
+    0.01): MSE of the measured state 0.00068 (pendulum) / 0.0011 (Van der Pol),
+    0.00060 / 0.00039 after the first 2 s. Time-averaged NEES, mean over seeds
+    [range]: 0.30 [0.18, 1.64] (pendulum: seed 19 half loses track and
+    recovers, settled MSE 0.0030; with RK4 that seed is fine, but over 600 runs
+    both propagations lose track equally often, see "Propagation"), 1.2 [0.18,
+    4.3] (Van der Pol: a few seeds impoverish during the transient and recover
+    by t = 3 s; 2000 particles cut the settled MSE 4x). It resamples on 2-3% of
+    the steps. Measured with RK4: resampling at every step
+    (``resample_threshold=1``, the paper's list) gave the same accuracy
     (settled pendulum MSE 0.00048 over 260 seeds either way) but one lost track
     in 260 pendulum runs against none with 0.5; it also costs ~8 us per step.
 
@@ -189,6 +243,8 @@ class ParticleFilter(Estimator):
         below ``resample_threshold * N`` (default 0.5, see "Measured"); ``1.0``
         means every step (the paper's list), ``0.0`` never.
     :param seed: seed of the filter's generator (int, SeedSequence, Generator or None).
+    :param integrator: ``"heun"``, ``"rk4"`` or ``None`` (see "Propagation"): ``None`` picks
+        ``"heun"`` for a model with the base class's RK4 ``flow``, else ``"rk4"`` (its own ``flow``).
     :param min_log_likelihood: degeneracy threshold on the largest
         log-likelihood (``-1/2`` squared Mahalanobis distance), in ``[-inf, 0)``;
         ``-inf`` skips a correction only when every likelihood vanishes.
@@ -209,6 +265,7 @@ class ParticleFilter(Estimator):
         *,
         process_inflation: float = 10.0,
         min_log_likelihood: float = -500.0,
+        integrator: str | None = None,
         nan_policy: str = "skip",
     ) -> None:
         if isinstance(n_particles, bool) or int(n_particles) != n_particles or n_particles < 2:
@@ -231,24 +288,38 @@ class ParticleFilter(Estimator):
         if not mll < 0.0:
             raise ValueError(f"min_log_likelihood must be in [-inf, 0), got {min_log_likelihood!r}")
         self.min_log_likelihood = mll
+        own_flow = type(model).flow is not SDCModel.flow
+        if integrator is None:
+            integrator = "rk4" if own_flow else "heun"
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS} or None, got {integrator!r}")
+        self.integrator = integrator
+        self._col_step = heun_columns if integrator == "heun" else SDCModel._rk4_columns
         Qd = self.process_cov * self.dt**2
         off_diag = Qd - np.diag(np.diag(Qd))
         # diagonal noise: scale standard normals per state (cheaper than a matrix product)
-        self._noise_std = self.dt * np.sqrt(np.diag(self.process_cov)) if not off_diag.any() else None
+        noise_std = self.dt * np.sqrt(np.diag(self.process_cov))
+        self._noise_col = noise_std[:, None] if not off_diag.any() else None  # (n, 1)
         self._noise_factor = psd_sqrt(Qd)
         self._R_inv_factor = np.linalg.inv(np.linalg.cholesky(self.meas_cov))
+        # -1/2 R^-1 for a scalar measurement, 0-d (no per-call float conversion)
+        self._ll_scale = np.array(-0.5 * self._R_inv_factor[0, 0] ** 2) if p == 1 else None
         self._rng = np.random.default_rng(seed)
         P = self.n_particles
-        self._uniform_log_w = np.full(P, -np.log(P))
+        self._uniform_log_w = np.zeros(P)  # log-weights up to a constant: kept at a maximum of 0
         self._uniform_w = np.full(P, 1.0 / P)
         # the propagation on contiguous columns (2-state, 1-input models with a trusted column twin)
         fcol = scalar_twin(model, "f_columns", "f")
-        self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1
-                              and type(model).flow is SDCModel.flow) else None
+        self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1 and not own_flow) else None
         self._hcol = scalar_twin(model, "h_columns", "h") if p == 1 else None
         self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
+        self._buf_a, self._buf_b = np.empty((n, P)), np.empty((n, P))
         self._log_w: np.ndarray | None = None
         self._w: np.ndarray | None = None
+
+    def _flow(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The noise-free propagation of particles ``x (..., n)`` over one sample interval."""
+        return heun_flow(self.model, x, u) if self.integrator == "heun" else self.model.flow(x, u)
 
     def _new_diagnostics(self) -> dict[str, Any]:
         d = super()._new_diagnostics()
@@ -284,20 +355,22 @@ class ParticleFilter(Estimator):
 
     def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
         # one copy of _step_batch in 1-D arrays and Python scalars: the same floating-point operations
-        # (so the batched filter matches it bit for bit) without the per-copy mask bookkeeping
+        # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
+        # allows (each costs ~0.4 us at 500 particles, about as much as its arithmetic)
         diag = self.diagnostics
-        n, N = self.n_state, self.n_particles
+        N = self.n_particles
         X = self._X2
-        Z = self._rng.standard_normal((n, N))
-        self._scale_noise(Z[None])
+        # draw into whichever of the two work buffers does not hold the particles (no allocation)
+        Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
+        self._scale_noise(Z)
         if self._fcol is not None:
             k = self.model.substeps
-            x0, x1 = SDCModel._rk4_columns(self._fcol, X[0], X[1], u.item(0), self.model.dt / k, k)
-            X = np.empty((n, N))
-            np.add(x0, Z[0], out=X[0])
-            np.add(x1, Z[1], out=X[1])
+            x0, x1 = self._col_step(self._fcol, X[0], X[1], u.item(0), self.model.dt / k, k)
+            np.add(x0, Z[0], out=Z[0])
+            np.add(x1, Z[1], out=Z[1])
+            X = Z
         else:
-            X = np.ascontiguousarray((self.model.flow(X.T, u) + Z.T).T)
+            X = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
         prior_log_w = log_w = self._log_w
         bad = None
         n_bad = 0
@@ -313,8 +386,13 @@ class ParticleFilter(Estimator):
                 log_w[bad] = -np.inf
             else:  # the sum overflowed, no particle is bad
                 bad = None
+        mx = None
         if y is not None:
-            ll = self._log_likelihood(X[None], y[None])[0]
+            if self._hcol is not None:
+                r = y.item(0) - self._hcol(X[0], X[1])
+                ll = (r * r) * self._ll_scale
+            else:
+                ll = self._log_likelihood(X[None], y[None])[0]
             if bad is not None:
                 ll[bad] = -np.inf
             ll_max = ll.max()
@@ -322,23 +400,22 @@ class ParticleFilter(Estimator):
                 ll[np.isnan(ll)] = -np.inf
                 ll_max = ll.max()
             candidate = log_w + ll
+            c_max = candidate.max()
             # every likelihood vanishes, or the best particle is absurdly unlikely: skip the correction
-            if ll_max >= self.min_log_likelihood and candidate.max() > -np.inf:
-                log_w = candidate
+            if ll_max >= self.min_log_likelihood and c_max > -np.inf:
+                log_w, mx = candidate, c_max
             else:
                 diag["degenerate_steps"] += 1
         if log_w is prior_log_w:  # no correction and no dead particle: the weights are unchanged
             w = self._w
-        else:
-            lw = log_w[None]
-            mx = lw.max(axis=1, keepdims=True)
-            wn = np.exp(lw - mx)
-            total = wn.sum(axis=1, keepdims=True)
-            wn /= total
-            log_w, w = (lw - (mx + np.log(total)))[0], wn[0]
-        mean, cov, ess = self._moments(X[None], w[None])
-        self._x, self._P = mean[0], cov[0]
-        ess_f = float(ess[0])
+        else:  # log-weights shifted to a maximum of 0 (nothing can underflow to all-zero), then normalised
+            log_w = log_w - (log_w.max() if mx is None else mx)
+            w = np.exp(log_w)
+            w /= w.sum()
+        mean = X @ w
+        d = X - mean[:, None]
+        self._x, self._P = mean, (d * w) @ d.T
+        ess_f = 1.0 / float(w @ w)
         diag["ess"] = ess_f
         if log_w is not prior_log_w and (
             n_bad or self.resample_threshold >= 1.0 or ess_f < self.resample_threshold * N
@@ -350,24 +427,23 @@ class ParticleFilter(Estimator):
 
     # ------------------------------------------------------------ the batch kernel
     def _scale_noise(self, Z: np.ndarray) -> None:
-        """Standard normals ``Z (E, n, N)`` -> per-step process increments ``dt w``, in place."""
-        if self._noise_std is not None:
-            for j in range(Z.shape[1]):
-                Z[:, j] *= self._noise_std[j]
-        elif Z.shape[1] == 2:
+        """Standard normals ``Z (..., n, N)`` -> per-step process increments ``dt w``, in place."""
+        if self._noise_col is not None:
+            Z *= self._noise_col
+        elif Z.shape[-2] == 2:
             F = self._noise_factor
-            z0, z1 = Z[:, 0].copy(), Z[:, 1].copy()
-            Z[:, 0] = F[0, 0] * z0 + F[0, 1] * z1
-            Z[:, 1] = F[1, 0] * z0 + F[1, 1] * z1
+            z0, z1 = Z[..., 0, :].copy(), Z[..., 1, :].copy()
+            Z[..., 0, :] = F[0, 0] * z0 + F[0, 1] * z1
+            Z[..., 1, :] = F[1, 0] * z0 + F[1, 1] * z1
         else:
-            Z[:] = np.einsum("ij,ejk->eik", self._noise_factor, Z)
+            Z[:] = np.einsum("ij,...jk->...ik", self._noise_factor, Z)
 
     def _log_likelihood(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Update step: ``log p(y | x_i^-) = -1/2 |y - h(x_i^-)|^2_{R^-1}`` for particles ``X (E, n, N)``,
         measurements ``y (E, p)``; ``(E, N)`` (NaN where a residual is NaN)."""
         if self._hcol is not None:
-            z = (y[:, :1] - self._hcol(X[:, 0], X[:, 1])) * self._R_inv_factor[0, 0]
-            return -0.5 * (z * z)
+            r = y[:, :1] - self._hcol(X[:, 0], X[:, 1])
+            return (r * r) * self._ll_scale
         r = y[:, None, :] - np.asarray(self.model.h(X.transpose(0, 2, 1)))
         if r.shape[2] == 1:
             z = r[:, :, 0] * self._R_inv_factor[0, 0]
@@ -402,7 +478,7 @@ class ParticleFilter(Estimator):
         """One filter step for ``E`` independent copies, in place: paper eqs. (12)-(13).
 
         :param X: particles ``(E, n, N)``, updated in place (prediction, then resampling).
-        :param log_w: normalised log-weights ``(E, N)``, updated in place.
+        :param log_w: log-weights ``(E, N)`` up to a per-copy constant (maximum 0), updated in place.
         :param w: weights ``(E, N)``, updated in place.
         :param u: actions ``(E, m)``. :param y: measurements ``(E, p)`` (rows without one: ignored).
         :param has_y: ``(E,)``: the copy has a measurement this step.
@@ -419,11 +495,11 @@ class ParticleFilter(Estimator):
         if self._fcol is not None:
             model = self.model
             k = model.substeps
-            x0, x1 = SDCModel._rk4_columns(self._fcol, X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
+            x0, x1 = self._col_step(self._fcol, X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
             np.add(x0, Z[:, 0], out=X[:, 0])
             np.add(x1, Z[:, 1], out=X[:, 1])
         else:
-            flowed = self.model.flow(X.transpose(0, 2, 1), u[:, None, :]) + Z.transpose(0, 2, 1)
+            flowed = self._flow(X.transpose(0, 2, 1), u[:, None, :]) + Z.transpose(0, 2, 1)
             X[:] = flowed.transpose(0, 2, 1)
         changed = np.zeros(E, dtype=bool)
         n_bad = np.zeros(E, dtype=np.int64)
@@ -462,15 +538,15 @@ class ParticleFilter(Estimator):
             elif corrected.any():
                 log_w[corrected] = candidate[corrected]
             changed = changed | corrected
-        # normalisation in log space, for the copies whose weights changed
+        # normalisation in log space, for the copies whose weights changed: log-weights shifted to a
+        # maximum of 0 (nothing can underflow to all-zero), weights normalised
         if changed.any():
             rows = slice(None) if changed.all() else changed
             lw = log_w[rows]
-            mx = lw.max(axis=1, keepdims=True)
-            wn = np.exp(lw - mx)
-            total = wn.sum(axis=1, keepdims=True)
-            wn /= total
-            log_w[rows] = lw - (mx + np.log(total))
+            lw = lw - lw.max(axis=1, keepdims=True)
+            wn = np.exp(lw)
+            wn /= wn.sum(axis=1, keepdims=True)
+            log_w[rows] = lw
             w[rows] = wn
         # estimation: weighted moments before resampling
         mean, cov, ess = self._moments(X, w)
