@@ -135,8 +135,18 @@ def _timed(estimator: Any, clock: list[float]) -> None:
     estimator.update = timed_update
 
 
+def filter_kwargs(system: str, filt: str, n_particles: int, pf_regularization: float = 0.0) -> dict[str, Any]:
+    """The paper's tuning (:func:`~sdre_gym.estimators.paper_tuning`); the PF is the paper's plain bootstrap
+    filter unless ``pf_regularization > 0`` (the library's default PF is regularised with bandwidth factor 1)."""
+    kwargs = paper_tuning(system, filt, n_particles=n_particles)
+    if filt == "pf":
+        kwargs["regularization"] = pf_regularization
+    return kwargs
+
+
 def run_closed_loop(
     system: str, filt: str, seed: int, steps: int, n_particles: int, record: bool = False,
+    pf_regularization: float = 0.0,
     include_initial: bool = True,
 ) -> dict[str, Any]:
     """One closed-loop run: SDRE control on the filter's estimate.
@@ -150,7 +160,7 @@ def run_closed_loop(
         ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``.
     """
     env = gym.make(SYSTEMS[system], max_episode_steps=steps)
-    kwargs = paper_tuning(system, filt, n_particles=n_particles)
+    kwargs = filter_kwargs(system, filt, n_particles, pf_regularization)
     wrapped = EstimatedObservation(env, filt, estimator_kwargs=kwargs)
     clock = [0.0, 0]
     _timed(wrapped.estimator, clock)
@@ -185,6 +195,7 @@ def run_closed_loop(
 
 def run_batched(
     system: str, filt: str, seed: int, runs: int, steps: int, n_particles: int, record: bool = True,
+    pf_regularization: float = 0.0,
     include_initial: bool = True,
 ) -> list[dict[str, Any]]:
     """``runs`` closed-loop runs as one batch: a native vector env and a batched estimator.
@@ -205,7 +216,7 @@ def run_batched(
     from sdre_gym.vector_wrappers import EstimatedVectorObservation
 
     venv = gym.make_vec(SYSTEMS[system], num_envs=runs, rng="per-env", max_episode_steps=steps)
-    kwargs = paper_tuning(system, filt, n_particles=n_particles)
+    kwargs = filter_kwargs(system, filt, n_particles, pf_regularization)
     wrapped = EstimatedVectorObservation(venv, filt, estimator_kwargs=kwargs)
     est = wrapped.estimator
     clock = [0.0, 0]
@@ -291,7 +302,10 @@ def write_report(results: dict[str, Any], path: Path) -> str:
         "# Reproduction of the paper's tables",
         "",
         f"{s['runs']} closed-loop runs per filter, {s['duration']} s at dt = {s['dt']} s, PF with "
-        f"{s['n_particles']} particles, env seeds {s['seed']}..{s['seed'] + s['runs'] - 1} "
+        f"{s['n_particles']} particles ("
+        + ("the paper's plain bootstrap filter" if not s["pf_regularization"]
+           else f"regularised, bandwidth factor {s['pf_regularization']:g}")
+        + f"), env seeds {s['seed']}..{s['seed'] + s['runs'] - 1} "
         "(common random numbers: run i of every filter sees the same noise). Values: mean over runs "
         "± standard error; *paper* is the published value.",
         "",
@@ -398,6 +412,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--runs", type=int, default=30, help="closed-loop runs per filter (paper: 30)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds per run (paper: unstated; 10)")
     p.add_argument("--particles", type=int, default=500, help="PF particles (paper: 500)")
+    p.add_argument("--pf-regularization", type=float, default=0.0,
+                   help="PF jitter bandwidth factor after resampling (default 0: the paper's plain bootstrap "
+                        "filter; the library's default PF uses 1)")
     p.add_argument("--seed", type=int, default=0, help="env seed of run 0 (run i uses seed + i)")
     p.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
     p.add_argument("--filters", nargs="+", default=list(FILTERS), choices=list(FILTERS))
@@ -416,6 +433,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--duration must be > 0")
     if args.particles < 1:
         p.error("--particles must be >= 1")
+    if not (math.isfinite(args.pf_regularization) and args.pf_regularization >= 0.0):
+        p.error("--pf-regularization must be in [0, inf)")
     return args
 
 
@@ -430,13 +449,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "paper": {s: PAPER[s] for s in args.systems},
         "settings": {
             "runs": args.runs, "duration": args.duration, "dt": dt, "steps": steps,
-            "n_particles": args.particles, "seed": args.seed, "filters": list(args.filters),
+            "n_particles": args.particles, "pf_regularization": args.pf_regularization,
+            "seed": args.seed, "filters": list(args.filters),
             "backend": args.backend,
             "error_samples": "t = dt..T" if args.exclude_initial else "t = 0..T (prior estimate at t = 0 included)",
             "controller": "SDRE on the estimate, model weights (pendulum Q=diag(10,10), R=0.1; "
                           "Van der Pol Q=I, R=0.1)",
             "tuning": {s: {f: {k: np.asarray(v).tolist() for k, v in
-                               paper_tuning(s, f, n_particles=args.particles).items()}
+                               filter_kwargs(s, f, args.particles, args.pf_regularization).items()}
                            for f in args.filters} for s in args.systems},
             "truth_noise": "Sigma_w = 0.01 I on the derivative per step (x += dt w), Sigma_v = 0.01",
             "prior": {s: {"mean": gym.make(SYSTEMS[s]).unwrapped.prior_mean.tolist(),
@@ -454,14 +474,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for filt in args.filters:
             if args.backend == "batched":
                 runs = run_batched(system, filt, args.seed, args.runs, steps, args.particles,
-                                   include_initial=not args.exclude_initial)
+                                   include_initial=not args.exclude_initial,
+                                   pf_regularization=args.pf_regularization)
                 for _ in range(args.runs):
                     progress.update(f"{system} {filt}")
             else:
                 runs = []
                 for i in range(args.runs):
                     runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles,
-                                                record=(i == 0), include_initial=not args.exclude_initial))
+                                                record=(i == 0), include_initial=not args.exclude_initial,
+                                                pf_regularization=args.pf_regularization))
                     progress.update(f"{system} {filt}")
             traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
             diag: dict[str, int] = {}

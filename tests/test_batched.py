@@ -175,13 +175,14 @@ class Exploding(PendulumModel):
         return out
 
 
-@pytest.mark.parametrize("integrator", ["heun", "rk4"])
+@pytest.mark.parametrize(("integrator", "regularization"), [("heun", 1.0), ("rk4", 0.0)])
 @pytest.mark.parametrize("system", list(PRIORS))
-def test_per_env_particle_filter_equals_the_single_filter(system: str, integrator: str) -> None:
+def test_per_env_particle_filter_equals_the_single_filter(system: str, integrator: str, regularization: float) -> None:
     model_cls, x0 = PRIORS[system]
     model = model_cls()
     N = len(x0)
-    tuning = {**paper_tuning(system, "pf", n_particles=200), "integrator": integrator}
+    tuning = {**paper_tuning(system, "pf", n_particles=200), "integrator": integrator,
+              "regularization": regularization}
     seeds = [np.random.SeedSequence(100 + i) for i in range(N)]
     batched = BatchedParticleFilter(model, N, **tuning)
     singles = [ParticleFilter(model, **tuning) for _ in range(N)]

@@ -305,9 +305,9 @@ def _paper_runs(system: str, name: str) -> dict[str, np.ndarray]:
 # and the band each must stay in ([0.5x, 2x] of the measured value). All are below the consistent
 # value n = 2: the paper's Q = 0.1 I, R = 0.1 inflate both noise levels.
 NEES_MEASURED = {
-    ("pendulum", "sdre-kf"): 0.078, ("pendulum", "ekf"): 0.079, ("pendulum", "pf"): 0.25,
+    ("pendulum", "sdre-kf"): 0.078, ("pendulum", "ekf"): 0.079, ("pendulum", "pf"): 0.20,
     ("pendulum", "ukf"): 0.21, ("pendulum", "dekf"): 0.21,
-    ("vanderpol", "sdre-kf"): 0.57, ("vanderpol", "ekf"): 0.097, ("vanderpol", "pf"): 1.1,
+    ("vanderpol", "sdre-kf"): 0.57, ("vanderpol", "ekf"): 0.097, ("vanderpol", "pf"): 0.24,
     ("vanderpol", "ukf"): 0.24, ("vanderpol", "dekf"): 0.23,
 }
 
@@ -338,9 +338,10 @@ def test_vanderpol_from_the_mean_initial_state_is_10x_below_the_noise(name: str)
     assert np.mean(mse) < MEAS_VAR / 10, (name, np.mean(mse))
 
 
-@pytest.mark.parametrize("name", ["sdre-kf", "ekf", "ukf", "dekf"])
+@pytest.mark.parametrize("name", ["sdre-kf", "ekf", "ukf", "dekf", "pf"])
 def test_matched_filters_are_consistent(name: str) -> None:
-    """With the env's true noise levels (the defaults), the NEES of the Gaussian filters is ~ n = 2."""
+    """With the env's true noise levels (the defaults), every filter's NEES is ~ n = 2 (the PF's thanks
+    to its regularisation)."""
     nees = np.array([_closed_loop("SDREPendulum-v0", name, seed, 1000, tuned=False)[1][200:].mean()
                      for seed in range(10)])
     # measured: 2.12-2.14 for the four filters (standard error of the 10-seed mean ~ 0.11)
@@ -641,19 +642,51 @@ def test_importing_the_estimators_does_not_import_filterpy() -> None:
 
 
 def test_particle_filter_default_keeps_track_of_the_upright_pendulum() -> None:
-    """The default PF (process noise inflated 10x) does not lose track where the matched one does."""
+    """The default PF (matched noise, regularised) keeps track where the plain bootstrap filter does not."""
     from agents import SDREAgent
+
+    def lost(env: gym.Env, seed: int) -> bool:
+        agent = SDREAgent.for_env(env)
+        obs, info = env.reset(seed=seed)
+        for _ in range(600):
+            obs, _, terminated, _, info = env.step(agent.predict(obs)[0])
+            if terminated:
+                return True
+        return bool(np.abs(info["estimation_error"][0]) >= 0.1)
 
     env = gym.make("SDREPendulum-v0", estimator="pf")
     assert env.unwrapped is not env
     pf = env.get_wrapper_attr("estimator")
-    np.testing.assert_array_equal(pf.process_cov, 10.0 * env.unwrapped.model.process_cov)
-    agent = SDREAgent.for_env(env)
-    for seed in range(10):
-        obs, info = env.reset(seed=seed)
-        for _ in range(600):
-            obs, _, terminated, _, info = env.step(agent.predict(obs)[0])
-            assert not terminated
-        assert np.abs(info["estimation_error"][0]) < 0.1, seed
+    np.testing.assert_array_equal(pf.process_cov, env.unwrapped.model.process_cov)
+    assert pf.regularization == 1.0
+    assert not any(lost(env, seed) for seed in range(10))
+    # the paper's plain bootstrap filter with the same, tiny matched process noise: its cloud collapses
+    # after resampling (measured: 119 of 300 closed-loop runs lose track)
+    plain = gym.make("SDREPendulum-v0", estimator="pf", estimator_kwargs={"regularization": 0.0})
+    assert sum(lost(plain, seed) for seed in range(10)) >= 2
+
+
+def test_particle_filter_regularisation_restores_diversity() -> None:
+    """After resampling, the jitter makes every particle distinct and adds h^2 of the covariance."""
+    model = PendulumModel()
+    N = 20000
+    for reg in (0.0, 3.0):
+        pf = ParticleFilter(model, n_particles=N, resample_threshold=1.0, regularization=reg, seed=3)
+        pf.reset([np.pi, 0.0], 0.1 * np.eye(2))
+        pf.update(np.zeros(1), np.array([np.pi + 0.05]))
+        assert pf.diagnostics["resampling_steps"] == 1
+        P, X = pf.cov, pf.particles
+        unique = len(np.unique(X[:, 0]))
+        h2 = (reg * (4.0 / (N * 4)) ** (1.0 / 6)) ** 2  # the bandwidth squared: 0.33 here
+        spread = np.cov(X.T) / P  # the resampled cloud over the weighted one, per entry
+        if reg:
+            assert unique == N
+            np.testing.assert_allclose(np.diag(spread), 1.0 + h2, rtol=0.03)
+        else:
+            assert unique < 0.8 * N  # systematic resampling duplicates the heavy particles
+            np.testing.assert_allclose(np.diag(spread), 1.0, rtol=0.03)
+    for bad in (-0.1, np.nan, np.inf):
+        with pytest.raises(ValueError, match="regularization must be in"):
+            ParticleFilter(model, regularization=bad)
     with pytest.raises(ValueError, match="process_inflation"):
         ParticleFilter(PendulumModel(), process_inflation=0.5)

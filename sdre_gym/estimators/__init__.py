@@ -43,14 +43,14 @@ continuous ones), 500 particles, and the prior ``P0 = I`` around the env's
 ``prior_mean``. Against the env's ``Sigma_w = 0.01 I``, ``Sigma_v = 0.01``
 this tuning is deliberately inflated.
 
-Which to use: with the matched defaults the Gaussian filters (EKF, UKF, discrete
-EKF, and the SDRE-KF near the upright pendulum) are consistent (NEES ~ n) and
-at least as accurate; the particle filter is not robust with them. Its tiny
-matched process noise (per-step spread 0.001) cannot restore the diversity
-that resampling removes, and from ``P0 = I`` on the pendulum about half of
-the runs with 500 particles lose track. Pass :func:`paper_tuning` (or use
->= 2000 particles) for the PF; the SDRE-KF on Van der Pol also recovers from
-the prior's unit error much faster with it (its matched gain is ~1/s).
+Which to use: with the matched defaults every filter is consistent (NEES ~ n;
+the SDRE-KF near the upright pendulum) and at least as accurate. The particle
+filter owes that to its regularisation (see
+:class:`~sdre_gym.estimators.ParticleFilter`): as the paper's plain bootstrap
+filter (``regularization=0``) with the tiny matched process noise its cloud
+collapses after resampling, and about 40% of pendulum runs from ``P0 = I``
+lose track. The SDRE-KF on Van der Pol recovers from the prior's unit error
+much faster with :func:`paper_tuning` (its matched gain is ~1/s).
 """
 
 from __future__ import annotations

@@ -790,7 +790,8 @@ class BatchedParticleFilter(BatchedEstimator):
 
     :param model: the SDC model. :param num_envs: ``N``.
     :param n_particles, process_cov, meas_cov, resample_threshold, process_inflation,
-        min_log_likelihood, integrator, nan_policy: as :class:`~sdre_gym.estimators.ParticleFilter`.
+        min_log_likelihood, integrator, regularization, nan_policy: as
+        :class:`~sdre_gym.estimators.ParticleFilter`.
     :param seed: ``"per-env"``: an int or SeedSequence spawned into ``N`` children, or a
         list of ``N`` seeds; ``"shared"``: the one generator's seed.
     :param rng: ``"per-env"`` or ``"shared"``.
@@ -810,9 +811,10 @@ class BatchedParticleFilter(BatchedEstimator):
         seed: Any = None,
         *,
         rng: str = "per-env",
-        process_inflation: float = 10.0,
+        process_inflation: float = 1.0,
         min_log_likelihood: float = -500.0,
         integrator: str | None = None,
+        regularization: float = 1.0,
         nan_policy: str = "skip",
     ) -> None:
         super().__init__(model, num_envs, nan_policy=nan_policy)
@@ -822,12 +824,12 @@ class BatchedParticleFilter(BatchedEstimator):
         self.template = ParticleFilter(
             model, n_particles, process_cov, meas_cov, resample_threshold, None,
             process_inflation=process_inflation, min_log_likelihood=min_log_likelihood, integrator=integrator,
-            nan_policy=nan_policy,
+            regularization=regularization, nan_policy=nan_policy,
         )
         t = self.template
         self.n_particles, self.process_cov, self.meas_cov = t.n_particles, t.process_cov, t.meas_cov
         self.resample_threshold, self.min_log_likelihood = t.resample_threshold, t.min_log_likelihood
-        self.integrator = t.integrator
+        self.integrator, self.regularization = t.integrator, t.regularization
         self.rng_layout = rng
         self._gens: list[np.random.Generator] | None = None
         self._rng: np.random.Generator | None = None
@@ -894,6 +896,7 @@ class BatchedParticleFilter(BatchedEstimator):
 
     def _update(self, u: np.ndarray, y: np.ndarray, missing: np.ndarray | None, idx: np.ndarray | None) -> None:
         t, N, n, P = self.template, self.num_envs, self.n_state, self.n_particles
+        jitter = t._bandwidth > 0.0
         rows = idx
         k = N if rows is None else len(rows)
         if self._gens is not None:
@@ -902,14 +905,21 @@ class BatchedParticleFilter(BatchedEstimator):
             for g, z in zip(gens, Z, strict=True):
                 g.standard_normal(out=z)
 
-            def uniforms(r: np.ndarray) -> np.ndarray:
-                return np.array([gens[i].random() for i in r.tolist()])
+            def uniforms(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+                u0 = np.empty(len(r))
+                J = np.empty((len(r), n, P)) if jitter else None
+                for j, i in enumerate(r.tolist()):  # per copy: the uniform, then the jitter
+                    u0[j] = gens[i].random()
+                    if J is not None:
+                        gens[i].standard_normal(out=J[j])
+                return u0, J
         else:
             rng = self._rng
             Z = rng.standard_normal((k, n, P))
 
-            def uniforms(r: np.ndarray) -> np.ndarray:
-                return rng.random(len(r))
+            def uniforms(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+                u0 = rng.random(len(r))
+                return u0, (rng.standard_normal((len(r), n, P)) if jitter else None)
 
         has_y = np.ones(k, dtype=bool) if missing is None else ~(missing if rows is None else missing[rows])
         yk = y if rows is None else y[rows]

@@ -4,9 +4,10 @@ One step (the paper's list, with weights kept in log space)::
 
     prediction     x_i^- = Phi_dt(x_i^+, u) + dt w_i,   w_i ~ N(0, Sigma_w)     eq. (13)
     update         log q_i = log p(y | x_i^-) = -1/2 |y - h(x_i^-)|^2_{R^{-1}} + const
-    normalisation  log w_i <- log w_i + log q_i - logsumexp(...)
+    normalisation  log w_i <- log w_i + log q_i - max_j(...);  w_i = exp(log w_i) / sum_j exp(log w_j)
     estimation     mean = sum_i w_i x_i^-,   cov = sum_i w_i (x_i^- - mean)(x_i^- - mean)'
-    resampling     systematic: one np.searchsorted over the cumulative weights
+    resampling     systematic: one np.searchsorted over the cumulative weights (when ESS < N/2)
+    regularisation x_i^+ += h G z_i,  G G' = cov,  z_i ~ N(0, I)   (after resampling; h = 0: the paper's)
 
 The estimate is the weighted mean and covariance *before* resampling: the same
 distribution as the resampled particles' (which the paper reports), without
@@ -149,7 +150,7 @@ def systematic_resample_indices(weights: np.ndarray, u0: float) -> np.ndarray:
 
 
 class ParticleFilter(Estimator):
-    """Bootstrap particle filter (paper Sec. III-B), vectorised over particles.
+    """Bootstrap particle filter (paper Sec. III-B), regularised, vectorised over particles.
 
     Propagation moves all particles at once over the sample interval with the
     filter's ``integrator`` and adds the per-step increment ``dt w``, ``w ~ N(0,
@@ -203,33 +204,52 @@ class ParticleFilter(Estimator):
     ``degenerate_steps``, ``resampling_steps``, ``nonfinite_particles``, and
     ``ess`` (effective sample size of the last step, not a counter).
 
-    **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
-    paper's tuning and prior, 500 particles, the default ``resample_threshold =
-    0.5``, Heun propagation, 10 s, seeds 0-19; measurement-noise variance
-    0.01): MSE of the measured state 0.00068 (pendulum) / 0.0011 (Van der Pol),
-    0.00060 / 0.00039 after the first 2 s. Time-averaged NEES, mean over seeds
-    [range]: 0.30 [0.18, 1.64] (pendulum: seed 19 half loses track and
-    recovers, settled MSE 0.0030; with RK4 that seed is fine, but over 600 runs
-    both propagations lose track equally often, see "Propagation"), 1.2 [0.18,
-    4.3] (Van der Pol: a few seeds impoverish during the transient and recover
-    by t = 3 s; 2000 particles cut the settled MSE 4x). It resamples on 2-3% of
-    the steps. Measured with RK4: resampling at every step
-    (``resample_threshold=1``, the paper's list) gave the same accuracy
-    (settled pendulum MSE 0.00048 over 260 seeds either way) but one lost track
-    in 260 pendulum runs against none with 0.5; it also costs ~8 us per step.
+    **Regularisation** (``regularization``, default 1). After each resampling
+    every particle is moved by ``h G z``, ``z ~ N(0, I)``, where ``G G'`` is the
+    weighted covariance just before resampling and ``h = regularization * (4 /
+    (N (n + 2)))^(1 / (n + 4))`` the optimal Gaussian-kernel bandwidth
+    (0.355 for 500 particles and 2 states): the regularised PF of Musso,
+    Oudjane and Le Gland (2001). Resampling duplicates particles; the jitter
+    restores the diversity that a small process noise cannot, and costs one
+    ``(n, N)`` normal draw per resampling step. ``regularization=0`` is the plain
+    bootstrap filter of the paper (``scripts/reproduce_paper.py`` uses it).
+    Measured in closed loop, SDRE control on the estimate, 500 particles,
+    Heun propagation, through ``reproduce_paper.py`` with ``--seed 1000``:
 
-    **Fragility with the matched noise, and the default.** With the matched,
-    tiny process noise (``process_inflation=1``) the per-step spread ``dt sqrt(Sigma_w)`` is 0.001: it cannot
-    restore the diversity that resampling removes, the cloud collapses to a
-    few tight clusters (posterior sd 0.005 against the UKF's 0.02), and on the
-    unstable upright pendulum it then drifts off. From ``P0 = I`` with 500
-    particles about half of the pendulum runs lose track (14 of 30 seeds in
-    closed loop, 17 of 30 even with the controller on the true state); with
-    2000 particles, or the paper's inflated ``process_cov = 0.1 I``, none of
-    20 do. The default therefore inflates the model's process noise 10x
-    (``process_inflation=10``), which for the paper systems is exactly the
-    paper's ``0.1 I``; :func:`sdre_gym.estimators.paper_tuning` also sets the
-    paper's measurement covariance 0.1.
+    - Paper tuning, pendulum, 1500 runs. Plain: 3 runs lose track (MSE of
+      theta > 0.01), median MSE 0.000515 (theta) and 0.00285 (theta').
+      Regularised: none lose track, median 0.000474 and 0.00258. Bandwidth
+      factors 0.25 and 0.5 lose none either.
+    - Paper tuning, Van der Pol, 1000 runs. Plain: 5 runs above 5x the median
+      MSE of x1; mean MSE 0.00181 (x1) and 0.0197 (x2). Regularised: none;
+      mean MSE 0.00129 and 0.0175.
+    - The matched noise (model noise, ``process_inflation=1``), pendulum, 300
+      runs. Plain: 119 lose track. With the tiny matched process noise the
+      per-step spread ``dt sqrt(Sigma_w) = 0.001`` cannot restore the diversity
+      that resampling removes, and the cloud collapses onto a few clusters that
+      drift off the unstable upright. Regularised: none lose track, median
+      MSE 0.000477.
+
+    The defaults are therefore the model's own noise (``process_inflation=1``,
+    as for every other filter) with regularisation. Over 10 seeds of closed
+    loop (tests/test_estimators.py) the NEES after the first 2 s is 1.98
+    [1.47, 2.54] on the pendulum and 2.3 [0.85, 4.7] on Van der Pol: a
+    consistent filter (n = 2).
+
+    **Measured with the paper's tuning** (tests/test_estimators.py: SDRE control
+    on the estimate, the paper's tuning and prior, 500 particles, the defaults
+    otherwise, 10 s, seeds 0-19; measurement-noise variance 0.01). MSE of the
+    measured state 0.00053 (pendulum) and 0.00035 (Van der Pol); after the
+    first 2 s, 0.00047 and 0.00012. Time-averaged NEES, mean over seeds
+    [range]: 0.20 [0.14, 0.28] and 0.24 [0.11, 0.52]. These are conservative
+    because the paper's tuning inflates both noise levels. Without
+    regularisation (Heun) they were 0.00068 and 0.0011 (full run), with NEES
+    up to 1.64 and 4.3: a few seeds impoverished and recovered. The filter
+    resamples on 2-3% of the steps. Resampling at every step
+    (``resample_threshold=1``, the paper's list; measured with RK4 and no
+    regularisation) gave the same accuracy (settled pendulum MSE 0.00048 over
+    260 seeds either way). It lost track in one of the 260 pendulum runs,
+    against none with 0.5, and costs ~8 us more per step.
 
     :param model: the SDC model (its ``flow`` and ``h`` must accept ``(N, n)``).
     :param n_particles: ``N``, an integer >= 2 (paper: 500).
@@ -238,13 +258,15 @@ class ParticleFilter(Estimator):
         Default ``process_inflation * model.process_cov``. Paper tuning ``0.1 I``.
     :param meas_cov: measurement covariance ``R`` ``(p, p)``, default ``model.meas_cov``.
     :param process_inflation: factor on the model's process noise when
-        ``process_cov`` is not given, in ``[1, inf)`` (default 10, see above).
+        ``process_cov`` is not given, in ``[1, inf)`` (default 1: the model's noise).
     :param resample_threshold: resample when the effective sample size is
         below ``resample_threshold * N`` (default 0.5, see "Measured"); ``1.0``
         means every step (the paper's list), ``0.0`` never.
     :param seed: seed of the filter's generator (int, SeedSequence, Generator or None).
     :param integrator: ``"heun"``, ``"rk4"`` or ``None`` (see "Propagation"): ``None`` picks
         ``"heun"`` for a model with the base class's RK4 ``flow``, else ``"rk4"`` (its own ``flow``).
+    :param regularization: bandwidth factor of the jitter after resampling, in ``[0, inf)``
+        (default 1: the optimal Gaussian-kernel bandwidth; 0: the plain bootstrap filter).
     :param min_log_likelihood: degeneracy threshold on the largest
         log-likelihood (``-1/2`` squared Mahalanobis distance), in ``[-inf, 0)``;
         ``-inf`` skips a correction only when every likelihood vanishes.
@@ -263,9 +285,10 @@ class ParticleFilter(Estimator):
         resample_threshold: float = 0.5,
         seed: SeedLike = None,
         *,
-        process_inflation: float = 10.0,
+        process_inflation: float = 1.0,
         min_log_likelihood: float = -500.0,
         integrator: str | None = None,
+        regularization: float = 1.0,
         nan_policy: str = "skip",
     ) -> None:
         if isinstance(n_particles, bool) or int(n_particles) != n_particles or n_particles < 2:
@@ -288,6 +311,12 @@ class ParticleFilter(Estimator):
         if not mll < 0.0:
             raise ValueError(f"min_log_likelihood must be in [-inf, 0), got {min_log_likelihood!r}")
         self.min_log_likelihood = mll
+        reg = _as_float(regularization, "regularization")
+        if not (math.isfinite(reg) and reg >= 0.0):
+            raise ValueError(f"regularization must be in [0, inf), got {regularization!r}")
+        self.regularization = reg
+        # Gaussian-kernel bandwidth of the regularised PF (Musso, Oudjane & Le Gland 2001), times `reg`
+        self._bandwidth = reg * (4.0 / (self.n_particles * (n + 2))) ** (1.0 / (n + 4))
         own_flow = type(model).flow is not SDCModel.flow
         if integrator is None:
             integrator = "rk4" if own_flow else "heun"
@@ -316,6 +345,10 @@ class ParticleFilter(Estimator):
         self._buf_a, self._buf_b = np.empty((n, P)), np.empty((n, P))
         self._log_w: np.ndarray | None = None
         self._w: np.ndarray | None = None
+
+    def _jitter_factor(self, cov: np.ndarray) -> np.ndarray:
+        """``h G`` with ``G G' = cov`` (the weighted covariance before resampling) and ``h`` the bandwidth."""
+        return self._bandwidth * psd_sqrt(cov)
 
     def _flow(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The noise-free propagation of particles ``x (..., n)`` over one sample interval."""
@@ -421,6 +454,8 @@ class ParticleFilter(Estimator):
             n_bad or self.resample_threshold >= 1.0 or ess_f < self.resample_threshold * N
         ):
             X = X[:, systematic_resample_indices(w, self._rng.random())]
+            if self._bandwidth:
+                X += self._jitter_factor(self._P) @ self._rng.standard_normal((self.n_state, N))
             log_w, w = self._uniform_log_w, self._uniform_w
             diag["resampling_steps"] += 1
         self._X2, self._log_w, self._w = X, log_w, w
@@ -483,8 +518,10 @@ class ParticleFilter(Estimator):
         :param u: actions ``(E, m)``. :param y: measurements ``(E, p)`` (rows without one: ignored).
         :param has_y: ``(E,)``: the copy has a measurement this step.
         :param Z: standard normals ``(E, n, N)`` for the process noise (scaled in place).
-        :param uniforms: ``uniforms(rows) -> (len(rows),)`` uniforms in [0, 1) for the systematic
-            resampling of those copies, drawn after the noise (the single filter's stream order).
+        :param uniforms: ``uniforms(rows) -> (u0, J)`` for the copies ``rows`` that resample: ``u0
+            (len(rows),)`` uniforms in [0, 1) for the systematic resampling and, with
+            ``regularization > 0``, ``J (len(rows), n, N)`` standard normals for the jitter (else
+            ``None``); per copy drawn after the noise, uniform first (the single filter's stream order).
         :returns: per-copy ``mean (E, n)``, ``cov (E, n, n)``, ``ess (E,)`` and the counter
             increments ``degenerate_steps``, ``resampling_steps``, ``nonfinite_particles`` ``(E,)``.
         :raises FloatingPointError: when every particle of a copy became non-finite.
@@ -558,9 +595,12 @@ class ParticleFilter(Estimator):
             resample = changed & ((n_bad > 0) | (ess < thr * N))
         if resample.any():
             rows_idx = np.flatnonzero(resample)
-            for r, u0 in zip(rows_idx.tolist(), uniforms(rows_idx).tolist(), strict=True):
+            u0s, jitter = uniforms(rows_idx)
+            for j, (r, u0) in enumerate(zip(rows_idx.tolist(), u0s.tolist(), strict=True)):
                 take = systematic_resample_indices(w[r], u0)
                 X[r] = X[r][:, take]
+                if jitter is not None:
+                    X[r] += self._jitter_factor(cov[r]) @ jitter[j]
             log_w[rows_idx] = self._uniform_log_w
             w[rows_idx] = self._uniform_w
         return {
