@@ -332,7 +332,7 @@ def test_paper_systems_closed_loop_accuracy_and_nees(system: str, name: str) -> 
 def test_vanderpol_from_the_mean_initial_state_is_10x_below_the_noise(name: str) -> None:
     """With the paper's eq. (11) prior x_hat(0) = E[x(0)] = (1, 1), every filter's full-run MSE of x1,
     20 seeds, 10 s, is at least 10x below the measurement-noise variance (measured, 20-seed means: SDRE-KF
-    6.0e-4, EKF 6.4e-4, PF 2.4e-4, UKF 2.1e-4)."""
+    6.0e-4, EKF 6.4e-4, PF 2.3e-4, UKF 2.1e-4)."""
     mse = [(_closed_loop("SDREVanDerPol-v0", name, seed, 1000, tuned=True, prior_mean=[1.0, 1.0])[0][:, 0] ** 2).mean()
            for seed in range(20)]
     assert np.mean(mse) < MEAS_VAR / 10, (name, np.mean(mse))

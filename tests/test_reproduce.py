@@ -61,6 +61,9 @@ def test_results_json_has_the_documented_shape(small_run):
     assert data["paper"]["pendulum"]["mse"]["sdre-kf"] == [0.00048, 0.00251]
     assert data["settings"]["runs"] == 3 and data["settings"]["n_particles"] == 200
     assert data["settings"]["tuning"]["pendulum"]["pf"]["n_particles"] == 200
+    # the paper's plain bootstrap PF unless asked otherwise (the library's default PF is regularised)
+    assert data["settings"]["pf_regularization"] == 0.0
+    assert data["settings"]["tuning"]["pendulum"]["pf"]["regularization"] == 0.0
 
 
 def test_common_random_numbers_across_filters(small_run):
@@ -78,6 +81,8 @@ def test_bad_arguments_are_rejected():
     repro = load_script("reproduce_paper")
     with pytest.raises(SystemExit):
         repro.parse_args(["--runs", "0"])
+    with pytest.raises(SystemExit):
+        repro.parse_args(["--pf-regularization", "-1"])
     with pytest.raises(SystemExit):
         repro.parse_args(["--duration", "-1"])
 
