@@ -26,7 +26,10 @@ the paper's tuning and prior, transient included):
   ``companion_care_scalar`` and the batched ``companion_care_batch`` (per state,
   1024 at once), on the pendulum's SDC pair.
 
-Each time is the best of ``--repeats`` passes (the least disturbed pass). BLAS
+Each time is the best of ``--repeats`` passes (the least disturbed pass). Each
+baseline is measured before and after the figures it normalises, and the faster
+of the two counts (both are in the JSON): on a shared machine a baseline
+disturbed once would otherwise flatter every ratio. BLAS
 threads are pinned to 1 before numpy is imported: 2 x 2 algebra only loses time
 to threading (the default OpenBLAS threading made 2 x 2 solves 5x slower on 2
 cores). Results go to ``--out`` as JSON; ``scripts/soak.py`` merges a ``"soak"``
@@ -228,8 +231,8 @@ def time_vector_closed_loop(env_id: str, num_envs: int, steps: int, repeats: int
     return out
 
 
-def vector_rows(env_id: str, sizes: list[int], steps: int, repeats: int, seed: int,
-                baseline: float) -> list[dict[str, Any]]:
+def vector_rows(env_id: str, sizes: list[int], steps: int, repeats: int, seed: int) -> list[dict[str, Any]]:
+    """Env-steps per second of the native vector env at each size: raw, and closed loop (SDRE-KF + SDRE)."""
     rows = []
     for N in sizes:
         rng = np.random.default_rng(seed)
@@ -238,11 +241,7 @@ def vector_rows(env_id: str, sizes: list[int], steps: int, repeats: int, seed: i
         raw = time_vector(venv, actions, repeats, seed)
         venv.close()
         full = time_vector_closed_loop(env_id, N, steps, repeats, seed)
-        rows.append({
-            "num_envs": N,
-            "raw_steps_per_s": raw, "raw_ratio_to_sync16": raw / baseline,
-            "sdre_kf_sdre_steps_per_s": full, "sdre_kf_sdre_ratio_to_sync16": full / baseline,
-        })
+        rows.append({"num_envs": N, "raw_steps_per_s": raw, "sdre_kf_sdre_steps_per_s": full})
     return rows
 
 
@@ -326,25 +325,40 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "systems": {},
         "vector": {},
     }
-    base_us = time_pendulum_v1(args.steps, args.repeats, args.seed)
-    results["baseline"]["pendulum_v1_step_us"] = base_us
-    print(f"baseline: gym.make('Pendulum-v1').step {base_us:.2f} us (pre-generated actions)")
+    # every baseline is measured before and after the figures it normalises; the fastest of those
+    # measurements (the least disturbed) counts, so one disturbed baseline cannot flatter a ratio
+    base_runs = [time_pendulum_v1(args.steps, args.repeats, args.seed)]
+    measured: dict[str, dict[str, Any]] = {}
     for system in args.systems:
         env_id = SYSTEMS[system]
         rec = record_run(env_id, args.steps, args.seed)
-        env_us = time_env_step(env_id, rec["u"], args.repeats, args.seed)
         base = gym.make(env_id).unwrapped
         prior = (base.prior_mean, base.prior_cov)
-        row: dict[str, Any] = {"env_id": env_id, "env_step_us": env_us,
-                               "env_step_ratio_to_pendulum_v1": env_us / base_us, "estimators": {}}
-        print(f"\n{system} ({env_id}); ratios: x env.step of this env, and x Pendulum-v1's step")
-        print(f"  {'':24s} {'us':>9s} {'x env':>7s} {'x Pv1':>7s}")
-        print(f"  {'env.step (raw)':24s} {env_us:9.2f} {1.0:7.2f} {env_us / base_us:7.2f}")
+        m: dict[str, Any] = {"env_id": env_id, "env_step_us": time_env_step(env_id, rec["u"], args.repeats, args.seed),
+                             "estimators": {}}
         for name in args.estimators:
             kwargs = paper_tuning(system, name, n_particles=args.n_particles)
-            upd_us = time_updates(make_estimator(name, base.model, **kwargs), prior, rec["u"], rec["y"], args.repeats)
-            wrapped_us = time_env_step(env_id, rec["u"], args.repeats, args.seed, estimator=name,
-                                       estimator_kwargs=kwargs)
+            m["estimators"][name] = (
+                time_updates(make_estimator(name, base.model, **kwargs), prior, rec["u"], rec["y"], args.repeats),
+                time_env_step(env_id, rec["u"], args.repeats, args.seed, estimator=name, estimator_kwargs=kwargs),
+            )
+        m["agent_predict_us"] = time_predict(SDREAgent.for_env(gym.make(env_id)), rec["obs"], args.repeats)
+        m["closed_loop_us"] = time_closed_loop(env_id, args.steps, args.repeats, args.seed)
+        measured[system] = m
+    base_runs.append(time_pendulum_v1(args.steps, args.repeats, args.seed))
+    base_us = min(base_runs)
+    results["baseline"]["pendulum_v1_step_us"] = base_us
+    results["baseline"]["pendulum_v1_step_us_runs"] = base_runs
+    print(f"baseline: gym.make('Pendulum-v1').step {base_us:.2f} us (pre-generated actions; the faster of "
+          f"{base_runs[0]:.2f} before and {base_runs[1]:.2f} after the single-env figures)")
+    for system, m in measured.items():
+        env_us = m["env_step_us"]
+        row: dict[str, Any] = {"env_id": m["env_id"], "env_step_us": env_us,
+                               "env_step_ratio_to_pendulum_v1": env_us / base_us, "estimators": {}}
+        print(f"\n{system} ({m['env_id']}); ratios: x env.step of this env, and x Pendulum-v1's step")
+        print(f"  {'':24s} {'us':>9s} {'x env':>7s} {'x Pv1':>7s}")
+        print(f"  {'env.step (raw)':24s} {env_us:9.2f} {1.0:7.2f} {env_us / base_us:7.2f}")
+        for name, (upd_us, wrapped_us) in m["estimators"].items():
             row["estimators"][name] = {
                 "update_us": upd_us,
                 "update_ratio_to_env_step": upd_us / env_us,
@@ -355,9 +369,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             print(f"  {name + ' update':24s} {upd_us:9.2f} {upd_us / env_us:7.2f} {upd_us / base_us:7.2f}")
             print(f"  {name + ' wrapped step':24s} {wrapped_us:9.2f} {wrapped_us / env_us:7.2f} "
                   f"{wrapped_us / base_us:7.2f}")
-        agent = SDREAgent.for_env(gym.make(env_id))
-        pred_us = time_predict(agent, rec["obs"], args.repeats)
-        loop_us = time_closed_loop(env_id, args.steps, args.repeats, args.seed)
+        pred_us, loop_us = m["agent_predict_us"], m["closed_loop_us"]
         row.update(agent_predict_us=pred_us, agent_ratio_to_pendulum_v1=pred_us / base_us,
                    closed_loop_us=loop_us, closed_loop_ratio_to_pendulum_v1=loop_us / base_us)
         print(f"  {'SDREAgent.predict':24s} {pred_us:9.2f} {pred_us / env_us:7.2f} {pred_us / base_us:7.2f}")
@@ -365,17 +377,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results["systems"][system] = row
 
     if args.vector_sizes:
-        sync = time_sync_pendulum_v1(args.vector_steps, args.repeats, args.seed)
+        sync_runs = [time_sync_pendulum_v1(args.vector_steps, args.repeats, args.seed)]
+        raw_rows = {system: vector_rows(SYSTEMS[system], args.vector_sizes, args.vector_steps, args.repeats,
+                                        args.seed) for system in args.systems}
+        sync_runs.append(time_sync_pendulum_v1(args.vector_steps, args.repeats, args.seed))
+        sync = max(sync_runs)
         results["baseline"]["sync_vector_steps_per_s"] = sync
-        print(f"\nbaseline: SyncVectorEnv(Pendulum-v1, N=16) {sync:,.0f} env-steps/s")
+        results["baseline"]["sync_vector_steps_per_s_runs"] = sync_runs
+        print(f"\nbaseline: SyncVectorEnv(Pendulum-v1, N=16) {sync:,.0f} env-steps/s (the faster of "
+              f"{sync_runs[0]:,.0f} before and {sync_runs[1]:,.0f} after the vector figures)")
         print(f"  {'':22s} {'N':>5s} {'raw steps/s':>13s} {'x sync16':>8s} {'sdre-kf+sdre /s':>16s} {'x sync16':>8s}")
-        for system in args.systems:
-            rows = vector_rows(SYSTEMS[system], args.vector_sizes, args.vector_steps, args.repeats, args.seed, sync)
-            results["vector"][system] = rows
+        for system, rows in raw_rows.items():
             for r in rows:
+                r["raw_ratio_to_sync16"] = r["raw_steps_per_s"] / sync
+                r["sdre_kf_sdre_ratio_to_sync16"] = r["sdre_kf_sdre_steps_per_s"] / sync
                 print(f"  {SYSTEMS[system]:22s} {r['num_envs']:5d} {r['raw_steps_per_s']:13,.0f} "
                       f"{r['raw_ratio_to_sync16']:8.1f} {r['sdre_kf_sdre_steps_per_s']:16,.0f} "
                       f"{r['sdre_kf_sdre_ratio_to_sync16']:8.1f}")
+            results["vector"][system] = rows
 
     ric = riccati_rows(args.repeats, n=max(20, min(2000, args.steps)))
     results["riccati"] = ric

@@ -28,6 +28,10 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     assert on_disk["machine"]["threads"]["OMP_NUM_THREADS"] == "1"
     base = on_disk["baseline"]
     assert base["pendulum_v1_step_us"] > 0 and base["sync_vector_steps_per_s"] > 0
+    # baselines measured before and after their figures; the faster counts
+    assert len(base["pendulum_v1_step_us_runs"]) == 2 and len(base["sync_vector_steps_per_s_runs"]) == 2
+    assert base["pendulum_v1_step_us"] == min(base["pendulum_v1_step_us_runs"])
+    assert base["sync_vector_steps_per_s"] == max(base["sync_vector_steps_per_s_runs"])
     for row in on_disk["systems"].values():
         assert abs(row["env_step_ratio_to_pendulum_v1"] - row["env_step_us"] / base["pendulum_v1_step_us"]) < 1e-9
         assert row["agent_predict_us"] > 0 and row["closed_loop_us"] > 0
