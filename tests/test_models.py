@@ -228,3 +228,43 @@ def test_fast_twins_are_trusted_only_where_they_mirror_the_array_methods():
     np.testing.assert_allclose(coeffs(x)[0], s.A(x)[:, 1, 0])
     assert coeffs_scalar(*x[0])[0] == pytest.approx(2.0 * m.companion_coeffs_scalar(*x[0])[0])
     assert scalar_twin(s, "f_scalar", "f") is not None  # f untouched: its twin still holds
+
+
+@pytest.mark.parametrize("cls", [PendulumModel, VanDerPolModel])
+def test_companion_constants_are_the_coefficients_and_trusted_only_where_they_hold(cls):
+    import pickle
+
+    from sdre_gym.models.base import companion_constants
+
+    m = cls()
+    rng = np.random.default_rng(3)
+    x = random_states(m, rng, n=40)
+    consts = companion_constants(m)
+    assert set(consts) == ({"c", "b", "g"} if cls is PendulumModel else {"a", "g"})
+    values = dict(zip("acb", m.companion_coeffs(x), strict=True), g=m.companion_output(x))
+    for key, v in consts.items():
+        assert isinstance(v, np.float64)
+        np.testing.assert_array_equal(values[key], v)  # the same value everywhere, bit for bit
+        assert not values[key].flags.writeable  # a cached constant array: nobody may change it
+    assert m.companion_coeffs(x)[2 if cls is PendulumModel else 0] is values["b" if cls is PendulumModel else "a"]
+    clone = pickle.loads(pickle.dumps(m))  # the cache does not travel
+    assert "_constant_arrays" not in vars(clone) and companion_constants(clone) == consts
+
+    class Reweighted(cls):  # a new B (pendulum) or C (both): the inherited constants would be stale
+        def C(self, x):
+            return 2.0 * super().C(x)
+
+        def companion_output(self, x):
+            return 2.0 * super().companion_output(x)
+
+    assert companion_constants(Reweighted()) == {}
+
+
+def test_pendulum_sdc_at_the_upright_is_exactly_g_over_l_in_every_form():
+    m = PendulumModel()
+    x = np.array([[np.pi, 0.3], [np.pi + 1e-300, 0.0], [np.pi + 0.7, 1.0]])
+    a = m.companion_coeffs(x)[0]
+    assert a[0] == a[1] == m.g / m.l == m.A(x[0])[1, 0] == m.companion_coeffs_scalar(*x[0])[0]
+    for i in range(3):  # scalar, vectorised and matrix forms agree bit for bit
+        assert m.companion_coeffs_scalar(*x[i])[0] == a[i] == m.A(x)[i, 1, 0]
+    assert np.isnan(m.companion_coeffs(np.array([[np.nan, 0.0]]))[0][0])  # a NaN state stays NaN

@@ -51,7 +51,7 @@ from sdre_gym._validation import as_finite_array, check_covariance, check_positi
 from sdre_gym.estimators._substeps import check_substep_options, next_step_batch
 from sdre_gym.estimators.base import Estimator
 from sdre_gym.estimators.pf import ParticleFilter
-from sdre_gym.models.base import SDCModel, companion_functions, scalar_twin
+from sdre_gym.models.base import SDCModel, companion_constants, companion_functions, scalar_twin
 from sdre_gym.riccati import RiccatiError, _companion_care_batch
 
 __all__ = [
@@ -434,6 +434,9 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             self.diagnostics = self._loop.diagnostics
             return
         self._coeffs, _, self._output, _ = companion_functions(model)
+        # state-independent coefficients as scalars (the same values: fewer array operations)
+        self._const = companion_constants(model)
+        self._g_one = self._const.get("g") == 1.0  # x * 1.0 is x: the products with g are skipped
         hcol = scalar_twin(model, "h_columns", "h")
         self._hcol = hcol
         W = self.process_cov
@@ -459,7 +462,10 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         """
         Xv = X.T
         a, c, b = self._coeffs(Xv)
-        g = self._output(Xv)
+        k = self._const
+        if k:
+            a, c, b = k.get("a", a), k.get("c", c), k.get("b", b)
+        g = k["g"] if "g" in k else self._output(Xv)
         a_range, c_range = (float(a.min()), float(a.max())), (float(c.min()), float(c.max()))
         observable = _observable_batch(a, c, g, self.observability_rtol, a_range, c_range)
         w11, w12, w22 = self._w
@@ -473,7 +479,10 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         p1, p2, p3, ok = _companion_care_batch(a, c, g * g / r, h11, h12, w11, a_range, c_range)
         s12 = p2 + c * p3
         s22 = p1 + 2.0 * c * p2 + c * c * p3
-        G = (p3 * g / r, s12 * g / r, p3, s12, s22)
+        if self._g_one:
+            G = (p3 / r, s12 / r, p3, s12, s22)
+        else:
+            G = (p3 * g / r, s12 * g / r, p3, s12, s22)
         return a, c, b, g, G, observable, ok
 
     @staticmethod
@@ -562,7 +571,10 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             innov = (y0 if cur is None else y0[cur]) - self._h(Xc)
             # eq. (15), line 1: A row 0 = [0, 1], B row 0 = 0
             d1 = a * e0 + c * e1 + b * (u0 if cur is None else u0[cur])
-            rho = np.maximum(1.0 + np.abs(l1 * g), np.abs(a - l2 * g) + np.abs(c))
+            if self._g_one:
+                rho = np.maximum(1.0 + np.abs(l1), np.abs(a - l2) + np.abs(c))
+            else:
+                rho = np.maximum(1.0 + np.abs(l1 * g), np.abs(a - l2 * g) + np.abs(c))
             miss = None if missing is None else (missing if cur is None else missing[cur])
             if miss is None or not miss.any():
                 d0 = e1 + l1 * innov

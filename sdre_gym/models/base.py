@@ -29,7 +29,7 @@ import numpy as np
 
 from sdre_gym._validation import as_finite_array, check_covariance, check_positive
 
-__all__ = ["SDCModel", "scalar_twin", "companion_functions"]
+__all__ = ["SDCModel", "scalar_twin", "companion_functions", "companion_constants"]
 
 _TWO = np.array(2.0)
 
@@ -171,6 +171,40 @@ class SDCModel(ABC):
     def companion_output_scalar(self, x0: float, x1: float) -> float:
         """Plain-float twin of :meth:`companion_output` for one state ``(x0, x1)``."""
         return float(self.companion_output(np.array([x0, x1])))
+
+    def companion_constants(self) -> dict[str, float]:
+        """The companion coefficients that do not depend on the state, as plain floats.
+
+        Keys among ``"a"``, ``"c"``, ``"b"`` (:meth:`companion_coeffs`) and ``"g"``
+        (:meth:`companion_output`); each value must equal what those methods return
+        everywhere. The batched SDRE-KF and :class:`~agents.SDREAgent` then use
+        scalars in place of constant arrays, which saves array operations (read
+        through :func:`companion_constants`, which trusts a model's own version only
+        where it mirrors the model's ``A``, ``B``, ``C``). Default: none.
+        """
+        return {}
+
+    def _constant_array(self, name: str, shape: tuple[int, ...], value: float) -> np.ndarray:
+        """A read-only array of ``shape`` filled with ``value``, cached per ``(name, shape)``.
+
+        For the constant outputs of :meth:`companion_coeffs` / :meth:`companion_output`:
+        building them anew on every call costs as much as a small array operation.
+        """
+        cache = self.__dict__.setdefault("_constant_arrays", {})
+        key = (name, shape)
+        arr = cache.get(key)
+        if arr is None:
+            if len(cache) >= 32:
+                cache.clear()
+            arr = np.full(shape, value)
+            arr.flags.writeable = False
+            cache[key] = arr
+        return arr
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_constant_arrays", None)  # a cache: rebuilt on demand
+        return state
 
     # ------------------------------------------------------------ derived tools
     def error(self, x: np.ndarray) -> np.ndarray:
@@ -325,6 +359,25 @@ def scalar_twin(model: SDCModel, twin: str, *array_methods: str) -> Any:
         if defined is not None and not issubclass(owner, defined):
             return None
     return fn
+
+
+def companion_constants(model: SDCModel) -> dict[str, np.float64]:
+    """:meth:`SDCModel.companion_constants` of ``model`` where it can be trusted, as numpy scalars.
+
+    Trusted as :func:`scalar_twin` trusts a twin: a subclass that overrides ``A``,
+    ``B``, ``C``, ``companion_coeffs`` or ``companion_output`` but not
+    ``companion_constants`` gets ``{}``. Numpy scalars (not floats) so that the
+    array code that takes them can call ``.min()`` on any coefficient.
+    """
+    fn = scalar_twin(model, "companion_constants", "A", "B", "C", "companion_coeffs", "companion_output")
+    if fn is None:
+        return {}
+    out = {k: np.float64(v) for k, v in fn().items()}
+    unknown = set(out) - {"a", "c", "b", "g"}
+    if unknown:
+        raise ValueError(f"{type(model).__name__}.companion_constants: unknown keys {sorted(unknown)}; "
+                         "allowed: 'a', 'c', 'b', 'g'")
+    return out
 
 
 def companion_functions(model: SDCModel) -> tuple[Any, Any, Any, Any]:

@@ -8,7 +8,7 @@ In error coordinates ``e = theta - pi`` (``sin(theta) = -sin(e)``)::
 
     A(x) = [[0, 1], [(g/l) sin(e)/e, -k/m]],   B = [0, 1/(m l^2)]',   C = [1, 0]
 
-``sin(e)/e`` is written ``np.sinc(e/pi)``, exact at ``e = 0``. With this
+``sin(e)/e`` is evaluated as written, and as exactly 1 at ``e = 0``. With this
 factorisation ``(A(x), B)`` is controllable everywhere. The paper prints the
 factorisation around ``theta = 0`` (``-(g/l) sin(theta)/theta``), which regulates
 to the hanging position; error coordinates are needed to hold it upright.
@@ -26,7 +26,15 @@ from sdre_gym.models.base import SDCModel
 
 __all__ = ["PendulumModel"]
 
-_EPS = float(np.finfo(np.float64).eps)
+
+
+def _sin_ratio(e: np.ndarray) -> np.ndarray:
+    """``sin(e)/e`` elementwise, exactly 1 where ``e == 0`` (NaN stays NaN)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.sin(e) / e
+    if not math.isfinite(r.sum()):  # 0/0 where e == 0 exactly (or a non-finite e)
+        r = np.where(e == 0.0, 1.0, r)
+    return r
 
 
 class PendulumModel(SDCModel):
@@ -127,36 +135,36 @@ class PendulumModel(SDCModel):
         e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
         out = np.zeros(e.shape + (2, 2))
         out[..., 0, 1] = 1.0
-        out[..., 1, 0] = self._g_l * np.sinc(e / np.pi)
+        out[..., 1, 0] = self._g_l * _sin_ratio(e)
         out[..., 1, 1] = -self._k_m
         return out
 
     def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(a, c, b)`` of ``A(x)``, ``B``; ``a = (g/l) np.sinc(e/pi)`` written out (``t = pi (e/pi)``,
-        ``sin(t)/t``, ``t = eps`` at 0: np.sinc's operations, a third cheaper than the call)."""
+        """``(a, c, b)`` of ``A(x)``, ``B``: ``a = (g/l) sin(e)/e`` as in :meth:`A`; ``c``, ``b`` are
+        constant (cached read-only arrays)."""
         e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
-        t = np.pi * (e / np.pi)
-        zero = t == 0.0
-        if zero.any():
-            t = np.where(zero, _EPS, t)
-        a = self._g_l * (np.sin(t) / t)
-        return a, np.full_like(a, -self._k_m), np.full_like(a, self._b)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = self._g_l * (np.sin(e) / e)
+        if not math.isfinite(a.sum()):  # 0/0 where e == 0 exactly (or a non-finite state)
+            a = np.where(e == 0.0, self._g_l, a)
+        shape = a.shape
+        return a, self._constant_array("c", shape, -self._k_m), self._constant_array("b", shape, self._b)
 
     def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
-        """:meth:`companion_coeffs` of one state in plain floats.
-
-        ``sin(e)/e`` is evaluated as ``np.sinc(e/pi)`` does it (``t = pi (e/pi)``,
-        ``sin(t)/t``, ``t = eps`` at 0), so the scalar, the vectorised and the matrix
-        forms agree bit for bit wherever ``math.sin`` and ``np.sin`` do.
-        """
-        t = math.pi * ((x0 - math.pi) / math.pi)
-        if t == 0.0:
-            t = _EPS
-        return self._g_l * (math.sin(t) / t), -self._k_m, self._b
+        """:meth:`companion_coeffs` of one state in plain floats (the same operations, so the
+        scalar, the vectorised and the matrix forms agree bit for bit wherever ``math.sin`` and
+        ``np.sin`` do)."""
+        e = x0 - math.pi
+        a = self._g_l * (math.sin(e) / e) if e != 0.0 else self._g_l
+        return a, -self._k_m, self._b
 
     def companion_output(self, x: np.ndarray) -> np.ndarray:
-        """``g = 1`` (``C = [1, 0]``), shape ``(...)``."""
-        return np.ones(np.shape(x)[:-1])
+        """``g = 1`` (``C = [1, 0]``), shape ``(...)`` (a cached read-only array)."""
+        return self._constant_array("g", np.shape(x)[:-1], 1.0)
+
+    def companion_constants(self) -> dict[str, float]:
+        """``c = -k/m``, ``b = 1/(m l^2)`` and ``g = 1`` do not depend on the state."""
+        return {"c": -self._k_m, "b": self._b, "g": 1.0}
 
     def companion_output_scalar(self, x0: float, x1: float) -> float:
         return 1.0

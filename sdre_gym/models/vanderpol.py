@@ -110,15 +110,20 @@ class VanDerPolModel(SDCModel):
         return out
 
     def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(a, c, b) = (-1, -mu (1 - x1^2), x1)``; ``a`` is a cached read-only array."""
         x1 = np.asarray(x, dtype=np.float64)[..., 0]
-        return np.full_like(x1, -1.0), -self.mu * (1.0 - x1 * x1), x1.copy()
+        return self._constant_array("a", x1.shape, -1.0), -self.mu * (1.0 - x1 * x1), x1.copy()
 
     def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
         return -1.0, -self.mu * (1.0 - x0 * x0), x0
 
     def companion_output(self, x: np.ndarray) -> np.ndarray:
-        """``g = 1`` (``C = [1, 0]``), shape ``(...)``."""
-        return np.ones(np.shape(x)[:-1])
+        """``g = 1`` (``C = [1, 0]``), shape ``(...)`` (a cached read-only array)."""
+        return self._constant_array("g", np.shape(x)[:-1], 1.0)
+
+    def companion_constants(self) -> dict[str, float]:
+        """``a = -1`` and ``g = 1`` do not depend on the state."""
+        return {"a": -1.0, "g": 1.0}
 
     def companion_output_scalar(self, x0: float, x1: float) -> float:
         return 1.0
