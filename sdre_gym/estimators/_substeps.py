@@ -7,7 +7,23 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_substep_options", "next_step", "next_step_batch"]
+__all__ = ["check_substep_options", "continuous_noise", "next_step", "next_step_batch"]
+
+
+def continuous_noise(model: Any, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated noise settings of a continuous-time filter (single or batched) on ``model``.
+
+    :param process_cov: intensity ``W`` ``(n, n)``, PSD; default ``model.process_cov * dt``.
+    :param meas_cov: measurement covariance ``R`` ``(p, p)``, PD; default ``model.meas_cov``.
+    :returns: ``(process_cov, meas_cov, meas_intensity)`` with ``meas_intensity = R dt`` (``R_c``).
+    :raises ValueError: naming the bad parameter (wrong shape, NaN/inf, not PSD/PD).
+    """
+    from sdre_gym.estimators.base import Estimator
+
+    W = Estimator._validated_noise(process_cov, model.process_cov * model.dt, "process_cov", model.n_state,
+                                   definite=False)
+    R = Estimator._validated_noise(meas_cov, model.meas_cov, "meas_cov", model.n_obs, definite=True)
+    return W, R, R * model.dt
 
 
 def check_substep_options(substeps: Any, max_step: Any, max_substeps: Any) -> tuple[int | None, float, int]:

@@ -48,7 +48,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sdre_gym._validation import as_finite_array, check_covariance, check_positive
-from sdre_gym.estimators._substeps import check_substep_options, next_step_batch
+from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step_batch
 from sdre_gym.estimators.base import Estimator
 from sdre_gym.estimators.pf import ParticleFilter
 from sdre_gym.models.base import SDCModel, companion_constants, companion_functions, scalar_twin
@@ -263,10 +263,6 @@ def _mask_of(idx: np.ndarray, N: int) -> np.ndarray:
     return mask
 
 
-def _noise_params(value: Any, default: np.ndarray, name: str, n: int, *, definite: bool) -> np.ndarray:
-    return Estimator._validated_noise(value, default, name, n, definite=definite)
-
-
 def companion_observable_batch(a: np.ndarray, c: np.ndarray, g: np.ndarray, rtol: float) -> np.ndarray:
     """:func:`~sdre_gym.estimators.sdre_kf.companion_observable` elementwise: the same decisions, ``(k,)``."""
     ok = _observable_batch(a, c, g, rtol)
@@ -418,9 +414,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
     ) -> None:
         super().__init__(model, num_envs, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
-        self.process_cov = _noise_params(process_cov, model.process_cov * self.dt, "process_cov", n, definite=False)
-        self.meas_cov = _noise_params(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        self.meas_intensity = self.meas_cov * self.dt
+        self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
         self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
         self.observability_rtol = check_positive(observability_rtol, "observability_rtol")
         self._fast = bool(model.companion_form) and n == 2 and p == 1 and self.n_action == 1
@@ -664,9 +658,7 @@ class BatchedExtendedKalmanFilter(BatchedEstimator):
     ) -> None:
         super().__init__(model, num_envs, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
-        self.process_cov = _noise_params(process_cov, model.process_cov * self.dt, "process_cov", n, definite=False)
-        self.meas_cov = _noise_params(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        self.meas_intensity = self.meas_cov * self.dt
+        self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
         self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
         self._fast = n == 2 and p == 1
         self._loop: LoopedEstimator | None = None
@@ -998,8 +990,8 @@ class BatchedUnscentedKalmanFilter(BatchedEstimator):
         super().__init__(model, num_envs, nan_policy=nan_policy)
         del vectorized
         n, p = self.n_state, self.n_obs
-        self.process_cov = _noise_params(process_cov, model.process_cov, "process_cov", n, definite=False)
-        self.meas_cov = _noise_params(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
+        self.process_cov = Estimator._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
+        self.meas_cov = Estimator._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
         alpha = check_positive(alpha, "alpha")
         if alpha > 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")

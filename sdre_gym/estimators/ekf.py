@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.estimators._substeps import check_substep_options, next_step
+from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.models.base import SDCModel
 
@@ -120,10 +120,7 @@ class ExtendedKalmanFilter(Estimator):
     ) -> None:
         super().__init__(model, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
-        self.process_cov = self._validated_noise(process_cov, model.process_cov * self.dt, "process_cov", n,
-                                                 definite=False)
-        self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        self.meas_intensity = self.meas_cov * self.dt
+        self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
         self._Rc_inv = np.linalg.inv(self.meas_intensity)
         self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
         # n = 2, p = 1: the same equations in Python floats (numpy overhead dominates 2 x 2 algebra)

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from sdre_gym._validation import check_positive
-from sdre_gym.estimators._substeps import check_substep_options, next_step
+from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.models.base import SDCModel, companion_functions, scalar_twin
 from sdre_gym.riccati import RiccatiError, companion_care_scalar, is_observable, kalman_gain
@@ -197,10 +197,7 @@ class SDREKalmanFilter(Estimator):
     ) -> None:
         super().__init__(model, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
-        self.process_cov = self._validated_noise(process_cov, model.process_cov * self.dt, "process_cov", n,
-                                                 definite=False)
-        self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        self.meas_intensity = self.meas_cov * self.dt
+        self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
         self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
         self.observability_rtol = check_positive(observability_rtol, "observability_rtol")
         self._fast = bool(model.companion_form) and n == 2 and p == 1 and self.n_action == 1
