@@ -16,7 +16,7 @@ import numpy as np
 
 from sdre_gym._validation import check_covariance
 from sdre_gym.models import SDCModel
-from sdre_gym.models.base import companion_constants, companion_functions
+from sdre_gym.models.base import batch_companion_functions, companion_functions
 from sdre_gym.riccati import RiccatiError, _companion_care_batch, companion_care_scalar, lqr_gain
 
 __all__ = ["SDREAgent", "LQRAgent"]
@@ -149,9 +149,9 @@ class SDREAgent(_ModelPolicy):
         u0 = np.zeros(model.n_action)
         self._K_target, _ = lqr_gain(model.jac_x(model.x_target, u0), model.jac_u(model.x_target, u0), self.Q, self.R)
         if self._fast:
-            self._coeffs, self._coeffs_scalar, _, _ = companion_functions(model)
-            # state-independent coefficients as scalars in the batched paths (the same values)
-            self._const = {k: v for k, v in companion_constants(model).items() if k in ("a", "c", "b")}
+            _, self._coeffs_scalar, _, _ = companion_functions(model)
+            # the batched paths' coefficients: state-independent ones as scalars (the same values)
+            self._coeffs, _ = batch_companion_functions(model)
             self._kt0, self._kt1 = (float(v) for v in self._K_target[0])
             self._scalar_ok = model.n_state == 2
             self._q = (float(self.Q[0, 0]), float(self.Q[0, 1]), float(self.Q[1, 1]))
@@ -182,17 +182,9 @@ class SDREAgent(_ModelPolicy):
             self.diagnostics["fallback_steps"] += 1
             return self._K_target.copy()
 
-    def _batch_coeffs(self, x: np.ndarray) -> tuple[Any, Any, Any]:
-        """:meth:`~sdre_gym.models.SDCModel.companion_coeffs` of ``x (N, 2)``, constants as scalars."""
-        a, c, b = self._coeffs(x)
-        k = self._const
-        if k:
-            a, c, b = k.get("a", a), k.get("c", c), k.get("b", b)
-        return a, c, b
-
     def _gain_batch_fast(self, x: np.ndarray) -> np.ndarray:
         """:meth:`_gain_single` over a batch ``x (N, 2)``: the same operations and the same fallbacks."""
-        a, c, b = self._batch_coeffs(x)
+        a, c, b = self._coeffs(x)
         r = self._r
         _, p2, p3, ok = _companion_care_batch(a, c, b * b / r, *self._q, need_p1=False)
         K = np.empty((x.shape[0], 1, 2))
@@ -230,7 +222,7 @@ class SDREAgent(_ModelPolicy):
         exactly the states where the scalar solve raises; those fall back on the
         target's LQR gain (counted in ``diagnostics["fallback_steps"]``).
         """
-        a, c, b = self._batch_coeffs(X.T)  # X.T[..., 0] is the contiguous row X[0]
+        a, c, b = self._coeffs(X.T)  # X.T[..., 0] is the contiguous row X[0]
         r = self._r
         q11, q12, q22 = self._q
         _, p2, p3, ok = _companion_care_batch(a, c, b * b / r, q11, q12, q22, need_p1=False)

@@ -51,7 +51,7 @@ from sdre_gym._validation import as_finite_array, check_covariance, check_positi
 from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step_batch
 from sdre_gym.estimators.base import Estimator
 from sdre_gym.estimators.pf import ParticleFilter
-from sdre_gym.models.base import SDCModel, companion_constants, companion_functions, scalar_twin
+from sdre_gym.models.base import SDCModel, batch_companion_functions, companion_constants, scalar_twin
 from sdre_gym.riccati import RiccatiError, _companion_care_batch
 
 __all__ = [
@@ -427,10 +427,9 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             )
             self.diagnostics = self._loop.diagnostics
             return
-        self._coeffs, _, self._output, _ = companion_functions(model)
-        # state-independent coefficients as scalars (the same values: fewer array operations)
-        self._const = companion_constants(model)
-        self._g_one = self._const.get("g") == 1.0  # x * 1.0 is x: the products with g are skipped
+        # state-independent coefficients come as scalars (the same values: fewer array operations)
+        self._coeffs, self._output = batch_companion_functions(model)
+        self._g_one = companion_constants(model).get("g") == 1.0  # x * 1.0 is x: the products with g are skipped
         hcol = scalar_twin(model, "h_columns", "h")
         self._hcol = hcol
         W = self.process_cov
@@ -456,10 +455,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         """
         Xv = X.T
         a, c, b = self._coeffs(Xv)
-        k = self._const
-        if k:
-            a, c, b = k.get("a", a), k.get("c", c), k.get("b", b)
-        g = k["g"] if "g" in k else self._output(Xv)
+        g = self._output(Xv)
         a_range, c_range = (float(a.min()), float(a.max())), (float(c.min()), float(c.max()))
         observable = _observable_batch(a, c, g, self.observability_rtol, a_range, c_range)
         w11, w12, w22 = self._w

@@ -29,7 +29,7 @@ import numpy as np
 
 from sdre_gym._validation import as_finite_array, check_covariance, check_positive
 
-__all__ = ["SDCModel", "scalar_twin", "companion_functions", "companion_constants"]
+__all__ = ["SDCModel", "scalar_twin", "companion_functions", "companion_constants", "batch_companion_functions"]
 
 _TWO = np.array(2.0)
 
@@ -408,3 +408,30 @@ def companion_functions(model: SDCModel) -> tuple[Any, Any, Any, Any]:
         def output_scalar(x0: float, x1: float) -> float:
             return float(output(np.array([x0, x1])))
     return coeffs, coeffs_scalar, output, output_scalar
+
+
+def batch_companion_functions(model: SDCModel) -> tuple[Any, Any]:
+    """:func:`companion_functions`' ``coeffs`` and ``output`` for the batched fast paths.
+
+    The same values, but each coefficient that :func:`companion_constants` vouches
+    for comes back as a numpy scalar instead of a constant array, so the array
+    code that takes it does fewer array operations.
+
+    :returns: ``(coeffs(x (..., 2)) -> (a, c, b), output(x) -> g)``.
+    """
+    coeffs, _, output, _ = companion_functions(model)
+    k = companion_constants(model)
+    if k.keys() & {"a", "c", "b"}:
+        array_coeffs = coeffs
+
+        def coeffs(x: np.ndarray) -> tuple[Any, Any, Any]:
+            a, c, b = array_coeffs(x)
+            return k.get("a", a), k.get("c", c), k.get("b", b)
+
+    if "g" in k:
+        g = k["g"]
+
+        def output(x: np.ndarray) -> np.float64:
+            return g
+
+    return coeffs, output

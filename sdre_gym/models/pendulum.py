@@ -143,10 +143,7 @@ class PendulumModel(SDCModel):
         """``(a, c, b)`` of ``A(x)``, ``B``: ``a = (g/l) sin(e)/e`` as in :meth:`A`; ``c``, ``b`` are
         constant (cached read-only arrays)."""
         e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
-        with np.errstate(invalid="ignore", divide="ignore"):
-            a = self._g_l * (np.sin(e) / e)
-        if not math.isfinite(a.sum()):  # 0/0 where e == 0 exactly (or a non-finite state)
-            a = np.where(e == 0.0, self._g_l, a)
+        a = self._g_l * _sin_ratio(e)
         shape = a.shape
         return a, self._constant_array("c", shape, -self._k_m), self._constant_array("b", shape, self._b)
 
