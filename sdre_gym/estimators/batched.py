@@ -905,7 +905,7 @@ class BatchedParticleFilter(BatchedEstimator):
             for g, z in zip(gens, Z, strict=True):
                 g.standard_normal(out=z)
 
-            def uniforms(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+            def resample_draws(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
                 u0 = np.empty(len(r))
                 J = np.empty((len(r), n, P)) if jitter else None
                 for j, i in enumerate(r.tolist()):  # per copy: the uniform, then the jitter
@@ -917,7 +917,7 @@ class BatchedParticleFilter(BatchedEstimator):
             rng = self._rng
             Z = rng.standard_normal((k, n, P))
 
-            def uniforms(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+            def resample_draws(r: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
                 u0 = rng.random(len(r))
                 return u0, (rng.standard_normal((len(r), n, P)) if jitter else None)
 
@@ -928,11 +928,11 @@ class BatchedParticleFilter(BatchedEstimator):
         # particles that overflow in the flow are handled (weight 0, counted): no warnings for them
         with np.errstate(over="ignore", invalid="ignore"):
             if rows is None:
-                out = t._step_batch(self._particles, self._log_w, self._w, u, yk, has_y, Z, uniforms)
+                out = t._step_batch(self._particles, self._log_w, self._w, u, yk, has_y, Z, resample_draws)
                 sel: Any = slice(None)
             else:
                 Xs, lw, w = self._particles[rows], self._log_w[rows], self._w[rows]
-                out = t._step_batch(Xs, lw, w, u[rows], yk, has_y, Z, uniforms)
+                out = t._step_batch(Xs, lw, w, u[rows], yk, has_y, Z, resample_draws)
                 self._particles[rows], self._log_w[rows], self._w[rows] = Xs, lw, w
                 sel = rows
         self._X[:, sel] = out["mean"].T

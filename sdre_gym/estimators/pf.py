@@ -508,7 +508,7 @@ class ParticleFilter(Estimator):
         y: np.ndarray,
         has_y: np.ndarray,
         Z: np.ndarray,
-        uniforms: Any,
+        resample_draws: Any,
     ) -> dict[str, np.ndarray]:
         """One filter step for ``E`` independent copies, in place: paper eqs. (12)-(13).
 
@@ -518,7 +518,7 @@ class ParticleFilter(Estimator):
         :param u: actions ``(E, m)``. :param y: measurements ``(E, p)`` (rows without one: ignored).
         :param has_y: ``(E,)``: the copy has a measurement this step.
         :param Z: standard normals ``(E, n, N)`` for the process noise (scaled in place).
-        :param uniforms: ``uniforms(rows) -> (u0, J)`` for the copies ``rows`` that resample: ``u0
+        :param resample_draws: ``resample_draws(rows) -> (u0, J)`` for the copies ``rows`` that resample: ``u0
             (len(rows),)`` uniforms in [0, 1) for the systematic resampling and, with
             ``regularization > 0``, ``J (len(rows), n, N)`` standard normals for the jitter (else
             ``None``); per copy drawn after the noise, uniform first (the single filter's stream order).
@@ -595,7 +595,7 @@ class ParticleFilter(Estimator):
             resample = changed & ((n_bad > 0) | (ess < thr * N))
         if resample.any():
             rows_idx = np.flatnonzero(resample)
-            u0s, jitter = uniforms(rows_idx)
+            u0s, jitter = resample_draws(rows_idx)
             for j, (r, u0) in enumerate(zip(rows_idx.tolist(), u0s.tolist(), strict=True)):
                 take = systematic_resample_indices(w[r], u0)
                 X[r] = X[r][:, take]
