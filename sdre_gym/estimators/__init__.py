@@ -78,6 +78,7 @@ __all__ = [
     "ESTIMATORS",
     "PAPER_ESTIMATORS",
     "make_estimator",
+    "estimator_key",
     "paper_tuning",
     "PAPER_PROCESS_COV",
     "PAPER_MEAS_COV",
@@ -119,6 +120,14 @@ def make_estimator(name: str, model: SDCModel, **kwargs: Any) -> Estimator:
         ``meas_cov``, ``n_particles``, ``seed``, ...).
     :raises ValueError: for an unknown name.
     """
+    return ESTIMATORS[estimator_key(name)](model, **kwargs)
+
+
+def estimator_key(name: Any) -> str:
+    """The registry key of an estimator ``name``: case-insensitive, ``_`` and ``-`` alike, ``"sdrekf"`` too.
+
+    :raises ValueError: for a non-string or an unknown name.
+    """
     if not isinstance(name, str):
         raise ValueError(f"name must be a string, one of {sorted(ESTIMATORS)}, got {name!r}")
     key = name.strip().lower().replace("_", "-")
@@ -126,7 +135,7 @@ def make_estimator(name: str, model: SDCModel, **kwargs: Any) -> Estimator:
         key = "sdre-kf"
     if key not in ESTIMATORS:
         raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}")
-    return ESTIMATORS[key](model, **kwargs)
+    return key
 
 
 def paper_tuning(

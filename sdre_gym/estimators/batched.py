@@ -1122,15 +1122,9 @@ def make_batched_estimator(name: str, model: SDCModel, num_envs: int, **kwargs: 
     :param kwargs: the estimator's keywords (those of the single estimator; the PF adds ``rng``).
     :raises ValueError: for an unknown name.
     """
-    from sdre_gym.estimators import ESTIMATORS
+    from sdre_gym.estimators import estimator_key
 
-    if not isinstance(name, str):
-        raise ValueError(f"name must be a string, one of {sorted(ESTIMATORS)}, got {name!r}")
-    key = name.strip().lower().replace("_", "-")
-    if key == "sdrekf":
-        key = "sdre-kf"
-    if key not in ESTIMATORS:
-        raise ValueError(f"unknown estimator {name!r}; choose one of {sorted(ESTIMATORS)}")
+    key = estimator_key(name)
     cls = BATCHED_ESTIMATORS.get(key)
     if cls is None:
         return LoopedEstimator(key, model, num_envs, **kwargs)
