@@ -222,20 +222,87 @@ def companion_care_batch(
     return p1, p2, p3, (np.ones(np.shape(p2), dtype=bool) if ok is None else ok)
 
 
+#: |entries| below it (and ``s`` above its inverse) keep every closed-form value finite:
+#: p2 <= 2.5e60, p3 <= 7e75, |p1| <= 2e166 (see :func:`_companion_care_batch`)
+_SAFE = 1e30
+
+
+def _scalar(v: Any) -> float | None:
+    """``v`` as a float when it is one number (Python or numpy scalar, 0-d array), else ``None``."""
+    if isinstance(v, float | int | np.generic) or (isinstance(v, np.ndarray) and v.ndim == 0):
+        return float(v)
+    return None
+
+
+def _value_range(v: Any) -> tuple[float, float]:
+    """``(min, max)`` of an array, or ``(v, v)`` for one number (no reduction call)."""
+    f = _scalar(v)
+    if f is not None:
+        return f, f
+    return float(v.min()), float(v.max())
+
+
 def _companion_care_batch(
-    a: np.ndarray, c: np.ndarray, s: np.ndarray, q11: Any, q12: Any, q22: Any,
+    a: np.ndarray, c: Any, s: Any, q11: Any, q12: Any, q22: Any,
     a_range: tuple[float, float] | None = None, c_range: tuple[float, float] | None = None,
     need_p1: bool = True,
 ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray | None]:
     """:func:`companion_care_batch` with ``ok = None`` meaning "every entry is valid" (no mask built).
 
+    ``c``, ``s`` and the weights may be numbers (a state-independent coefficient):
+    the same values as a constant array, with fewer array operations.
+
+    **The proven path.** When ``s`` and the weights are numbers, the scalar's tests
+    are settled from the ranges of ``a`` and ``c`` alone, without a pass over the
+    batch: ``d >= sqrt(s q11)`` and ``e >= sqrt(s q22)`` (``p2 >= 0``; rounding is
+    monotone), so ``sqrt(s q11), sqrt(s q22) > tol_max = 1e-13 (1 + max|a| + max|c|)``
+    passes both tolerance tests for every entry; ``s > 0`` rules out ``B = 0``; and
+    ``max|a|, max|c|, s, 1/s, q11, q22, |q12| <= 1e30`` bounds every value far below
+    overflow (``p2 <= 2.5e60``, ``p3 <= 7e75``, ``|p1| <= 2e166``), so all are finite.
+    No floating-point exception can occur on that path (a branch is selected only
+    when ``a`` or ``c`` take both signs, and that case keeps the error-state guard).
+
     :param a_range, c_range: ``(min, max)`` of ``a`` and ``c`` when the caller has them already.
     :param need_p1: ``False``: return ``p1 = None`` (SDRE control needs only ``p2``, ``p3``; the
         scalar's finiteness test on ``p1`` still applies).
     """
+    a_min, a_max = _value_range(a) if a_range is None else a_range
+    c_min, c_max = _value_range(c) if c_range is None else c_range
+    ma, mc = max(-a_min, a_max), max(-c_min, c_max)
+    tol_max = 1e-13 * (1.0 + ma + mc)  # >= every entry's tol = 1e-13 (1 + |a| + |c|): rounding is monotone
+    fs, f11, f12, f22 = _scalar(s), _scalar(q11), _scalar(q12), _scalar(q22)
+    proven = (
+        fs is not None and f11 is not None and f12 is not None and f22 is not None
+        and 1.0 / _SAFE <= fs <= _SAFE and ma <= _SAFE and mc <= _SAFE  # NaN fails these
+        and 0.0 <= f11 <= _SAFE and 0.0 <= f22 <= _SAFE and abs(f12) <= _SAFE
+        and math.sqrt(fs * f11) > tol_max and math.sqrt(fs * f22) > tol_max
+    )
+    if proven:
+        d = np.sqrt(a * a + s * q11)
+        if a_min > 0.0:
+            p2 = (a + d) / s
+        elif not a_max > 0.0:
+            p2 = q11 / (d - a)
+        else:  # both branches on every entry: the discarded one may divide by 0
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                p2 = np.where(a > 0.0, (a + d) / s, q11 / (d - a))
+        r2 = q22 + 2.0 * p2
+        e = np.sqrt(c * c + s * r2)
+        if c_min > 0.0:
+            p3 = (c + e) / s
+        elif not c_max > 0.0:
+            p3 = r2 / (e - c)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                p3 = np.where(c > 0.0, (c + e) / s, r2 / (e - c))
+        if not need_p1:
+            return None, p2, p3, None
+        p1 = s * p2 * p3 - a * p3 - c * p2
+        if f12 != 0.0:  # x - 0.0 is x
+            p1 = p1 - q12
+        return p1, p2, p3, None
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         d = np.sqrt(a * a + s * q11)
-        a_min, a_max = (float(a.min()), float(a.max())) if a_range is None else a_range
         if a_min > 0.0:  # the branches: one side for every entry, or both and a select
             p2 = (a + d) / s
         elif not a_max > 0.0:
@@ -244,31 +311,50 @@ def _companion_care_batch(
             p2 = np.where(a > 0.0, (a + d) / s, q11 / (d - a))
         r2 = q22 + 2.0 * p2
         e = np.sqrt(c * c + s * r2)
-        c_min, c_max = (float(c.min()), float(c.max())) if c_range is None else c_range
         if c_min > 0.0:
             p3 = (c + e) / s
         elif not c_max > 0.0:
             p3 = r2 / (e - c)
         else:
             p3 = np.where(c > 0.0, (c + e) / s, r2 / (e - c))
-        # the scalar's tests: d, e > tol = 1e-13 (1 + |a| + |c|); B = 0 with an unstable A; finiteness
-        # of p1 (finite only if p2 and p3 are). Bounds over the batch settle them in the common case:
-        # tol <= 1e-13 (1 + max|a| + max|c|) (rounding is monotone), max|a| = max(-min a, max a).
-        ma, mc = max(-a_min, a_max), max(-c_min, c_max)
-        tol_max = 1e-13 * (1.0 + ma + mc)
-        sure = d.min() > tol_max and e.min() > tol_max and float(s.min()) > 0.0
+        # the scalar's tests: d, e > tol; B = 0 with an unstable A; finiteness of p1 (finite only if
+        # p2 and p3 are). Bounds over the batch settle them in the common case.
+        sure = float(np.min(d)) > tol_max and float(np.min(e)) > tol_max and _value_range(s)[0] > 0.0
         # p1 even when the caller does not need it: its finiteness test (one sum) costs less than
         # bounding it by the extremes of p2, p3 and s (five reductions)
         p1 = s * p2 * p3 - a * p3 - c * p2
-        if not (isinstance(q12, float) and q12 == 0.0):  # x - 0.0 is x
+        if f12 != 0.0:  # x - 0.0 is x (an array q12 is subtracted)
             p1 = p1 - q12
-        if sure and math.isfinite(p1.sum()):
+        if sure and math.isfinite(np.sum(p1)):
             return (p1 if need_p1 else None), p2, p3, None
         tol = 1e-13 * (1.0 + np.abs(a) + np.abs(c))
         ok = (d > tol) & (e > tol)
         ok &= ~(((a > 0.0) | (c > 0.0)) & (s <= 0.0))
         ok &= np.isfinite(p1) & np.isfinite(p2) & np.isfinite(p3)
     return (p1 if need_p1 else None), p2, p3, ok
+
+
+def companion_care_ranges(
+    a_range: tuple[float, float], c_range: tuple[float, float], s: float, q11: float, q12: float, q22: float
+) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """Bounds on ``p2`` and ``p3`` over a batch from the ranges of ``a`` and ``c`` alone.
+
+    In the closed form ``p2 = (a + sqrt(a^2 + s q11)) / s`` increases with ``a``, and
+    ``p3 = (c + sqrt(c^2 + s (q22 + 2 p2))) / s`` with ``c`` and ``p2`` (both branches
+    evaluate the same function without cancellation, so rounding moves an entry by a
+    few ulps): the values at the ends of the ranges, widened by ``1e-9`` relatively,
+    bound every entry's. For numbers ``s > 0``, ``q11, q22 >= 0`` (then ``p2, p3 >= 0``).
+
+    :returns: ``((p2_lo, p2_hi), (p3_lo, p3_hi))``, or ``None`` where the scalar solve fails
+        at an end.
+    """
+    try:
+        _, p2_lo, p3_lo = companion_care_scalar(a_range[0], c_range[0], s, q11, q12, q22)
+        _, p2_hi, p3_hi = companion_care_scalar(a_range[1], c_range[1], s, q11, q12, q22)
+    except RiccatiError:
+        return None
+    lo, hi = 1.0 - 1e-9, 1.0 + 1e-9
+    return (p2_lo * lo, p2_hi * hi), (p3_lo * lo, p3_hi * hi)
 
 
 def _is_companion(A: np.ndarray, B: np.ndarray) -> bool:

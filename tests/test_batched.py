@@ -167,6 +167,73 @@ def test_batched_observability_and_riccati_match_the_scalars() -> None:
     assert not ok.all() and ok.any()
 
 
+@pytest.mark.parametrize("weights", [(1.0, 0.2, 2.0), (10.0, 0.0, 10.0), (0.0, 0.0, 2.0), (1.0, 0.0, 1e-40)],
+                         ids=["general", "paper", "q11=0", "q22-tiny"])
+@pytest.mark.parametrize("c_kind", ["number", "array"])
+def test_riccati_with_number_coefficients_matches_the_scalar(weights: tuple, c_kind: str) -> None:
+    """Numbers for s and the weights take the proven path (no pass over the batch for the tests)
+    where the bounds hold, and the general one otherwise: entrywise the scalar's values and failures."""
+    rng = np.random.default_rng(5)
+    for a_sign in ("positive", "negative", "mixed"):
+        a = 3.0 * rng.standard_normal(300)
+        a = np.abs(a) if a_sign == "positive" else (-np.abs(a) if a_sign == "negative" else a)
+        a[:3] = (0.0, 1e-300, -1e-300) if a_sign == "mixed" else a[:3]
+        c = -1.0 if c_kind == "number" else rng.standard_normal(300)
+        for s in (np.float64(0.79), np.array(2.5), 1e-35):
+            p1, p2, p3, ok = companion_care_batch(a, c, s, *weights)
+            for i in range(300):
+                ci = c if c_kind == "number" else c[i]
+                try:
+                    ref = companion_care_scalar(float(a[i]), float(ci), float(s), *weights)
+                except RiccatiError:
+                    assert not ok[i]
+                    continue
+                assert ok[i]
+                assert (p1[i], p2[i], p3[i]) == ref
+
+
+def test_riccati_ranges_bound_every_entry() -> None:
+    from sdre_gym.riccati import companion_care_ranges
+
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        lo, hi = np.sort(rng.uniform(-20, 20, 2))
+        a = np.concatenate(([lo, hi], rng.uniform(lo, hi, 500)))
+        c_lo, c_hi = np.sort(rng.uniform(-5, 5, 2))
+        c = np.concatenate(([c_lo, c_hi], rng.uniform(c_lo, c_hi, 500)))
+        s, q11, q22 = rng.uniform(0.01, 10.0, 3)
+        _, p2, p3, ok = companion_care_batch(a, c, s, q11, 0.0, q22)
+        assert ok.all()
+        (p2_lo, p2_hi), (p3_lo, p3_hi) = companion_care_ranges((lo, hi), (c_lo, c_hi), s, q11, 0.0, q22)
+        assert p2_lo <= p2.min() and p2.max() <= p2_hi and p3_lo <= p3.min() and p3.max() <= p3_hi
+        assert p2_hi - p2_lo <= 1e-6 * p2_hi + (p2.max() - p2.min())  # tight: the ends are attained
+    assert companion_care_ranges((1.0, 2.0), (0.0, 0.0), 0.0, 1.0, 0.0, 1.0) is None  # B = 0, A unstable
+
+
+@pytest.mark.parametrize("system", list(PRIORS))
+@pytest.mark.parametrize("tuning", ["paper", "model"])
+def test_sdre_kf_rate_bound_covers_every_copy(system: str, tuning: str) -> None:
+    """The sub-step rate bound from the batch's ranges is never below a copy's own rate, missing
+    measurements included, so skipping the pass over the batch cannot change a step."""
+    model_cls, x0 = PRIORS[system]
+    model = model_cls()
+    kwargs = paper_tuning(system) if tuning == "paper" else {}
+    batched = BatchedSDREKalmanFilter(model, 64, **kwargs)
+    rng = np.random.default_rng(7)
+    X = np.asarray(x0[0])[:, None] + rng.normal(0.0, 0.5, (2, 64))
+    bounded = 0
+    for miss in (None, rng.random(64) < 0.3):
+        for scale in (0.01, 0.3, 1.5):
+            Xs = np.asarray(x0[0])[:, None] + scale * (X - np.asarray(x0[0])[:, None])
+            a, c, _, g, G, observable, ok, rho_peak = batched._gains(Xs)
+            if rho_peak is None:
+                continue
+            bounded += 1
+            rho = batched._rho(a, c, g, G, miss)
+            assert rho.max() <= rho_peak <= 1.5 * rho.max() + 1.0
+    assert bounded > 0 or system == "vanderpol"  # Van der Pol's c depends on the state: no bound
+
+
 # ------------------------------------------------------------------------------- particle filter
 class Exploding(PendulumModel):
     def flow(self, x, u, dt=None, substeps=None):

@@ -52,7 +52,7 @@ from sdre_gym.estimators._substeps import check_substep_options, continuous_nois
 from sdre_gym.estimators.base import Estimator
 from sdre_gym.estimators.pf import ParticleFilter
 from sdre_gym.models.base import SDCModel, batch_companion_functions, companion_constants, scalar_twin
-from sdre_gym.riccati import RiccatiError, _companion_care_batch
+from sdre_gym.riccati import RiccatiError, _companion_care_batch, _scalar, _value_range, companion_care_ranges
 
 __all__ = [
     "BatchedEstimator",
@@ -283,9 +283,9 @@ def _observable_batch(
 
     :param a_range, c_range: ``(min, max)`` of ``a`` and ``c`` when the caller has them.
     """
-    a_min, a_max = (float(a.min()), float(a.max())) if a_range is None else a_range
-    c_min, c_max = (float(c.min()), float(c.max())) if c_range is None else c_range
-    g_min, g_max = float(g.min()), float(g.max())
+    a_min, a_max = _value_range(a) if a_range is None else a_range
+    c_min, c_max = _value_range(c) if c_range is None else c_range
+    g_min, g_max = _value_range(g)
     if g_min > 0.0 or g_max < 0.0:  # one sign: min |g| from the range
         ag_min = min(abs(g_min), abs(g_max))
         f2_max = 1.0 + max(a_min * a_min, a_max * a_max) + max(c_min * c_min, c_max * c_max)
@@ -449,14 +449,16 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         """Companion coefficients and the filter gain at columns ``X (2, k)``: paper eqs. (15)-(16).
 
         :func:`~sdre_gym.estimators.sdre_kf.companion_filter_gain` elementwise.
-        :returns: ``(a, c, b, g, G, observable, ok)``; ``G`` is the tuple ``(l1, l2, s11, s12, s22)``
-            of ``(k,)`` arrays, meaningful where the pair is observable (eq. 16: ``observable``) and the
-            ARE solved (``ok``); each mask is ``None`` when it holds for every copy.
+        :returns: ``(a, c, b, g, G, observable, ok, rho_peak)``; ``G`` is the tuple ``(l1, l2, s11,
+            s12, s22)`` of ``(k,)`` arrays, meaningful where the pair is observable (eq. 16:
+            ``observable``) and the ARE solved (``ok``); each mask is ``None`` when it holds for
+            every copy. ``rho_peak`` bounds the sub-step rate ``rho`` (see :meth:`_rho`) of every
+            copy, or is ``None`` when no bound comes from the batch's ranges alone.
         """
         Xv = X.T
         a, c, b = self._coeffs(Xv)
         g = self._output(Xv)
-        a_range, c_range = (float(a.min()), float(a.max())), (float(c.min()), float(c.max()))
+        a_range, c_range = _value_range(a), _value_range(c)
         observable = _observable_batch(a, c, g, self.observability_rtol, a_range, c_range)
         w11, w12, w22 = self._w
         r = self._r
@@ -466,14 +468,43 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         else:
             h11 = c * c * w11 - 2.0 * c * w12 + w22
             h12 = w12 - c * w11
-        p1, p2, p3, ok = _companion_care_batch(a, c, g * g / r, h11, h12, w11, a_range, c_range)
+        s = g * g / r
+        p1, p2, p3, ok = _companion_care_batch(a, c, s, h11, h12, w11, a_range, c_range)
         s12 = p2 + c * p3
         s22 = p1 + 2.0 * c * p2 + c * c * p3
         if self._g_one:
             G = (p3 / r, s12 / r, p3, s12, s22)
         else:
             G = (p3 * g / r, s12 * g / r, p3, s12, s22)
-        return a, c, b, g, G, observable, ok
+        rho_peak = None
+        fs, fg, f11, f12 = _scalar(s), _scalar(g), _scalar(h11), _scalar(h12)
+        if observable is None and ok is None and None not in (fs, fg, f11, f12) and c_range[0] == c_range[1]:
+            # interval bounds: p2, p3 from the ends of the range of a (c is one number), then
+            # l1 = g p3 / r, l2 = g (p2 + c p3) / r and rho = max(1 + |l1|, |a - l2| + |c|), or
+            # max(1, |a| + |c|) without a measurement
+            ranges = companion_care_ranges(a_range, c_range, fs, f11, f12, w11)
+            if ranges is not None:
+                (p2_lo, p2_hi), (p3_lo, p3_hi) = ranges
+                cf = c_range[0]
+                cp = sorted((cf * p3_lo, cf * p3_hi))
+                l2 = sorted((fg * (p2_lo + cp[0]) / r, fg * (p2_hi + cp[1]) / r))
+                l1_abs = abs(fg) * p3_hi / r
+                a_l2 = max(abs(a_range[1] - l2[0]), abs(a_range[0] - l2[1]))
+                ma = max(-a_range[0], a_range[1])  # max(1, |a| + |c|): a copy without a measurement
+                rho_peak = max(1.0 + l1_abs, a_l2 + abs(cf), ma + abs(cf)) * (1.0 + 1e-9)
+        return a, c, b, g, G, observable, ok, rho_peak
+
+    def _rho(self, a: Any, c: Any, g: Any, G: tuple[Any, ...], miss: np.ndarray | None) -> np.ndarray:
+        """The sub-step rate bound of eq. (15), line 1, per copy: ``max(1 + |l1 g|, |a - l2 g| + |c|)``
+        (``max(1, |a| + |c|)`` where the measurement is missing), 1/s."""
+        l1, l2 = G[0], G[1]
+        if self._g_one:
+            rho = np.maximum(1.0 + np.abs(l1), np.abs(a - l2) + np.abs(c))
+        else:
+            rho = np.maximum(1.0 + np.abs(l1 * g), np.abs(a - l2 * g) + np.abs(c))
+        if miss is not None and miss.any():
+            rho = np.where(~miss, rho, np.maximum(1.0, np.abs(a) + np.abs(c)))
+        return rho
 
     @staticmethod
     def _valid(observable: np.ndarray | None, ok: np.ndarray | None, k: int) -> np.ndarray:
@@ -533,7 +564,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         held = None
         while True:
             Xc = X if cur is None else X[:, cur]
-            a, c, b, g, G, observable, ok = self._gains(Xc)
+            a, c, b, g, G, observable, ok, rho_peak = self._gains(Xc)
             if observable is not None or ok is not None:
                 k = Xc.shape[1]
                 valid = self._valid(observable, ok, k)
@@ -561,10 +592,6 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             innov = (y0 if cur is None else y0[cur]) - self._h(Xc)
             # eq. (15), line 1: A row 0 = [0, 1], B row 0 = 0
             d1 = a * e0 + c * e1 + b * (u0 if cur is None else u0[cur])
-            if self._g_one:
-                rho = np.maximum(1.0 + np.abs(l1), np.abs(a - l2) + np.abs(c))
-            else:
-                rho = np.maximum(1.0 + np.abs(l1 * g), np.abs(a - l2 * g) + np.abs(c))
             miss = None if missing is None else (missing if cur is None else missing[cur])
             if miss is None or not miss.any():
                 d0 = e1 + l1 * innov
@@ -573,13 +600,16 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
                 seen = ~miss
                 d0 = np.where(seen, e1 + l1 * innov, e1)
                 d1 = np.where(seen, d1 + l2 * innov, d1)
-                rho = np.where(seen, rho, np.maximum(1.0, np.abs(a) + np.abs(c)))
             if fixed:
                 h: Any = dt / fixed
-            elif cur is None and rho.max() < full_rho:
-                h = t_left  # what next_step_batch returns for every copy here, without its passes
+            elif cur is None and rho_peak is not None and rho_peak < full_rho:
+                h = t_left  # every copy's rho is below full_rho: what next_step_batch returns, without a pass
             else:
-                h = next_step_batch(t_left, dt, rho, self.max_step, self.max_substeps)
+                rho = self._rho(a, c, g, G, miss)
+                if cur is None and rho.max() < full_rho:
+                    h = t_left  # what next_step_batch returns for every copy here, without its passes
+                else:
+                    h = next_step_batch(t_left, dt, rho, self.max_step, self.max_substeps)
             if cur is None:
                 X[0] += h * d0  # x0, x1 are these rows; nothing reads them below
                 X[1] += h * d1
