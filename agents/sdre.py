@@ -186,7 +186,7 @@ class SDREAgent(_ModelPolicy):
         """:meth:`_gain_single` over a batch ``x (N, 2)``: the same operations and the same fallbacks."""
         a, c, b = self._coeffs(x)
         r = self._r
-        _, p2, p3, ok = _companion_care_batch(a, c, b * b / r, *self._q, need_p1=False)
+        _, p2, p3, ok, _ = _companion_care_batch(a, c, b * b / r, *self._q, need_p1=False)
         K = np.empty((x.shape[0], 1, 2))
         with np.errstate(invalid="ignore", over="ignore"):  # entries where ok is False are replaced below
             K[:, 0, 0] = b / r * p2
@@ -225,7 +225,7 @@ class SDREAgent(_ModelPolicy):
         a, c, b = self._coeffs(X.T)  # X.T[..., 0] is the contiguous row X[0]
         r = self._r
         q11, q12, q22 = self._q
-        _, p2, p3, ok = _companion_care_batch(a, c, b * b / r, q11, q12, q22, need_p1=False)
+        _, p2, p3, ok, _ = _companion_care_batch(a, c, b * b / r, q11, q12, q22, need_p1=False)
         e0 = X[0] - self._x0
         e1 = X[1] - self._x1
         if ok is None:

@@ -124,10 +124,12 @@ def companion_care(
 
         s p2^2 - 2 a p2 - q11 = 0                      ->  p2 = (a + d) / s,   d = sqrt(a^2 + s q11)
         s p3^2 - 2 c p3 - (q22 + 2 p2) = 0             ->  p3 = (c + e) / s,   e = sqrt(c^2 + s (q22 + 2 p2))
-        p1 = s p2 p3 - a p3 - c p2 - q12
+        p1 = s p2 p3 - a p3 - c p2 - q12 = d p3 - c p2 - q12    (s p2 - a = d on either root form)
 
     and the closed loop is ``[[0, 1], [-d, -e]]``: stabilising exactly when ``d > 0`` and
-    ``e > 0``. For ``a <= 0`` (``c <= 0``) the roots are evaluated as ``q11 / (d - a)``
+    ``e > 0``. ``1/s`` is formed once and multiplied (cheaper than two divisions), and ``p1``
+    is evaluated as ``d p3 - c p2 - q12``, free of the cancellation in ``s p2 p3 - a p3``.
+    For ``a <= 0`` (``c <= 0``) the roots are evaluated as ``q11 / (d - a)``
     (``(q22 + 2 p2) / (e - c)``), which is exact as ``s -> 0``: the Lyapunov limit.
 
     All arguments broadcast (scalars or arrays of one shape ``(...)``).
@@ -142,14 +144,15 @@ def companion_care(
         *(np.asarray(v, dtype=np.float64) for v in (a, c, s, q11, q12, q22))
     )
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_s = 1.0 / s
         d = np.sqrt(a * a + s * q11)
-        p2 = np.where(a > 0, (a + d) / s, q11 / (d - a))
+        p2 = np.where(a > 0, (a + d) * inv_s, q11 / (d - a))
         p2 = np.where((a <= 0) & (d - a == 0), 0.0, p2)  # a = 0, s q11 = 0 (checked below)
         r2 = q22 + 2.0 * p2
         e = np.sqrt(c * c + s * r2)
-        p3 = np.where(c > 0, (c + e) / s, r2 / (e - c))
+        p3 = np.where(c > 0, (c + e) * inv_s, r2 / (e - c))
         p3 = np.where((c <= 0) & (e - c == 0), 0.0, p3)
-        p1 = s * p2 * p3 - a * p3 - c * p2 - q12
+        p1 = d * p3 - c * p2 - q12
     if check:
         tol = 1e-13 * (1.0 + np.abs(a) + np.abs(c))
         bad = ~((d > tol) & (e > tol) & np.isfinite(p1) & np.isfinite(p2) & np.isfinite(p3))
@@ -169,30 +172,30 @@ def companion_care_scalar(
 
     :raises RiccatiError: when no stabilising solution exists.
     """
+    return _companion_care_scalar(a, c, s, q11, q12, q22)[1:]
+
+
+def _companion_care_scalar(
+    a: float, c: float, s: float, q11: float, q12: float, q22: float
+) -> tuple[float, float, float, float]:
+    """:func:`companion_care_scalar` with ``d = sqrt(a^2 + s q11)`` in front: ``(d, p1, p2, p3)``."""
     d = math.sqrt(a * a + s * q11)
     e_tol = 1e-13 * (1.0 + abs(a) + abs(c))
     if d <= e_tol:
         raise RiccatiError(f"no stabilising solution: the pair is not stabilisable (a={a:.6g}, b^2/r={s:.6g})")
-    if a > 0.0:
-        if s <= 0.0:
-            raise RiccatiError(f"no stabilising solution: B = 0 with unstable A (a={a:.6g})")
-        p2 = (a + d) / s
-    else:
-        p2 = q11 / (d - a)
+    if (a > 0.0 or c > 0.0) and s <= 0.0:
+        raise RiccatiError(f"no stabilising solution: B = 0 with unstable A (a={a:.6g}, c={c:.6g})")
+    inv_s = 1.0 / s if s > 0.0 else math.inf  # used only where s > 0
+    p2 = (a + d) * inv_s if a > 0.0 else q11 / (d - a)
     r2 = q22 + 2.0 * p2
     e = math.sqrt(c * c + s * r2)
     if e <= e_tol:
         raise RiccatiError(f"no stabilising solution: the pair is not stabilisable (c={c:.6g}, b^2/r={s:.6g})")
-    if c > 0.0:
-        if s <= 0.0:
-            raise RiccatiError(f"no stabilising solution: B = 0 with unstable A (c={c:.6g})")
-        p3 = (c + e) / s
-    else:
-        p3 = r2 / (e - c)
-    p1 = s * p2 * p3 - a * p3 - c * p2 - q12
+    p3 = (c + e) * inv_s if c > 0.0 else r2 / (e - c)
+    p1 = d * p3 - c * p2 - q12
     if not (math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3)):
         raise RiccatiError("no stabilising solution: the closed form overflowed")
-    return p1, p2, p3
+    return d, p1, p2, p3
 
 
 #: Entries within this of the companion pattern count as it (quadrature-built SDC matrices
@@ -218,12 +221,12 @@ def companion_care_batch(
     :param s: ``b^2 / r >= 0``, same shape. :param q11, q12, q22: weights (floats or arrays).
     :returns: ``(p1, p2, p3, ok)``; ``ok`` is a boolean array ``(...)``.
     """
-    p1, p2, p3, ok = _companion_care_batch(a, c, s, q11, q12, q22)
+    p1, p2, p3, ok, _ = _companion_care_batch(a, c, s, q11, q12, q22)
     return p1, p2, p3, (np.ones(np.shape(p2), dtype=bool) if ok is None else ok)
 
 
 #: |entries| below it (and ``s`` above its inverse) keep every closed-form value finite:
-#: p2 <= 2.5e60, p3 <= 7e75, |p1| <= 2e166 (see :func:`_companion_care_batch`)
+#: p2 <= 2.5e60, p3 <= 7e75, |p1| <= 2e106 (see :func:`_companion_care_batch`)
 _SAFE = 1e30
 
 
@@ -246,8 +249,9 @@ def _companion_care_batch(
     a: np.ndarray, c: Any, s: Any, q11: Any, q12: Any, q22: Any,
     a_range: tuple[float, float] | None = None, c_range: tuple[float, float] | None = None,
     need_p1: bool = True,
-) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray | None]:
-    """:func:`companion_care_batch` with ``ok = None`` meaning "every entry is valid" (no mask built).
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """:func:`companion_care_batch` with ``ok = None`` meaning "every entry is valid" (no mask
+    built), and ``d = sqrt(a^2 + s q11)`` appended: ``(p1, p2, p3, ok, d)``.
 
     ``c``, ``s`` and the weights may be numbers (a state-independent coefficient):
     the same values as a constant array, with fewer array operations.
@@ -258,7 +262,7 @@ def _companion_care_batch(
     monotone), so ``sqrt(s q11), sqrt(s q22) > tol_max = 1e-13 (1 + max|a| + max|c|)``
     passes both tolerance tests for every entry; ``s > 0`` rules out ``B = 0``; and
     ``max|a|, max|c|, s, 1/s, q11, q22, |q12| <= 1e30`` bounds every value far below
-    overflow (``p2 <= 2.5e60``, ``p3 <= 7e75``, ``|p1| <= 2e166``), so all are finite.
+    overflow (``p2 <= 2.5e60``, ``p3 <= 7e75``, ``|p1| <= 2e106``), so all are finite.
     No floating-point exception can occur on that path (a branch is selected only
     when ``a`` or ``c`` take both signs, and that case keeps the error-state guard).
 
@@ -278,60 +282,62 @@ def _companion_care_batch(
         and math.sqrt(fs * f11) > tol_max and math.sqrt(fs * f22) > tol_max
     )
     if proven:
+        inv_s = 1.0 / fs  # type: ignore[operator]
         d = np.sqrt(a * a + s * q11)
         if a_min > 0.0:
-            p2 = (a + d) / s
+            p2 = (a + d) * inv_s
         elif not a_max > 0.0:
             p2 = q11 / (d - a)
         else:  # both branches on every entry: the discarded one may divide by 0
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                p2 = np.where(a > 0.0, (a + d) / s, q11 / (d - a))
+                p2 = np.where(a > 0.0, (a + d) * inv_s, q11 / (d - a))
         r2 = q22 + 2.0 * p2
         e = np.sqrt(c * c + s * r2)
         if c_min > 0.0:
-            p3 = (c + e) / s
+            p3 = (c + e) * inv_s
         elif not c_max > 0.0:
             p3 = r2 / (e - c)
         else:
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                p3 = np.where(c > 0.0, (c + e) / s, r2 / (e - c))
+                p3 = np.where(c > 0.0, (c + e) * inv_s, r2 / (e - c))
         if not need_p1:
-            return None, p2, p3, None
-        p1 = s * p2 * p3 - a * p3 - c * p2
+            return None, p2, p3, None, d
+        p1 = d * p3 - c * p2
         if f12 != 0.0:  # x - 0.0 is x
             p1 = p1 - q12
-        return p1, p2, p3, None
+        return p1, p2, p3, None, d
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_s = 1.0 / s
         d = np.sqrt(a * a + s * q11)
         if a_min > 0.0:  # the branches: one side for every entry, or both and a select
-            p2 = (a + d) / s
+            p2 = (a + d) * inv_s
         elif not a_max > 0.0:
             p2 = q11 / (d - a)
         else:
-            p2 = np.where(a > 0.0, (a + d) / s, q11 / (d - a))
+            p2 = np.where(a > 0.0, (a + d) * inv_s, q11 / (d - a))
         r2 = q22 + 2.0 * p2
         e = np.sqrt(c * c + s * r2)
         if c_min > 0.0:
-            p3 = (c + e) / s
+            p3 = (c + e) * inv_s
         elif not c_max > 0.0:
             p3 = r2 / (e - c)
         else:
-            p3 = np.where(c > 0.0, (c + e) / s, r2 / (e - c))
+            p3 = np.where(c > 0.0, (c + e) * inv_s, r2 / (e - c))
         # the scalar's tests: d, e > tol; B = 0 with an unstable A; finiteness of p1 (finite only if
         # p2 and p3 are). Bounds over the batch settle them in the common case.
         sure = float(np.min(d)) > tol_max and float(np.min(e)) > tol_max and _value_range(s)[0] > 0.0
         # p1 even when the caller does not need it: its finiteness test (one sum) costs less than
-        # bounding it by the extremes of p2, p3 and s (five reductions)
-        p1 = s * p2 * p3 - a * p3 - c * p2
+        # bounding it by the extremes of p2, p3 and d (five reductions)
+        p1 = d * p3 - c * p2
         if f12 != 0.0:  # x - 0.0 is x (an array q12 is subtracted)
             p1 = p1 - q12
         if sure and math.isfinite(np.sum(p1)):
-            return (p1 if need_p1 else None), p2, p3, None
+            return (p1 if need_p1 else None), p2, p3, None, d
         tol = 1e-13 * (1.0 + np.abs(a) + np.abs(c))
         ok = (d > tol) & (e > tol)
         ok &= ~(((a > 0.0) | (c > 0.0)) & (s <= 0.0))
         ok &= np.isfinite(p1) & np.isfinite(p2) & np.isfinite(p3)
-    return (p1 if need_p1 else None), p2, p3, ok
+    return (p1 if need_p1 else None), p2, p3, ok, d
 
 
 def companion_care_ranges(

@@ -16,7 +16,7 @@ def single_rollout(env_id, seed, actions, max_steps):
     """The single env driven like one copy of a vector env (next-step autoreset)."""
     env = gym.make(env_id, max_episode_steps=max_steps)
     obs, info = env.reset(seed=seed)
-    O, R, TE, TR, X = [obs], [], [], [], [info["state"]]
+    O, R, TE, TR, X, Tm = [obs], [], [], [], [info["state"]], [info["t"]]
     done = False
     for a in actions:
         if done:
@@ -30,7 +30,8 @@ def single_rollout(env_id, seed, actions, max_steps):
         TE.append(te)
         TR.append(tr)
         X.append(info["state"])
-    return np.array(O), np.array(R), np.array(TE), np.array(TR), np.array(X)
+        Tm.append(info["t"])
+    return np.array(O), np.array(R), np.array(TE), np.array(TR), np.array(X), np.array(Tm)
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
@@ -42,23 +43,27 @@ def test_per_env_rng_matches_single_env_bit_for_bit(env_id):
     venv = gym.make_vec(env_id, num_envs=N, rng="per-env", max_episode_steps=horizon)
     assert isinstance(venv.unwrapped, SDREVectorEnv)
     obs, info = venv.reset(seed=11)
-    O, R, TE, TR, X = [obs], [], [], [], [info["state"]]
+    O, R, TE, TR, X, Tm = [obs], [], [], [], [info["state"]], [info["t"]]
     for a in actions:
         obs, r, te, tr, info = venv.step(a)
+        assert set(info) >= {"state", "action", "t", "left_safe_region", "non_finite_state"}
+        np.testing.assert_array_equal(info["left_safe_region"], te)  # no non-finite state here
         O.append(obs)
         R.append(r)
         TE.append(te)
         TR.append(tr)
         X.append(info["state"])
-    O, R, TE, TR, X = map(np.array, (O, R, TE, TR, X))
+        Tm.append(info["t"])
+    O, R, TE, TR, X, Tm = map(np.array, (O, R, TE, TR, X, Tm))
     assert TR.any()  # the horizon was reached and autoreset exercised
     for i in range(N):
-        o, r, te, tr, x = single_rollout(env_id, 11 + i, actions[:, i], horizon)
+        o, r, te, tr, x, tm = single_rollout(env_id, 11 + i, actions[:, i], horizon)
         np.testing.assert_array_equal(O[:, i], o)
         np.testing.assert_array_equal(R[:, i], r)
         np.testing.assert_array_equal(TE[:, i], te)
         np.testing.assert_array_equal(TR[:, i], tr)
         np.testing.assert_array_equal(X[:, i], x)
+        np.testing.assert_allclose(Tm[:, i], tm, rtol=1e-12, atol=1e-12)  # steps * dt vs a running sum
     if "VanDerPol" in env_id:
         assert TE.any()  # termination and its autoreset were exercised too
 

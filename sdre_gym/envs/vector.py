@@ -293,7 +293,8 @@ class SDREVectorEnv(VectorEnv):
             steps[done] = 0
         self._X = X_new
         self._prev_done = terminated | truncated
-        info = {"state": X_new.T.copy(), "action": u, "t": steps * self.dt,
+        # "state" (N, n): the transpose of a contiguous copy (a strided copy costs several times more)
+        info = {"state": X_new.copy().T, "action": u, "t": steps * self.dt,
                 "left_safe_region": left, "non_finite_state": ~finite}
         return y, reward, terminated, truncated, info  # y is fresh and the env keeps no reference
 

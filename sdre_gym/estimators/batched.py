@@ -198,10 +198,11 @@ class BatchedEstimator(ABC):
 
     @property
     def mean(self) -> np.ndarray:
-        """Current estimates ``(N, n)`` (a copy)."""
+        """Current estimates ``(N, n)`` (a copy; Fortran-ordered: the transpose of a contiguous
+        ``(n, N)`` copy of the column layout, which costs a fraction of a strided copy)."""
         if self._X is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._X.T.copy()
+        return self._X.copy().T
 
     @property
     def cov(self) -> np.ndarray:
@@ -435,6 +436,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         W = self.process_cov
         self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1]))
         self._r = float(self.meas_intensity[0, 0])
+        self._inv_r = 1.0 / self._r
         self._xt0, self._xt1 = float(model.x_target[0]), float(model.x_target[1])
         self._G: np.ndarray | None = None  # last valid gains (5, N): l1, l2, s11, s12, s22
 
@@ -469,13 +471,15 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             h11 = c * c * w11 - 2.0 * c * w12 + w22
             h12 = w12 - c * w11
         s = g * g / r
-        p1, p2, p3, ok = _companion_care_batch(a, c, s, h11, h12, w11, a_range, c_range)
+        _, p2, p3, ok, d = _companion_care_batch(a, c, s, h11, h12, w11, a_range, c_range, need_p1=False)
         s12 = p2 + c * p3
-        s22 = p1 + 2.0 * c * p2 + c * c * p3
-        if self._g_one:
-            G = (p3 / r, s12 / r, p3, s12, s22)
+        s22 = (d + c * c) * p3 + c * p2 - h12  # p1 + 2 c p2 + c^2 p3, p1 = d p3 - c p2 - h12
+        if self._g_one:  # x * (1.0 * (1 / r)) is x * (1 / r)
+            gr = self._inv_r
+            G = (p3 * gr, s12 * gr, p3, s12, s22)
         else:
-            G = (p3 * g / r, s12 * g / r, p3, s12, s22)
+            gr = g * self._inv_r
+            G = (p3 * gr, s12 * gr, p3, s12, s22)
         rho_peak = None
         fs, fg, f11, f12 = _scalar(s), _scalar(g), _scalar(h11), _scalar(h12)
         if observable is None and ok is None and None not in (fs, fg, f11, f12) and c_range[0] == c_range[1]:
@@ -638,8 +642,8 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
     def _cov(self) -> np.ndarray:
         if self._loop is not None:
             return self._loop._cov()
-        G = self._G
-        return np.stack((G[2], G[3], G[3], G[4]), axis=-1).reshape(self.num_envs, 2, 2)
+        G = self._G  # (N, 2, 2) as a transposed view of one contiguous (4, N) copy: no strided writes
+        return np.array((G[2], G[3], G[3], G[4])).T.reshape(self.num_envs, 2, 2)
 
     @property
     def gain(self) -> np.ndarray:
@@ -698,6 +702,7 @@ class BatchedExtendedKalmanFilter(BatchedEstimator):
         W = self.process_cov
         self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1]))
         self._r = float(self.meas_intensity[0, 0])
+        self._inv_r = 1.0 / self._r
         self._fcol = scalar_twin(model, "f_columns", "f") if self.n_action == 1 else None
         self._hcol = scalar_twin(model, "h_columns", "h")
         self._P3: np.ndarray | None = None  # (3, N): p11, p12, p22

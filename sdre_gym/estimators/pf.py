@@ -324,11 +324,17 @@ class ParticleFilter(Estimator):
             raise ValueError(f"integrator must be one of {INTEGRATORS} or None, got {integrator!r}")
         self.integrator = integrator
         self._col_step = heun_columns if integrator == "heun" else SDCModel._rk4_columns
+        k = model.substeps
+        self._k = k
+        self._hh, self._h2 = np.array(model.dt / k), np.array(0.5 * (model.dt / k))  # Heun's h, h/2 (0-d)
         Qd = self.process_cov * self.dt**2
         off_diag = Qd - np.diag(np.diag(Qd))
         # diagonal noise: scale standard normals per state (cheaper than a matrix product)
         noise_std = self.dt * np.sqrt(np.diag(self.process_cov))
         self._noise_col = noise_std[:, None] if not off_diag.any() else None  # (n, 1)
+        # isotropic diagonal noise: one 0-d factor (a broadcast (n, 1) product costs twice as much)
+        iso = self._noise_col is not None and bool((noise_std == noise_std[0]).all())
+        self._noise_iso = np.array(noise_std[0]) if iso else None
         self._noise_factor = psd_sqrt(Qd)
         self._R_inv_factor = np.linalg.inv(np.linalg.cholesky(self.meas_cov))
         # -1/2 R^-1 for a scalar measurement, 0-d (no per-call float conversion)
@@ -342,7 +348,7 @@ class ParticleFilter(Estimator):
         self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1 and not own_flow) else None
         self._hcol = scalar_twin(model, "h_columns", "h") if p == 1 else None
         self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
-        self._buf_a, self._buf_b = np.empty((n, P)), np.empty((n, P))
+        self._buf_a, self._buf_b, self._buf_t = np.empty((n, P)), np.empty((n, P)), np.empty((n, P))
         self._log_w: np.ndarray | None = None
         self._w: np.ndarray | None = None
 
@@ -390,20 +396,61 @@ class ParticleFilter(Estimator):
         # one copy of _step_batch in 1-D arrays and Python scalars: the same floating-point operations
         # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
         # allows (each costs ~0.4 us at 500 particles, about as much as its arithmetic)
-        diag = self.diagnostics
-        N = self.n_particles
         X = self._X2
         # draw into whichever of the two work buffers does not hold the particles (no allocation)
         Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
         self._scale_noise(Z)
-        if self._fcol is not None:
-            k = self.model.substeps
-            x0, x1 = self._col_step(self._fcol, X[0], X[1], u.item(0), self.model.dt / k, k)
+        if self._fcol is None:
+            Xn = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
+        elif self.integrator == "heun":
+            Xn = self._heun_into(X, u.item(0), Z, self._buf_t, Z)
+        else:
+            x0, x1 = self._col_step(self._fcol, X[0], X[1], u.item(0), self.model.dt / self._k, self._k)
             np.add(x0, Z[0], out=Z[0])
             np.add(x1, Z[1], out=Z[1])
-            X = Z
-        else:
-            X = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
+            Xn = Z
+        # the common case: finite particles (one cheap test) and an informative measurement; anything
+        # else takes the general path
+        if not math.isfinite(Xn.sum()):
+            return self._update_general(Xn, y)
+        log_w, w = self._log_w, self._w
+        if y is not None:
+            if self._hcol is not None:
+                r = y.item(0) - self._hcol(Xn[0], Xn[1])
+                candidate = log_w + (r * r) * self._ll_scale
+            else:
+                candidate = log_w + self._log_likelihood(Xn[None], y[None])[0]
+            c_max = candidate.max()
+            # log_w <= 0, so c_max >= the threshold implies max(ll) >= it (NaN fails: general path)
+            if not c_max >= self.min_log_likelihood:
+                return self._update_general(Xn, y)
+            log_w = candidate - c_max  # shifted to a maximum of 0: nothing can underflow to all-zero
+            w = np.exp(log_w)
+            w /= w.sum()
+        self._commit(Xn, log_w, w, Xn @ w, log_w is not self._log_w, 0)
+
+    def _commit(self, X: np.ndarray, log_w: np.ndarray, w: np.ndarray, mean: np.ndarray, changed: bool,
+                n_bad: int) -> None:
+        """Estimation from the weighted particles (before resampling), then resampling if due."""
+        d = X - mean[:, None]
+        self._x, self._P = mean, (d * w) @ d.T
+        N = self.n_particles
+        ess_f = 1.0 / float(w @ w)
+        diag = self.diagnostics
+        diag["ess"] = ess_f
+        if changed and (n_bad or self.resample_threshold >= 1.0 or ess_f < self.resample_threshold * N):
+            X = X[:, systematic_resample_indices(w, self._rng.random())]
+            if self._bandwidth:
+                X += self._jitter_factor(self._P) @ self._rng.standard_normal((self.n_state, N))
+            log_w, w = self._uniform_log_w, self._uniform_w
+            diag["resampling_steps"] += 1
+        self._X2, self._log_w, self._w = X, log_w, w
+
+    def _update_general(self, X: np.ndarray, y: np.ndarray | None) -> None:
+        """The weighting of the propagated particles ``X (n, N)`` with every case handled: non-finite
+        particles (weight 0), NaN likelihoods, degenerate measurements (the correction skipped)."""
+        diag = self.diagnostics
+        N = self.n_particles
         prior_log_w = log_w = self._log_w
         bad = None
         n_bad = 0
@@ -445,25 +492,37 @@ class ParticleFilter(Estimator):
             log_w = log_w - (log_w.max() if mx is None else mx)
             w = np.exp(log_w)
             w /= w.sum()
-        mean = X @ w
-        d = X - mean[:, None]
-        self._x, self._P = mean, (d * w) @ d.T
-        ess_f = 1.0 / float(w @ w)
-        diag["ess"] = ess_f
-        if log_w is not prior_log_w and (
-            n_bad or self.resample_threshold >= 1.0 or ess_f < self.resample_threshold * N
-        ):
-            X = X[:, systematic_resample_indices(w, self._rng.random())]
-            if self._bandwidth:
-                X += self._jitter_factor(self._P) @ self._rng.standard_normal((self.n_state, N))
-            log_w, w = self._uniform_log_w, self._uniform_w
-            diag["resampling_steps"] += 1
-        self._X2, self._log_w, self._w = X, log_w, w
+        self._commit(X, log_w, w, X @ w, log_w is not prior_log_w, n_bad)
+
+    def _heun_into(self, X: np.ndarray, u0: Any, Z: np.ndarray, T: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out = Heun(X) + Z`` on columns ``X (..., 2, N)`` (``T``: scratch of that shape; ``out`` may be
+        ``Z`` or ``X``). The operations of :func:`heun_columns` followed by ``+ Z``, with the last
+        sub-step's update done on both rows at once: the same values, bit for bit."""
+        f2, hh, h2 = self._fcol, self._hh, self._h2
+        x0, x1 = X[..., 0, :], X[..., 1, :]
+        for _ in range(self._k - 1):
+            a0, a1 = f2(x0, x1, u0)
+            b0, b1 = f2(x0 + hh * a0, x1 + hh * a1, u0)
+            x0 = x0 + h2 * (a0 + b0)
+            x1 = x1 + h2 * (a1 + b1)
+        a0, a1 = f2(x0, x1, u0)
+        b0, b1 = f2(x0 + hh * a0, x1 + hh * a1, u0)
+        np.add(a0, b0, out=T[..., 0, :])
+        np.add(a1, b1, out=T[..., 1, :])
+        T *= h2
+        if self._k == 1:
+            T += X
+        else:
+            T[..., 0, :] += x0
+            T[..., 1, :] += x1
+        return np.add(T, Z, out=out)
 
     # ------------------------------------------------------------ the batch kernel
     def _scale_noise(self, Z: np.ndarray) -> None:
         """Standard normals ``Z (..., n, N)`` -> per-step process increments ``dt w``, in place."""
-        if self._noise_col is not None:
+        if self._noise_iso is not None:
+            Z *= self._noise_iso
+        elif self._noise_col is not None:
             Z *= self._noise_col
         elif Z.shape[-2] == 2:
             F = self._noise_factor

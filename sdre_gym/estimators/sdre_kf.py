@@ -30,7 +30,7 @@ from sdre_gym._validation import check_positive
 from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.models.base import SDCModel, companion_functions, scalar_twin
-from sdre_gym.riccati import RiccatiError, companion_care_scalar, is_observable, kalman_gain
+from sdre_gym.riccati import RiccatiError, _companion_care_scalar, is_observable, kalman_gain
 
 __all__ = [
     "SDREKalmanFilter",
@@ -88,11 +88,13 @@ def companion_filter_gain(
     """
     h11 = c * c * w11 - 2.0 * c * w12 + w22
     h12 = w12 - c * w11
-    p1, p2, p3 = companion_care_scalar(a, c, g * g / r, h11, h12, w11)
+    d, _, p2, p3 = _companion_care_scalar(a, c, g * g / r, h11, h12, w11)
     s11 = p3
     s12 = p2 + c * p3
-    s22 = p1 + 2.0 * c * p2 + c * c * p3
-    return s11 * g / r, s12 * g / r, s11, s12, s22
+    # S = T' P T: s22 = p1 + 2 c p2 + c^2 p3 with p1 = d p3 - c p2 - h12, i.e. (d + c^2) p3 + c p2 - h12
+    s22 = (d + c * c) * p3 + c * p2 - h12
+    gr = g * (1.0 / r)
+    return s11 * gr, s12 * gr, s11, s12, s22
 
 
 def predict_rate(A: np.ndarray, e: np.ndarray, Bu: np.ndarray) -> np.ndarray:
