@@ -160,6 +160,7 @@ class SDREAgent(_ModelPolicy):
             self._x1 = float(model.x_target[1])
             self._lo = float(self.action_low[0])
             self._hi = float(self.action_high[0])
+            self._lo0, self._hi0 = np.array(self._lo), np.array(self._hi)  # 0-d: no per-call conversion
 
     def gain(self, x: np.ndarray) -> np.ndarray:
         """SDRE gain ``K(x)``: ``(m, n)`` for one state, ``(N, m, n)`` for a batch."""
@@ -227,7 +228,7 @@ class SDREAgent(_ModelPolicy):
         q11, q12, q22 = self._q
         _, p2, p3, ok, _ = _companion_care_batch(a, c, b * b / r, q11, q12, q22, need_p1=False)
         e0 = X[0] - self._x0
-        e1 = X[1] - self._x1
+        e1 = X[1] - self._x1 if self._x1 != 0.0 else X[1]  # x - 0.0 is x
         if ok is None:
             u = -(b / r) * (p2 * e0 + p3 * e1)
         else:  # some solves failed: their entries are replaced below
@@ -237,8 +238,9 @@ class SDREAgent(_ModelPolicy):
             bad = ~ok
             self.diagnostics["fallback_steps"] += int(bad.sum())
             u[bad] = -(self._kt0 * e0[bad] + self._kt1 * e1[bad])
-        if self.clip:
-            u = np.minimum(np.maximum(u, self._lo), self._hi)
+        if self.clip:  # in place: u is a fresh array
+            np.maximum(u, self._lo0, out=u)
+            np.minimum(u, self._hi0, out=u)
         return u.reshape(-1, 1)
 
     def action(self, x: np.ndarray) -> np.ndarray:

@@ -389,6 +389,36 @@ def test_heun_propagation_is_second_order_and_the_same_on_rows_and_columns(model
     assert np.abs(heun_flow(model, x, u) - model.flow(x, u)).max() < 3e-5
 
 
+def test_pendulum_heun_twin_is_heun_and_trusted_only_with_its_f() -> None:
+    from sdre_gym.models.base import scalar_twin
+
+    model = PendulumModel()
+    rng = np.random.default_rng(9)
+    x0 = np.pi + rng.uniform(-3.0, 3.0, 400)
+    x1 = rng.uniform(-20.0, 20.0, 400)
+    u0 = rng.uniform(-5.0, 5.0, 400)
+    for h, k in ((0.01, 1), (0.0025, 4), (0.05, 1)):
+        ref = heun_columns(model.f_columns, x0, x1, u0, h, k)
+        twin = model.heun_columns(x0, x1, u0, h, k)
+        for r, t in zip(ref, twin, strict=True):
+            np.testing.assert_allclose(t, r, rtol=0, atol=1e-13 * (1.0 + np.abs(r).max()))
+        assert not np.array_equal(twin[1], ref[1])  # a different arithmetic: rounding differs somewhere
+    # scalar u (the single filter) and a column of u (the batched one) agree entrywise
+    one = model.heun_columns(x0[:5], x1[:5], 0.7, 0.01, 1)
+    many = model.heun_columns(np.tile(x0[:5], (3, 1)), np.tile(x1[:5], (3, 1)), np.full((3, 1), 0.7), 0.01, 1)
+    np.testing.assert_array_equal(many[0][1], one[0])
+    np.testing.assert_array_equal(many[1][2], one[1])
+
+    class OtherDrift(PendulumModel):  # a new f makes the twin stale: not trusted, the generic Heun runs
+        def f(self, x, u):
+            return 2.0 * super().f(x, u)
+
+    assert scalar_twin(OtherDrift(), "heun_columns", "f", "f_columns") is None
+    assert ParticleFilter(OtherDrift())._heun_twin is None
+    assert ParticleFilter(PendulumModel())._heun_twin is not None
+    assert ParticleFilter(PendulumModel(), integrator="rk4")._heun_twin is None
+
+
 def test_particle_filter_integrator_choice() -> None:
     class OwnFlow(PendulumModel):  # a model with its own discretisation keeps it by default
         def flow(self, x, u, dt=None, substeps=None):

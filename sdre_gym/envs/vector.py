@@ -144,6 +144,10 @@ class SDREVectorEnv(VectorEnv):
         self._bounds_finite = tpl._bounds_finite
         self._olo, self._ohi = tpl._obs_box
         self._neg_dt = -self.dt
+        # 0-d twins of the column step's constants (the same values; cheaper as array operands)
+        self._q4_0d = tuple(np.array(v) for v in self._q4)
+        self._w4_0d = tuple(np.array(v) for v in self._w4)
+        self._r00_0d, self._v00_0d, self._neg_dt_0d = np.array(self._r00), np.array(self._v00), np.array(self._neg_dt)
 
         N = self.num_envs
         self._X = np.ascontiguousarray(np.tile(self.initial_state, (N, 1)).T)  # (n, N) columns
@@ -307,24 +311,24 @@ class SDREVectorEnv(VectorEnv):
         X0, X1 = self._X[0], self._X[1]
         xt0, xt1 = self._xt
         e0 = X0 - xt0
-        e1 = X1 - xt1
-        q0, q1, q2, q3 = self._q4
-        if q1 == 0.0 and q2 == 0.0:  # the same values: the off-diagonal terms are exact zeros
+        e1 = X1 - xt1 if xt1 != 0.0 else X1  # x - 0.0 is x
+        q0, q1, q2, q3 = self._q4_0d  # 0-d: the same values without numpy's per-call float conversion
+        if self._q4[1] == 0.0 and self._q4[2] == 0.0:  # the same values: the off-diagonal terms are exact zeros
             state_cost = e0 * (q0 * e0) + e1 * (q3 * e1)
         else:
             state_cost = e0 * (q0 * e0 + q1 * e1) + e1 * (q2 * e0 + q3 * e1)
-        reward = (state_cost + self._r00 * ua * ua) * self._neg_dt  # -(...) dt, exactly
+        reward = (state_cost + self._r00_0d * ua * ua) * self._neg_dt_0d  # -(...) dt, exactly
 
         xi = self._normals()
         z0, z1 = xi[:, 0], xi[:, 1]
         f0, f1 = SDCModel._rk4_columns(self._fcol, X0, X1, ua, self._rk4_h, self._rk4_k)
-        w00, w01, w10, w11 = self._w4
+        w00, w01, w10, w11 = self._w4_0d
         X_new = np.empty((2, N))
         # factor entries that are exactly 0 are skipped: x + 0 * z is x in value
         np.add(f0, _noise(w00, z0, w01, z1), out=X_new[0])
         np.add(f1, _noise(w10, z0, w11, z1), out=X_new[1])
         n0, n1 = X_new[0], X_new[1]
-        y0 = self._hcol(n0, n1) + self._v00 * xi[:, 2]
+        y0 = self._hcol(n0, n1) + self._v00_0d * xi[:, 2]
         lo0, lo1, hi0, hi1 = self._box
         # two reductions decide the common case (NaN fails them too); the masks only otherwise
         if self._bounds_finite:
@@ -395,8 +399,9 @@ class SDREVectorEnv(VectorEnv):
         self._tpl.close()
 
 
-def _noise(a: float, za: np.ndarray, b: float, zb: np.ndarray) -> np.ndarray | float:
-    """``a za + b zb`` (the single env's order), skipping a term whose factor is exactly 0."""
+def _noise(a: Any, za: np.ndarray, b: Any, zb: np.ndarray) -> np.ndarray | float:
+    """``a za + b zb`` (the single env's order), skipping a term whose factor is exactly 0
+    (``a``, ``b``: floats or 0-d arrays)."""
     if b == 0.0:
         return a * za if a != 0.0 else 0.0
     if a == 0.0:

@@ -437,6 +437,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1]))
         self._r = float(self.meas_intensity[0, 0])
         self._inv_r = 1.0 / self._r
+        self._dt0 = np.array(self.dt)
         self._xt0, self._xt1 = float(model.x_target[0]), float(model.x_target[1])
         self._G: np.ndarray | None = None  # last valid gains (5, N): l1, l2, s11, s12, s22
 
@@ -592,7 +593,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             l1, l2 = G[0], G[1]
             x0, x1 = Xc[0], Xc[1]
             e0 = x0 - xt0
-            e1 = x1 - xt1
+            e1 = x1 - xt1 if xt1 != 0.0 else x1  # x - 0.0 is x
             innov = (y0 if cur is None else y0[cur]) - self._h(Xc)
             # eq. (15), line 1: A row 0 = [0, 1], B row 0 = 0
             d1 = a * e0 + c * e1 + b * (u0 if cur is None else u0[cur])
@@ -615,8 +616,9 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
                 else:
                     h = next_step_batch(t_left, dt, rho, self.max_step, self.max_substeps)
             if cur is None:
-                X[0] += h * d0  # x0, x1 are these rows; nothing reads them below
-                X[1] += h * d1
+                hs = self._dt0 if h is t_left and t_left is dt else h  # 0-d dt: no per-call conversion
+                X[0] += hs * d0  # x0, x1 are these rows; nothing reads them below
+                X[1] += hs * d1
                 diag["substeps"] += 1
             else:
                 X[0, cur] = x0 + h * d0

@@ -17,6 +17,7 @@ the extra resampling noise.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -347,6 +348,9 @@ class ParticleFilter(Estimator):
         fcol = scalar_twin(model, "f_columns", "f")
         self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1 and not own_flow) else None
         self._hcol = scalar_twin(model, "h_columns", "h") if p == 1 else None
+        # the model's own column form of Heun's method, where it has a trusted one (the pendulum)
+        twin = scalar_twin(model, "heun_columns", "f", "f_columns")
+        self._heun_twin = twin if (self._fcol is not None and integrator == "heun") else None
         self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
         self._buf_a, self._buf_b, self._buf_t = np.empty((n, P)), np.empty((n, P)), np.empty((n, P))
         self._log_w: np.ndarray | None = None
@@ -402,10 +406,11 @@ class ParticleFilter(Estimator):
         self._scale_noise(Z)
         if self._fcol is None:
             Xn = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
-        elif self.integrator == "heun":
+        elif self._heun_twin is None and self.integrator == "heun":
             Xn = self._heun_into(X, u.item(0), Z, self._buf_t, Z)
         else:
-            x0, x1 = self._col_step(self._fcol, X[0], X[1], u.item(0), self.model.dt / self._k, self._k)
+            step = self._heun_twin or partial(self._col_step, self._fcol)
+            x0, x1 = step(X[0], X[1], u.item(0), self.model.dt / self._k, self._k)
             np.add(x0, Z[0], out=Z[0])
             np.add(x1, Z[1], out=Z[1])
             Xn = Z
@@ -591,7 +596,8 @@ class ParticleFilter(Estimator):
         if self._fcol is not None:
             model = self.model
             k = model.substeps
-            x0, x1 = self._col_step(self._fcol, X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
+            step = self._heun_twin or partial(self._col_step, self._fcol)
+            x0, x1 = step(X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
             np.add(x0, Z[:, 0], out=X[:, 0])
             np.add(x1, Z[:, 1], out=X[:, 1])
         else:

@@ -263,6 +263,13 @@ class SDCModel(ABC):
     f_columns: Any = None
     h_columns: Any = None
 
+    #: Optional column twin of Heun's method (the particle filter's default propagation,
+    #: :func:`~sdre_gym.estimators.pf.heun_columns`): ``heun_columns(x0, x1, u0, h, k) ->
+    #: (x0', x1')``, ``k`` steps of ``h`` seconds, elementwise on arrays of one shape.
+    #: Algebraically Heun's method on :meth:`f`, rearranged for fewer operations (so it
+    #: agrees with the generic form to rounding, not bit for bit).
+    heun_columns: Any = None
+
     @staticmethod
     def _rk4_scalar(f2: Any, x0: Any, x1: Any, u0: Any, h: float, k: int) -> tuple[Any, Any]:
         """RK4 of a 2-state drift ``f2(x0, x1, u0)``; plain floats, or arrays with a column twin.

@@ -105,6 +105,7 @@ class PendulumModel(SDCModel):
         self._k_m = self.k / self.m
         self._b = 1.0 / (self.m * self.l**2)
         self._ngl0, self._km0, self._b0 = np.array(-self._g_l), np.array(self._k_m), np.array(self._b)
+        self._heun_consts: dict[float, tuple[np.ndarray, ...]] = {}
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -123,6 +124,34 @@ class PendulumModel(SDCModel):
         """:meth:`f` on columns (arrays of one shape), the same operations elementwise."""
         # 0-d array constants: the values of -g/l, k/m, b as in f, without numpy's per-call float conversion
         return x1, self._ngl0 * np.sin(x0) - self._km0 * x1 + self._b0 * u0
+
+    def heun_columns(self, x0: np.ndarray, x1: np.ndarray, u0: Any, h: float, k: int) -> tuple[Any, Any]:
+        """Heun's method on :meth:`f` over ``k`` steps of ``h`` s, on columns: 15 operations a step, not 20.
+
+        With ``a1 = -(g/l) sin(x0) - (k/m) x1 + b u`` and the predictor ``y = x + h f(x)``
+        (``y0 = x0 + h x1``), Heun's ``x + h/2 (f(x) + f(y))`` is, exactly in real arithmetic::
+
+            x0' = y0 + h^2/2 a1
+            x1' = x1 + h (1 - (k/m) h / 2) a1 - (g/l) h/2 (sin(y0) - sin(x0))
+
+        ``sin(y0) - sin(x0)`` loses no more than the generic form's ``-(g/l) sin(y0)``
+        (both carry an absolute error of a few ulps of 1); the two agree to ~1e-16.
+        """
+        consts = self._heun_consts.get(h)
+        if consts is None:  # 0-d constants per step size (numpy converts a float operand on every call)
+            consts = self._heun_consts[h] = (
+                np.array(h), np.array(0.5 * h * h), np.array(h * (1.0 - 0.5 * self._k_m * h)),
+                np.array(0.5 * h * -self._g_l),
+            )
+        hh, g2, al, be = consts
+        bu = self._b0 * u0
+        for _ in range(k):
+            s1 = np.sin(x0)
+            a1 = self._ngl0 * s1 - self._km0 * x1 + bu
+            y0 = x0 + hh * x1
+            x1 = x1 + al * a1 + be * (np.sin(y0) - s1)
+            x0 = y0 + g2 * a1
+        return x0, x1
 
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., :1].copy()
