@@ -55,6 +55,7 @@ __all__ = [
     "companion_care",
     "companion_care_scalar",
     "companion_care_batch",
+    "companion_care_ranges",
 ]
 
 _EPS = np.finfo(np.float64).eps

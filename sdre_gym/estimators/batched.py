@@ -385,7 +385,10 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
     (eq. 15, lines 2-3; :func:`~sdre_gym.riccati.companion_care_batch`, a batched
     Riccati solve with a per-copy failure mask) and the Euler step of eq. (15),
     line 1. Adaptive sub-steps run per copy: a sub-step pass covers only the
-    copies with time left in the interval. Where a copy's ARE fails or its pair
+    copies with time left in the interval. Where the ARE's coefficients other
+    than ``a`` are numbers (the pendulum), the solve's tests and the sub-step
+    rate bound ``rho`` are settled from the range of ``a`` over the batch
+    (:func:`~sdre_gym.riccati.companion_care_ranges`), without a pass over it. Where a copy's ARE fails or its pair
     is unobservable it holds its own last valid gain, exactly as the single
     filter (``held_gain_steps``, ``held_gain_substeps``, ``riccati_failures``,
     ``unobservable_substeps`` per copy; ``reset_gain_at_target`` 0/1 per copy).

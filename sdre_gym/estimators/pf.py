@@ -178,17 +178,21 @@ class ParticleFilter(Estimator):
 
     **Layout and speed.** The particles are kept as contiguous columns ``(n, N)``;
     for 2-state, 1-input models with a column twin (``f_columns``: both paper
-    systems) the propagation runs on the columns directly. Per step the filter
+    systems) the propagation runs on the columns directly, through the model's
+    own ``heun_columns`` where it has a trusted one (the pendulum: Heun's method
+    rearranged to 15 array operations a step instead of 20). Per step the filter
     draws ``standard_normal((n, N))`` into a preallocated buffer and, when it
     resamples, one uniform. The step is the one-copy case of
     :meth:`_step_batch`, the kernel of
     :class:`~sdre_gym.estimators.batched.BatchedParticleFilter`: the same
     floating-point operations, so a batched copy equals this filter bit for bit.
-    With 500 particles an update takes about 45-52 us here (RK4: 60-64 us). Of
-    that, ~11-13 us are the 1000 normal draws and ~16 us the Heun step (2
-    ``sin`` of 500 and ~18 small array operations). The other ~20 small
-    operations cost ~0.4 us each: numpy's per-call cost, not the arithmetic,
-    dominates (``scripts/benchmark.py``).
+    The common step (finite particles, an informative measurement) is settled
+    with one reduction over the log-weights; anything else takes the general
+    path, which handles each case separately. With 500 particles an update
+    takes about 46-50 us here on the pendulum and 41-44 us on Van der Pol. Timed
+    inside the update loop, ~12 us are the 1000 normal draws and the other ~35
+    numpy calls cost about 1 us each (twice their cost when timed alone): the
+    per-call cost, not the arithmetic, dominates (``scripts/benchmark.py``).
 
     **Degenerate steps.** When every likelihood vanishes (all log-likelihoods
     ``-inf``) or the best particle is absurdly unlikely (max log-likelihood
