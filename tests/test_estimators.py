@@ -389,6 +389,19 @@ def test_heun_propagation_is_second_order_and_the_same_on_rows_and_columns(model
     assert np.abs(heun_flow(model, x, u) - model.flow(x, u)).max() < 3e-5
 
 
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_particle_filter_heun_kernel_is_heun_columns_plus_noise(substeps: int) -> None:
+    """The PF's fused Heun step (last sub-step on both rows at once) gives heun_columns' bits."""
+    model = VanDerPolModel(substeps=substeps)
+    pf = ParticleFilter(model, n_particles=64)
+    rng = np.random.default_rng(10)
+    X = rng.normal(0.0, 2.0, (2, 64))
+    Z = 1e-3 * rng.standard_normal((2, 64))
+    ref = np.stack(heun_columns(model.f_columns, X[0], X[1], 0.4, model.dt / substeps, substeps)) + Z
+    out = Z.copy()
+    np.testing.assert_array_equal(pf._heun_into(X, 0.4, out, np.empty((2, 64)), out), ref)
+
+
 def test_pendulum_heun_twin_is_heun_and_trusted_only_with_its_f() -> None:
     from sdre_gym.models.base import scalar_twin
 

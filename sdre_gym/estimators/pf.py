@@ -403,7 +403,7 @@ class ParticleFilter(Estimator):
     def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
         # one copy of _step_batch in 1-D arrays and Python scalars: the same floating-point operations
         # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
-        # allows (each costs ~0.4 us at 500 particles, about as much as its arithmetic)
+        # allows (each costs ~1 us at 500 particles inside the loop, more than its arithmetic)
         X = self._X2
         # draw into whichever of the two work buffers does not hold the particles (no allocation)
         Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
