@@ -402,34 +402,64 @@ def test_particle_filter_heun_kernel_is_heun_columns_plus_noise(substeps: int) -
     np.testing.assert_array_equal(pf._heun_into(X, 0.4, out, np.empty((2, 64)), out), ref)
 
 
-def test_pendulum_heun_twin_is_heun_and_trusted_only_with_its_f() -> None:
+@pytest.mark.parametrize("substeps", [1, 3])
+@pytest.mark.parametrize("model_cls", [PendulumModel, VanDerPolModel], ids=["pendulum", "vanderpol"])
+def test_heun_linear_feature_form_is_heun(model_cls: type, substeps: int) -> None:
+    """Both paper systems' Heun step is linear in (x0, x1) and two features: the PF's one-product
+    propagation equals heun_columns plus the noise, to rounding, and single and batched agree bit for bit."""
+    from sdre_gym.estimators.batched import BatchedParticleFilter
     from sdre_gym.models.base import scalar_twin
 
-    model = PendulumModel()
+    model = model_cls(substeps=substeps)
+    pf = ParticleFilter(model, n_particles=400)
+    assert pf._lin is not None
     rng = np.random.default_rng(9)
-    x0 = np.pi + rng.uniform(-3.0, 3.0, 400)
-    x1 = rng.uniform(-20.0, 20.0, 400)
-    u0 = rng.uniform(-5.0, 5.0, 400)
-    for h, k in ((0.01, 1), (0.0025, 4), (0.05, 1)):
-        ref = heun_columns(model.f_columns, x0, x1, u0, h, k)
-        twin = model.heun_columns(x0, x1, u0, h, k)
-        for r, t in zip(ref, twin, strict=True):
-            np.testing.assert_allclose(t, r, rtol=0, atol=1e-13 * (1.0 + np.abs(r).max()))
-        assert not np.array_equal(twin[1], ref[1])  # a different arithmetic: rounding differs somewhere
-    # scalar u (the single filter) and a column of u (the batched one) agree entrywise
-    one = model.heun_columns(x0[:5], x1[:5], 0.7, 0.01, 1)
-    many = model.heun_columns(np.tile(x0[:5], (3, 1)), np.tile(x1[:5], (3, 1)), np.full((3, 1), 0.7), 0.01, 1)
-    np.testing.assert_array_equal(many[0][1], one[0])
-    np.testing.assert_array_equal(many[1][2], one[1])
+    W = np.empty((7, 400))
+    W[0] = model.x_target[0] + rng.uniform(-3.0, 3.0, 400)
+    W[1] = rng.uniform(-8.0, 8.0, 400)
+    W[4] = 1.0
+    W[5:] = rng.standard_normal((2, 400))
+    X0 = W[:2].copy()
+    for u0 in (0.0, -3.7, 12.5):
+        h = model.dt / substeps
+        ref = np.stack(heun_columns(model.f_columns, X0[0], X0[1], u0, h, substeps))
+        ref += np.diag(pf._P1[:, 5:])[:, None] * W[5:]
+        Wk = W.copy()
+        P = pf._P1.copy()
+        P[:, :5] = pf._lin[3] * u0 + pf._lin[2]
+        out = pf._heun_linear(Wk, Wk[0], Wk[1], Wk[2:4], u0, P, np.empty((2, 400)))
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * (1.0 + np.abs(ref).max()))
+    # the batched kernel takes the same path and gives each copy the single filter's bits
+    seeds = [np.random.SeedSequence(40 + i) for i in range(3)]
+    batched = BatchedParticleFilter(model, 3, n_particles=100)
+    singles = [ParticleFilter(model, n_particles=100) for _ in range(3)]
+    prior = (np.asarray(model.x_target) + 0.1, 0.01 * np.eye(2))
+    batched.reset(*prior, seed=seeds)
+    for f, sd in zip(singles, seeds, strict=True):
+        f.reset(*prior, seed=sd)
+    for _ in range(40):
+        u = rng.uniform(-2.0, 2.0, (3, 1))
+        y = model.x_target[0] + 0.1 * rng.standard_normal((3, 1))
+        mean = batched.update(u, y)
+        np.testing.assert_array_equal(mean, [f.update(u[i], y[i]) for i, f in enumerate(singles)])
 
-    class OtherDrift(PendulumModel):  # a new f makes the twin stale: not trusted, the generic Heun runs
+    class OtherDrift(model_cls):  # a new f makes the feature form stale: not trusted, generic Heun
         def f(self, x, u):
             return 2.0 * super().f(x, u)
 
-    assert scalar_twin(OtherDrift(), "heun_columns", "f", "f_columns") is None
-    assert ParticleFilter(OtherDrift())._heun_twin is None
-    assert ParticleFilter(PendulumModel())._heun_twin is not None
-    assert ParticleFilter(PendulumModel(), integrator="rk4")._heun_twin is None
+    # a copy or a pickle round trip keeps stepping exactly as the original (its work views are rebuilt)
+    import pickle
+
+    original = singles[0]
+    for make in (copy.deepcopy, lambda f: pickle.loads(pickle.dumps(f))):
+        clone = make(original)
+        for _ in range(5):
+            u, y = rng.uniform(-2.0, 2.0, 1), model.x_target[0] + 0.1 * rng.standard_normal(1)
+            np.testing.assert_array_equal(clone.update(u, y), original.update(u, y))
+
+    assert scalar_twin(OtherDrift(), "heun_features", "f", "f_columns") is None
+    assert ParticleFilter(OtherDrift())._lin is None
+    assert ParticleFilter(model_cls(), integrator="rk4")._lin is None
 
 
 def test_particle_filter_integrator_choice() -> None:

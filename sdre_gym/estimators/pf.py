@@ -17,7 +17,6 @@ the extra resampling noise.
 from __future__ import annotations
 
 import math
-from functools import partial
 from typing import Any
 
 import numpy as np
@@ -332,6 +331,7 @@ class ParticleFilter(Estimator):
         k = model.substeps
         self._k = k
         self._hh, self._h2 = np.array(model.dt / k), np.array(0.5 * (model.dt / k))  # Heun's h, h/2 (0-d)
+        self._h_sub = model.dt / k
         Qd = self.process_cov * self.dt**2
         off_diag = Qd - np.diag(np.diag(Qd))
         # diagonal noise: scale standard normals per state (cheaper than a matrix product)
@@ -352,13 +352,45 @@ class ParticleFilter(Estimator):
         fcol = scalar_twin(model, "f_columns", "f")
         self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1 and not own_flow) else None
         self._hcol = scalar_twin(model, "h_columns", "h") if p == 1 else None
-        # the model's own column form of Heun's method, where it has a trusted one (the pendulum)
-        twin = scalar_twin(model, "heun_columns", "f", "f_columns")
-        self._heun_twin = twin if (self._fcol is not None and integrator == "heun") else None
+        # Heun's step as one matrix product where the model has its linear-feature form (both paper
+        # systems): work rows [x0, x1, features, 1, z0, z1] -> P @ rows = the new particles with their noise
+        feats = scalar_twin(model, "heun_features", "f", "f_columns")
+        mat = scalar_twin(model, "heun_matrix", "f", "f_columns")
+        self._lin = None
+        if feats is not None and mat is not None and self._fcol is not None and integrator == "heun":
+            nf = int(model.heun_n_features)
+            A0, A1 = (np.ascontiguousarray(a, dtype=np.float64) for a in mat(model.dt / k))
+            self._lin = (feats, nf, A0, A1)
+            rows = 5 + nf
+            self._P1 = np.zeros((2, rows))  # the single filter's [A0 + u A1 | noise factor]
+            self._P1[:, :3 + nf] = A0
+            self._P1[:, 3 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
+            # the entries that depend on u, as Python floats (the batch's A1 u + A0 entrywise)
+            self._P1_u = [(int(i), int(j), float(A0[i, j]), float(A1[i, j])) for i, j in np.argwhere(A1 != 0.0)]
+            self._W_a, self._W_b = np.empty((rows, P)), np.empty((rows, P))
+            self._W_a[2 + nf] = self._W_b[2 + nf] = 1.0
+            self._make_views()
         self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
         self._buf_a, self._buf_b, self._buf_t = np.empty((n, P)), np.empty((n, P)), np.empty((n, P))
         self._log_w: np.ndarray | None = None
         self._w: np.ndarray | None = None
+
+    def _make_views(self) -> None:
+        """The views the single filter's step writes through (rebuilt after a copy or unpickling,
+        which turn views into arrays of their own)."""
+        nf = self._lin[1]
+        self._Wv_a, self._Wv_b = ((W[0], W[1], W[2:2 + nf], W[3 + nf:]) for W in (self._W_a, self._W_b))
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        for key in ("_Wv_a", "_Wv_b"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self._lin is not None:
+            self._make_views()
 
     def _jitter_factor(self, cov: np.ndarray) -> np.ndarray:
         """``h G`` with ``G G' = cov`` (the weighted covariance before resampling) and ``h`` the bandwidth."""
@@ -405,19 +437,34 @@ class ParticleFilter(Estimator):
         # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
         # allows (each costs ~1 us at 500 particles inside the loop, more than its arithmetic)
         X = self._X2
-        # draw into whichever of the two work buffers does not hold the particles (no allocation)
-        Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
-        self._scale_noise(Z)
-        if self._fcol is None:
-            Xn = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
-        elif self._heun_twin is None and self.integrator == "heun":
-            Xn = self._heun_into(X, u.item(0), Z, self._buf_t, Z)
+        if self._lin is not None:  # the particles are rows 0-1 of one of two work arrays
+            base = X.base
+            if base is self._W_a or base is self._W_b:
+                Win = base
+            else:  # fresh particles (reset, resampling)
+                Win = self._W_a
+                np.copyto(Win[:2], X)
+            Wout = self._W_b if Win is self._W_a else self._W_a
+            x0, x1, feat, noise = self._Wv_a if Win is self._W_a else self._Wv_b
+            self._rng.standard_normal(out=noise)
+            u0 = u.item(0)
+            P1 = self._P1
+            for i, j, a0, a1 in self._P1_u:
+                P1[i, j] = a1 * u0 + a0
+            Xn = self._heun_linear(Win, x0, x1, feat, u0, P1, Wout[:2])
         else:
-            step = self._heun_twin or partial(self._col_step, self._fcol)
-            x0, x1 = step(X[0], X[1], u.item(0), self.model.dt / self._k, self._k)
-            np.add(x0, Z[0], out=Z[0])
-            np.add(x1, Z[1], out=Z[1])
-            Xn = Z
+            # draw into whichever of the two work buffers does not hold the particles (no allocation)
+            Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
+            self._scale_noise(Z)
+            if self._fcol is None:
+                Xn = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
+            elif self.integrator == "heun":
+                Xn = self._heun_into(X, u.item(0), Z, self._buf_t, Z)
+            else:
+                x0, x1 = self._col_step(self._fcol, X[0], X[1], u.item(0), self.model.dt / self._k, self._k)
+                np.add(x0, Z[0], out=Z[0])
+                np.add(x1, Z[1], out=Z[1])
+                Xn = Z
         # the common case: finite particles (one cheap test) and an informative measurement; anything
         # else takes the general path
         if not math.isfinite(Xn.sum()):
@@ -502,6 +549,25 @@ class ParticleFilter(Estimator):
             w = np.exp(log_w)
             w /= w.sum()
         self._commit(X, log_w, w, X @ w, log_w is not prior_log_w, n_bad)
+
+    def _heun_linear(self, W: np.ndarray, x0: np.ndarray, x1: np.ndarray, feat: np.ndarray, u0: Any,
+                     P: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Heun's step plus noise through the model's linear-feature form (``heun_features``, ``heun_matrix``).
+
+        :param W: work rows ``(..., 5 + nf, N)``: particles ``x0, x1`` (rows 0-1; ``x0``, ``x1`` are their
+            views), ones (row ``2 + nf``) and the standard normals (the last two rows) filled in; the
+            features go into ``feat`` (the view of rows ``2 .. 2 + nf``).
+        :param u0: the action: a float (one filter) or ``(E,)`` (the copies of a batch).
+        :param P: ``(..., 2, 5 + nf)``: ``A0 + u A1`` and the noise factor in its last two columns.
+        :param out: ``(..., 2, N)``, not overlapping ``W``: ``P @ W``, the propagated particles.
+        """
+        feats, nf = self._lin[0], self._lin[1]
+        h = self._h_sub
+        for _ in range(self._k - 1):  # the sub-steps before the last: no noise yet
+            feats(x0, x1, u0, h, feat)
+            W[..., :2, :] = np.matmul(np.ascontiguousarray(P[..., :, :3 + nf]), W[..., :3 + nf, :])
+        feats(x0, x1, u0, h, feat)
+        return np.matmul(P, W, out=out)
 
     def _heun_into(self, X: np.ndarray, u0: Any, Z: np.ndarray, T: np.ndarray, out: np.ndarray) -> np.ndarray:
         """``out = Heun(X) + Z`` on columns ``X (..., 2, N)`` (``T``: scratch of that shape; ``out`` may be
@@ -596,15 +662,26 @@ class ParticleFilter(Estimator):
         """
         E, n, N = X.shape
         # prediction, eq. (13): x_i^- = Phi_dt(x_i^+, u) + dt w_i
-        self._scale_noise(Z)
-        if self._fcol is not None:
+        if self._lin is not None:
+            _, nf, A0, A1 = self._lin
+            W = np.empty((E, 5 + nf, N))
+            W[:, :2] = X
+            W[:, 2 + nf] = 1.0
+            W[:, 3 + nf:] = Z
+            u0 = np.ascontiguousarray(u[:, 0])
+            Pb = np.empty((E, 2, 5 + nf))
+            Pb[:, :, :3 + nf] = A1 * u0[:, None, None] + A0  # the single filter's products and sums
+            Pb[:, :, 3 + nf:] = self._P1[:, 3 + nf:]
+            self._heun_linear(W, W[:, 0], W[:, 1], W[:, 2:2 + nf], u0, Pb, X)
+        elif self._fcol is not None:
+            self._scale_noise(Z)
             model = self.model
             k = model.substeps
-            step = self._heun_twin or partial(self._col_step, self._fcol)
-            x0, x1 = step(X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
+            x0, x1 = self._col_step(self._fcol, X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
             np.add(x0, Z[:, 0], out=X[:, 0])
             np.add(x1, Z[:, 1], out=X[:, 1])
         else:
+            self._scale_noise(Z)
             flowed = self._flow(X.transpose(0, 2, 1), u[:, None, :]) + Z.transpose(0, 2, 1)
             X[:] = flowed.transpose(0, 2, 1)
         changed = np.zeros(E, dtype=bool)

@@ -263,12 +263,18 @@ class SDCModel(ABC):
     f_columns: Any = None
     h_columns: Any = None
 
-    #: Optional column twin of Heun's method (the particle filter's default propagation,
-    #: :func:`~sdre_gym.estimators.pf.heun_columns`): ``heun_columns(x0, x1, u0, h, k) ->
-    #: (x0', x1')``, ``k`` steps of ``h`` seconds, elementwise on arrays of one shape.
-    #: Algebraically Heun's method on :meth:`f`, rearranged for fewer operations (so it
-    #: agrees with the generic form to rounding, not bit for bit).
-    heun_columns: Any = None
+    #: Optional *linear-feature form* of Heun's method (the particle filter's default
+    #: propagation) for 2-state, 1-input models: ``heun_features(x0, x1, u0, h, out)``
+    #: writes ``heun_n_features`` feature rows into ``out`` ``(..., heun_n_features, N)``
+    #: (``x0``, ``x1``: ``(..., N)``; ``u0`` a float, or ``(E,)`` for ``E`` copies with ``x0``
+    #: ``(E, N)``, with the same floating-point operations per entry), and
+    #: ``heun_matrix(h) -> (A0, A1)``, each ``(2, 3 + heun_n_features)``, such that one Heun
+    #: step of ``h`` seconds is ``[x0', x1'] = (A0 + u A1) [x0, x1, features, 1]``, exactly in
+    #: real arithmetic. The particle filter then moves all particles, with their process
+    #: noise, in one matrix product.
+    heun_features: Any = None
+    heun_matrix: Any = None
+    heun_n_features: int = 0
 
     @staticmethod
     def _rk4_scalar(f2: Any, x0: Any, x1: Any, u0: Any, h: float, k: int) -> tuple[Any, Any]:

@@ -105,7 +105,6 @@ class PendulumModel(SDCModel):
         self._k_m = self.k / self.m
         self._b = 1.0 / (self.m * self.l**2)
         self._ngl0, self._km0, self._b0 = np.array(-self._g_l), np.array(self._k_m), np.array(self._b)
-        self._heun_consts: dict[float, tuple[np.ndarray, ...]] = {}
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
@@ -125,33 +124,35 @@ class PendulumModel(SDCModel):
         # 0-d array constants: the values of -g/l, k/m, b as in f, without numpy's per-call float conversion
         return x1, self._ngl0 * np.sin(x0) - self._km0 * x1 + self._b0 * u0
 
-    def heun_columns(self, x0: np.ndarray, x1: np.ndarray, u0: Any, h: float, k: int) -> tuple[Any, Any]:
-        """Heun's method on :meth:`f` over ``k`` steps of ``h`` s, on columns: 15 operations a step, not 20.
+    heun_n_features = 2
 
-        With ``a1 = -(g/l) sin(x0) - (k/m) x1 + b u`` and the predictor ``y = x + h f(x)``
-        (``y0 = x0 + h x1``), Heun's ``x + h/2 (f(x) + f(y))`` is, exactly in real arithmetic::
+    def heun_features(self, x0: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
+        """``[F(x0), F(x0 + h x1)]`` into ``out (..., 2, N)``, ``F(x0) = -(g/l) sin(x0)``: the drift is
+        ``x1' = F(x0) - (k/m) x1 + b T``, so Heun's step is linear in ``x0, x1`` and these two (and ``T``).
+        ``F`` is :meth:`f_columns`' product; ``u0`` does not enter."""
+        f0, f1 = out[..., 0, :], out[..., 1, :]
+        np.sin(x0, out=f0)
+        np.multiply(f0, self._ngl0, out=f0)
+        np.multiply(x1, h, out=f1)
+        np.add(f1, x0, out=f1)
+        np.sin(f1, out=f1)
+        np.multiply(f1, self._ngl0, out=f1)
 
-            x0' = y0 + h^2/2 a1
-            x1' = x1 + h (1 - (k/m) h / 2) a1 - (g/l) h/2 (sin(y0) - sin(x0))
+    def heun_matrix(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + T A1) [x0, x1, F(x0), F(y0), 1]`` (see
+        :meth:`heun_features`). With ``c = -k/m``, ``a1 = F(x0) + c x1 + b T``, the predictor
+        ``y = x + h f(x)`` and ``b1 = F(y0) + c y1 + b T``::
 
-        ``sin(y0) - sin(x0)`` loses no more than the generic form's ``-(g/l) sin(y0)``
-        (both carry an absolute error of a few ulps of 1); the two agree to ~1e-16.
+            x0' = x0 + (h + h^2 c/2) x1 + h^2/2 F(x0)                       + h^2 b/2 T
+            x1' = (1 + h c + (h c)^2/2) x1 + h/2 (1 + h c) F(x0) + h/2 F(y0) + h b (1 + h c/2) T
         """
-        consts = self._heun_consts.get(h)
-        if consts is None:  # 0-d constants per step size (numpy converts a float operand on every call)
-            consts = self._heun_consts[h] = (
-                np.array(h), np.array(0.5 * h * h), np.array(h * (1.0 - 0.5 * self._k_m * h)),
-                np.array(0.5 * h * -self._g_l),
-            )
-        hh, g2, al, be = consts
-        bu = self._b0 * u0
-        for _ in range(k):
-            s1 = np.sin(x0)
-            a1 = self._ngl0 * s1 - self._km0 * x1 + bu
-            y0 = x0 + hh * x1
-            x1 = x1 + al * a1 + be * (np.sin(y0) - s1)
-            x0 = y0 + g2 * a1
-        return x0, x1
+        c, b = -self._k_m, self._b
+        hc = h * c
+        A0 = np.array([[1.0, h + 0.5 * h * hc, 0.5 * h * h, 0.0, 0.0],
+                       [0.0, 1.0 + hc + 0.5 * hc * hc, 0.5 * h * (1.0 + hc), 0.5 * h, 0.0]])
+        A1 = np.zeros((2, 5))
+        A1[:, 4] = 0.5 * h * h * b, h * b * (1.0 + 0.5 * hc)
+        return A0, A1
 
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(x, dtype=np.float64)[..., :1].copy()
