@@ -879,6 +879,8 @@ class BatchedParticleFilter(BatchedEstimator):
         self._log_w: np.ndarray | None = None  # (N, P)
         self._w: np.ndarray | None = None  # (N, P)
         self._covs: np.ndarray | None = None  # (N, n, n)
+        self._y0: np.ndarray | None = None  # (N, P): Heun's predictor row, with the linear-feature propagation
+        self._y0_ok: np.ndarray | None = None  # (N,): it is current (not after a reset or resampling)
 
     def _seed_generators(self, seed: Any, idx: np.ndarray | None = None) -> None:
         N = self.num_envs
@@ -923,12 +925,15 @@ class BatchedParticleFilter(BatchedEstimator):
             self._w = np.tile(t._uniform_w, (N, 1))
             self._covs = np.zeros((N, n, n))
             self._X = np.zeros((n, N))
+            self._y0 = np.zeros((N, P))
+            self._y0_ok = np.zeros(N, dtype=bool)
         rows = np.arange(N) if idx is None else idx
         for j, i in enumerate(rows.tolist()):
             gen = self._gens[i] if self._gens is not None else self._rng
             self._particles[i] = t._initial_particles(gen, mean[j], cov[j])
         self._log_w[rows] = t._uniform_log_w
         self._w[rows] = t._uniform_w
+        self._y0_ok[rows] = False
         m, C, _ = t._moments(self._particles[rows], self._w[rows])
         self._X[:, rows] = m.T
         self._covs[rows] = C
@@ -968,12 +973,15 @@ class BatchedParticleFilter(BatchedEstimator):
         # particles that overflow in the flow are handled (weight 0, counted): no warnings for them
         with np.errstate(over="ignore", invalid="ignore"):
             if rows is None:
-                out = t._step_batch(self._particles, self._log_w, self._w, u, yk, has_y, Z, resample_draws)
+                out = t._step_batch(self._particles, self._log_w, self._w, u, yk, has_y, Z, resample_draws,
+                                    self._y0, self._y0_ok)
                 sel: Any = slice(None)
             else:
                 Xs, lw, w = self._particles[rows], self._log_w[rows], self._w[rows]
-                out = t._step_batch(Xs, lw, w, u[rows], yk, has_y, Z, resample_draws)
+                Y0, ok = self._y0[rows], self._y0_ok[rows]
+                out = t._step_batch(Xs, lw, w, u[rows], yk, has_y, Z, resample_draws, Y0, ok)
                 self._particles[rows], self._log_w[rows], self._w[rows] = Xs, lw, w
+                self._y0[rows], self._y0_ok[rows] = Y0, ok
                 sel = rows
         self._X[:, sel] = out["mean"].T
         self._covs[sel] = out["cov"]

@@ -358,39 +358,68 @@ class ParticleFilter(Estimator):
         mat = scalar_twin(model, "heun_matrix", "f", "f_columns")
         self._lin = None
         if feats is not None and mat is not None and self._fcol is not None and integrator == "heun":
-            nf = int(model.heun_n_features)
-            A0, A1 = (np.ascontiguousarray(a, dtype=np.float64) for a in mat(model.dt / k))
-            self._lin = (feats, nf, A0, A1)
-            rows = 5 + nf
-            self._P1 = np.zeros((2, rows))  # the single filter's [A0 + u A1 | noise factor]
-            self._P1[:, :3 + nf] = A0
-            self._P1[:, 3 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
-            # the entries that depend on u, as Python floats (the batch's A1 u + A0 entrywise)
-            self._P1_u = [(int(i), int(j), float(A0[i, j]), float(A1[i, j])) for i, j in np.argwhere(A1 != 0.0)]
-            self._W_a, self._W_b = np.empty((rows, P)), np.empty((rows, P))
-            self._W_a[2 + nf] = self._W_b[2 + nf] = 1.0
-            self._make_views()
+            self._init_linear(feats, mat, noise_std)
         self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
         self._buf_a, self._buf_b, self._buf_t = np.empty((n, P)), np.empty((n, P)), np.empty((n, P))
         self._log_w: np.ndarray | None = None
         self._w: np.ndarray | None = None
 
+    def _init_linear(self, feats: Any, mat: Any, noise_std: np.ndarray) -> None:
+        """Set up Heun's step as one matrix product (the model's ``heun_features`` and ``heun_matrix``).
+
+        Work rows ``W``: ``[x0, x1, y0, features (nf), 1, z0, z1]`` with Heun's predictor ``y0 = x0 +
+        h x1`` and the standard normals ``z``. Product rows ``P``: the new ``x0``, ``x1`` (``A0 + u A1``
+        and the noise factor), the next step's ``y0 = x0' + h x1'``, and, where the measurement is
+        ``x0`` itself (its column twin returns its first argument), the scaled residual ``s (y - x0')``
+        with ``s^2 = -ll_scale``, so that ``ll = -r^2``. One product then yields the propagated
+        particles with their noise, their next predictor row and their residuals.
+        """
+        model, P, k = self.model, self.n_particles, self._k
+        h = model.dt / k
+        nf = int(model.heun_n_features)
+        A0, A1 = (np.ascontiguousarray(a, dtype=np.float64) for a in mat(h))
+        cols = [0, 1, *range(3, 3 + nf), 3 + nf]  # the model's [x0, x1, features, 1] in the work rows
+        probe = np.zeros(1)
+        res = self._hcol is not None and self._hcol(probe, np.zeros(1)) is probe
+        self._res_s = math.sqrt(-float(self._ll_scale)) if res else None
+        n_rows = 6 + nf
+        P1 = np.zeros((4 if res else 3, n_rows))  # the single filter's product rows
+        P1[:2, cols] = A0
+        P1[:2, 4 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
+        P1[2] = P1[0] + h * P1[1]
+        if res:
+            P1[3] = -self._res_s * P1[0]
+        self._P1 = P1
+        self._lin = (feats, nf, A0, A1, cols)
+        # the entries that depend on u, as Python floats (the batch's A1 u + A0 entrywise)
+        self._P1_u = [(int(i), cols[int(j)], float(A0[i, j]), float(A1[i, j])) for i, j in np.argwhere(A1 != 0.0)]
+        self._P1_ucols = sorted({j for _, j, _, _ in self._P1_u})
+        self._W_a, self._W_b = np.empty((n_rows, P)), np.empty((n_rows, P))
+        self._W_a[3 + nf] = self._W_b[3 + nf] = 1.0
+        self._make_views()
+
     def _make_views(self) -> None:
         """The views the single filter's step writes through (rebuilt after a copy or unpickling,
         which turn views into arrays of their own)."""
         nf = self._lin[1]
-        self._Wv_a, self._Wv_b = ((W[0], W[1], W[2:2 + nf], W[3 + nf:]) for W in (self._W_a, self._W_b))
+        self._Wv_a, self._Wv_b = ((W[0], W[1], W[2], W[3:3 + nf], W[4 + nf:]) for W in (self._W_a, self._W_b))
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         for key in ("_Wv_a", "_Wv_b"):
             state.pop(key, None)
+        if self._lin is not None and self._X2 is not None:  # which work array the particles live in
+            base = self._X2.base
+            state["_X2_in"] = "a" if base is self._W_a else ("b" if base is self._W_b else None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        where = state.pop("_X2_in", None)
         self.__dict__.update(state)
         if self._lin is not None:
             self._make_views()
+            if where is not None:  # the particles as a view again, with their predictor row
+                self._X2 = (self._W_a if where == "a" else self._W_b)[:2]
 
     def _jitter_factor(self, cov: np.ndarray) -> np.ndarray:
         """``h G`` with ``G G' = cov`` (the weighted covariance before resampling) and ``h`` the bandwidth."""
@@ -439,19 +468,32 @@ class ParticleFilter(Estimator):
         X = self._X2
         if self._lin is not None:  # the particles are rows 0-1 of one of two work arrays
             base = X.base
-            if base is self._W_a or base is self._W_b:
-                Win = base
-            else:  # fresh particles (reset, resampling)
+            Win = base if (base is self._W_a or base is self._W_b) else None
+            if Win is None:  # fresh particles (reset, resampling): their predictor row explicitly
                 Win = self._W_a
                 np.copyto(Win[:2], X)
+                np.multiply(Win[1], self._h_sub, out=Win[2])
+                np.add(Win[2], Win[0], out=Win[2])
             Wout = self._W_b if Win is self._W_a else self._W_a
-            x0, x1, feat, noise = self._Wv_a if Win is self._W_a else self._Wv_b
+            x0, x1, y0, feat, noise = self._Wv_a if Win is self._W_a else self._Wv_b
             self._rng.standard_normal(out=noise)
             u0 = u.item(0)
             P1 = self._P1
             for i, j, a0, a1 in self._P1_u:
                 P1[i, j] = a1 * u0 + a0
-            Xn = self._heun_linear(Win, x0, x1, feat, u0, P1, Wout[:2])
+            h = self._h_sub
+            s_r = self._res_s
+            for j in self._P1_ucols:
+                P1[2, j] = P1[0, j] + h * P1[1, j]
+                if s_r is not None:
+                    P1[3, j] = -s_r * P1[0, j]
+            if s_r is not None:
+                oc = 3 + self._lin[1]
+                P1[3, oc] = s_r * y.item(0) - s_r * P1[0, oc] if y is not None else 0.0
+            rows = self._heun_linear(Win, x0, x1, y0, feat, u0, P1, Wout[:len(P1)])
+            Xn = rows[:2]
+            if s_r is not None:
+                r_scaled = rows[3]
         else:
             # draw into whichever of the two work buffers does not hold the particles (no allocation)
             Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
@@ -467,11 +509,14 @@ class ParticleFilter(Estimator):
                 Xn = Z
         # the common case: finite particles (one cheap test) and an informative measurement; anything
         # else takes the general path
+        res = self._lin is not None and self._res_s is not None
         if not math.isfinite(Xn.sum()):
-            return self._update_general(Xn, y)
+            return self._update_general(Xn, y, r_scaled if res else None)
         log_w, w = self._log_w, self._w
         if y is not None:
-            if self._hcol is not None:
+            if res:
+                candidate = log_w - r_scaled * r_scaled
+            elif self._hcol is not None:
                 r = y.item(0) - self._hcol(Xn[0], Xn[1])
                 candidate = log_w + (r * r) * self._ll_scale
             else:
@@ -479,7 +524,7 @@ class ParticleFilter(Estimator):
             c_max = candidate.max()
             # log_w <= 0, so c_max >= the threshold implies max(ll) >= it (NaN fails: general path)
             if not c_max >= self.min_log_likelihood:
-                return self._update_general(Xn, y)
+                return self._update_general(Xn, y, r_scaled if res else None)
             log_w = candidate - c_max  # shifted to a maximum of 0: nothing can underflow to all-zero
             w = np.exp(log_w)
             w /= w.sum()
@@ -502,9 +547,10 @@ class ParticleFilter(Estimator):
             diag["resampling_steps"] += 1
         self._X2, self._log_w, self._w = X, log_w, w
 
-    def _update_general(self, X: np.ndarray, y: np.ndarray | None) -> None:
+    def _update_general(self, X: np.ndarray, y: np.ndarray | None, r_scaled: np.ndarray | None = None) -> None:
         """The weighting of the propagated particles ``X (n, N)`` with every case handled: non-finite
-        particles (weight 0), NaN likelihoods, degenerate measurements (the correction skipped)."""
+        particles (weight 0), NaN likelihoods, degenerate measurements (the correction skipped).
+        ``r_scaled``: the scaled residuals from the propagation's product (``ll = -r^2``), if it made them."""
         diag = self.diagnostics
         N = self.n_particles
         prior_log_w = log_w = self._log_w
@@ -524,7 +570,9 @@ class ParticleFilter(Estimator):
                 bad = None
         mx = None
         if y is not None:
-            if self._hcol is not None:
+            if r_scaled is not None:
+                ll = -(r_scaled * r_scaled)
+            elif self._hcol is not None:
                 r = y.item(0) - self._hcol(X[0], X[1])
                 ll = (r * r) * self._ll_scale
             else:
@@ -550,23 +598,23 @@ class ParticleFilter(Estimator):
             w /= w.sum()
         self._commit(X, log_w, w, X @ w, log_w is not prior_log_w, n_bad)
 
-    def _heun_linear(self, W: np.ndarray, x0: np.ndarray, x1: np.ndarray, feat: np.ndarray, u0: Any,
-                     P: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """Heun's step plus noise through the model's linear-feature form (``heun_features``, ``heun_matrix``).
+    def _heun_linear(self, W: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, feat: np.ndarray,
+                     u0: Any, P: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Heun's step plus noise through the model's linear-feature form (see :meth:`_init_linear`).
 
-        :param W: work rows ``(..., 5 + nf, N)``: particles ``x0, x1`` (rows 0-1; ``x0``, ``x1`` are their
-            views), ones (row ``2 + nf``) and the standard normals (the last two rows) filled in; the
-            features go into ``feat`` (the view of rows ``2 .. 2 + nf``).
+        :param W: work rows ``(..., 6 + nf, N)`` with the particles, their predictor ``y0``, the ones and
+            the standard normals filled in (``x0``, ``x1``, ``y0``: views of rows 0-2); the features
+            go into ``feat`` (the view of rows ``3 .. 3 + nf``).
         :param u0: the action: a float (one filter) or ``(E,)`` (the copies of a batch).
-        :param P: ``(..., 2, 5 + nf)``: ``A0 + u A1`` and the noise factor in its last two columns.
-        :param out: ``(..., 2, N)``, not overlapping ``W``: ``P @ W``, the propagated particles.
+        :param P: the product rows ``(..., 3 or 4, 6 + nf)``.
+        :param out: ``(..., 3 or 4, N)``, not overlapping ``W``: ``P @ W``.
         """
         feats, nf = self._lin[0], self._lin[1]
         h = self._h_sub
         for _ in range(self._k - 1):  # the sub-steps before the last: no noise yet
-            feats(x0, x1, u0, h, feat)
-            W[..., :2, :] = np.matmul(np.ascontiguousarray(P[..., :, :3 + nf]), W[..., :3 + nf, :])
-        feats(x0, x1, u0, h, feat)
+            feats(x0, x1, y0, u0, h, feat)
+            W[..., :3, :] = np.matmul(np.ascontiguousarray(P[..., :3, :4 + nf]), W[..., :4 + nf, :])
+        feats(x0, x1, y0, u0, h, feat)
         return np.matmul(P, W, out=out)
 
     def _heun_into(self, X: np.ndarray, u0: Any, Z: np.ndarray, T: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -643,6 +691,8 @@ class ParticleFilter(Estimator):
         has_y: np.ndarray,
         Z: np.ndarray,
         resample_draws: Any,
+        Y0: np.ndarray | None = None,
+        y0_ok: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
         """One filter step for ``E`` independent copies, in place: paper eqs. (12)-(13).
 
@@ -656,23 +706,46 @@ class ParticleFilter(Estimator):
             (len(rows),)`` uniforms in [0, 1) for the systematic resampling and, with
             ``regularization > 0``, ``J (len(rows), n, N)`` standard normals for the jitter (else
             ``None``); per copy drawn after the noise, uniform first (the single filter's stream order).
+        :param Y0, y0_ok: with the linear-feature propagation, each copy's predictor row ``x0 + h x1``
+            ``(E, N)`` as the previous product left it and whether it is current (``(E,)``; ``False``
+            after a reset or a resampling); updated in place. ``None``: computed from ``X``.
         :returns: per-copy ``mean (E, n)``, ``cov (E, n, n)``, ``ess (E,)`` and the counter
             increments ``degenerate_steps``, ``resampling_steps``, ``nonfinite_particles`` ``(E,)``.
         :raises FloatingPointError: when every particle of a copy became non-finite.
         """
         E, n, N = X.shape
+        r_scaled = None  # scaled residuals s (y - x0) from the propagation's product, where it makes them
         # prediction, eq. (13): x_i^- = Phi_dt(x_i^+, u) + dt w_i
         if self._lin is not None:
-            _, nf, A0, A1 = self._lin
-            W = np.empty((E, 5 + nf, N))
+            _, nf, A0, A1, cols = self._lin
+            h = self._h_sub
+            W = np.empty((E, 6 + nf, N))
             W[:, :2] = X
-            W[:, 2 + nf] = 1.0
-            W[:, 3 + nf:] = Z
+            if Y0 is not None and y0_ok is not None and y0_ok.all():
+                W[:, 2] = Y0
+            else:  # fresh particles: the predictor row explicitly (the single filter's operations)
+                explicit = X[:, 1] * h + X[:, 0]
+                W[:, 2] = explicit if Y0 is None or y0_ok is None else np.where(y0_ok[:, None], Y0, explicit)
+            W[:, 3 + nf] = 1.0
+            W[:, 4 + nf:] = Z
             u0 = np.ascontiguousarray(u[:, 0])
-            Pb = np.empty((E, 2, 5 + nf))
-            Pb[:, :, :3 + nf] = A1 * u0[:, None, None] + A0  # the single filter's products and sums
-            Pb[:, :, 3 + nf:] = self._P1[:, 3 + nf:]
-            self._heun_linear(W, W[:, 0], W[:, 1], W[:, 2:2 + nf], u0, Pb, X)
+            s_r = self._res_s
+            Pb = np.empty((E, len(self._P1), 6 + nf))
+            Pb[:] = self._P1
+            Pb[:, :2, cols] = A1 * u0[:, None, None] + A0  # the single filter's products and sums
+            Pb[:, 2] = Pb[:, 0] + h * Pb[:, 1]
+            if s_r is not None:
+                Pb[:, 3] = -s_r * Pb[:, 0]
+                oc = 3 + nf
+                Pb[:, 3, oc] = np.where(has_y, s_r * y[:, 0] - s_r * Pb[:, 0, oc], 0.0)
+            out = np.empty((E, len(self._P1), N))
+            self._heun_linear(W, W[:, 0], W[:, 1], W[:, 2], W[:, 3:3 + nf], u0, Pb, out)
+            X[:] = out[:, :2]
+            if Y0 is not None and y0_ok is not None:
+                Y0[:] = out[:, 2]
+                y0_ok[:] = True
+            if s_r is not None:
+                r_scaled = out[:, 3]
         elif self._fcol is not None:
             self._scale_noise(Z)
             model = self.model
@@ -705,7 +778,7 @@ class ParticleFilter(Estimator):
         degenerate = np.zeros(E, dtype=bool)
         corrected = np.zeros(E, dtype=bool)
         if has_y.any():
-            ll = self._log_likelihood(X, y)
+            ll = -(r_scaled * r_scaled) if r_scaled is not None else self._log_likelihood(X, y)
             if bad is not None:
                 ll[bad] = -np.inf
             ll_max = ll.max(axis=1)
@@ -749,6 +822,8 @@ class ParticleFilter(Estimator):
                     X[r] += self._jitter_factor(cov[r]) @ jitter[j]
             log_w[rows_idx] = self._uniform_log_w
             w[rows_idx] = self._uniform_w
+            if y0_ok is not None:
+                y0_ok[rows_idx] = False
         return {
             "mean": mean, "cov": cov, "ess": ess,
             "degenerate_steps": degenerate.astype(np.int64), "resampling_steps": resample.astype(np.int64),

@@ -126,30 +126,26 @@ class PendulumModel(SDCModel):
 
     heun_n_features = 2
 
-    def heun_features(self, x0: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
-        """``[F(x0), F(x0 + h x1)]`` into ``out (..., 2, N)``, ``F(x0) = -(g/l) sin(x0)``: the drift is
-        ``x1' = F(x0) - (k/m) x1 + b T``, so Heun's step is linear in ``x0, x1`` and these two (and ``T``).
-        ``F`` is :meth:`f_columns`' product; ``u0`` does not enter."""
-        f0, f1 = out[..., 0, :], out[..., 1, :]
-        np.sin(x0, out=f0)
-        np.multiply(f0, self._ngl0, out=f0)
-        np.multiply(x1, h, out=f1)
-        np.add(f1, x0, out=f1)
-        np.sin(f1, out=f1)
-        np.multiply(f1, self._ngl0, out=f1)
+    def heun_features(self, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, u0: Any, h: float,
+                      out: np.ndarray) -> None:
+        """``[sin(x0), sin(y0)]`` into ``out (..., 2, N)``, with Heun's predictor ``y0 = x0 + h x1`` (given).
+        The drift is ``x1' = -(g/l) sin(x0) - (k/m) x1 + b T``, so Heun's step is linear in ``x0``,
+        ``x1``, these two and ``T`` (:meth:`heun_matrix`); ``u0`` does not enter."""
+        np.sin(x0, out=out[..., 0, :])
+        np.sin(y0, out=out[..., 1, :])
 
     def heun_matrix(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + T A1) [x0, x1, F(x0), F(y0), 1]`` (see
-        :meth:`heun_features`). With ``c = -k/m``, ``a1 = F(x0) + c x1 + b T``, the predictor
-        ``y = x + h f(x)`` and ``b1 = F(y0) + c y1 + b T``::
+        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + T A1) [x0, x1, sin(x0), sin(y0), 1]`` (see
+        :meth:`heun_features`). With ``F = -(g/l) sin``, ``c = -k/m``, ``a1 = F(x0) + c x1 + b T``, the
+        predictor ``y = x + h f(x)`` and ``b1 = F(y0) + c y1 + b T``::
 
             x0' = x0 + (h + h^2 c/2) x1 + h^2/2 F(x0)                       + h^2 b/2 T
             x1' = (1 + h c + (h c)^2/2) x1 + h/2 (1 + h c) F(x0) + h/2 F(y0) + h b (1 + h c/2) T
         """
-        c, b = -self._k_m, self._b
+        c, b, G = -self._k_m, self._b, -self._g_l
         hc = h * c
-        A0 = np.array([[1.0, h + 0.5 * h * hc, 0.5 * h * h, 0.0, 0.0],
-                       [0.0, 1.0 + hc + 0.5 * hc * hc, 0.5 * h * (1.0 + hc), 0.5 * h, 0.0]])
+        A0 = np.array([[1.0, h + 0.5 * h * hc, 0.5 * h * h * G, 0.0, 0.0],
+                       [0.0, 1.0 + hc + 0.5 * hc * hc, 0.5 * h * (1.0 + hc) * G, 0.5 * h * G, 0.0]])
         A1 = np.zeros((2, 5))
         A1[:, 4] = 0.5 * h * h * b, h * b * (1.0 + 0.5 * hc)
         return A0, A1

@@ -96,8 +96,10 @@ class VanDerPolModel(SDCModel):
 
     heun_n_features = 2
 
-    def heun_features(self, x0: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
-        """``[x0^2 x1, y0^2 y1]`` into ``out (..., 2, N)``, with Heun's predictor ``y = x + h f(x)``.
+    def heun_features(self, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, u0: Any, h: float,
+                      out: np.ndarray) -> None:
+        """``[x0^2 x1, y0^2 y1]`` into ``out (..., 2, N)``, with Heun's predictor ``y = x + h f(x)``
+        (``y0 = x0 + h x1`` given).
 
         The drift is ``x1' = (u - 1) x0 - mu x1 + mu x0^2 x1``: linear in ``x0``, ``x1`` and
         ``x0^2 x1`` (with ``u``-dependent coefficients), so Heun's step is linear in ``x0``, ``x1``
@@ -107,7 +109,6 @@ class VanDerPolModel(SDCModel):
         p1, p2 = out[..., 0, :], out[..., 1, :]
         np.multiply(x0, x0, out=p1)
         np.multiply(p1, x1, out=p1)
-        y0 = x0 + h * x1
         y1 = (h * (u - 1.0)) * x0 + (1.0 - h * self.mu) * x1 + (h * self.mu) * p1
         np.multiply(y0, y0, out=p2)
         np.multiply(p2, y1, out=p2)
