@@ -426,9 +426,8 @@ def test_heun_linear_feature_form_is_heun(model_cls: type, substeps: int) -> Non
         ref = np.stack(heun_columns(model.f_columns, X0[0], X0[1], u0, h, substeps))
         ref += np.diag(pf._P1[:2, 6:])[:, None] * W[6:]
         Wk = W.copy()
-        P = pf._P1.copy()
-        P[:2, pf._lin[4]] = pf._lin[3] * u0 + pf._lin[2]
-        P[2] = P[0] + h * P[1]
+        B0, B1, _ = pf._B
+        P = B1 * u0 + B0
         out = pf._heun_linear(Wk, Wk[0], Wk[1], Wk[2], Wk[3:5], u0, P, np.empty((len(P), 400)))
         np.testing.assert_allclose(out[:2], ref, rtol=0, atol=1e-13 * (1.0 + np.abs(ref).max()))
         np.testing.assert_allclose(out[2], ref[0] + h * ref[1], rtol=0, atol=1e-12 * (1.0 + np.abs(ref).max()))

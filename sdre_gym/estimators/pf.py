@@ -383,17 +383,25 @@ class ParticleFilter(Estimator):
         res = self._hcol is not None and self._hcol(probe, np.zeros(1)) is probe
         self._res_s = math.sqrt(-float(self._ll_scale)) if res else None
         n_rows = 6 + nf
-        P1 = np.zeros((4 if res else 3, n_rows))  # the single filter's product rows
-        P1[:2, cols] = A0
-        P1[:2, 4 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
-        P1[2] = P1[0] + h * P1[1]
+        # the product rows are affine in the action and the measurement: P = B0 + u B1 + y B2
+        B0, B1 = np.zeros((4 if res else 3, n_rows)), np.zeros((4 if res else 3, n_rows))
+        B2 = np.zeros_like(B0)
+        B0[:2, cols], B1[:2, cols] = A0, A1
+        B0[:2, 4 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
+        for B in (B0, B1):
+            B[2] = B[0] + h * B[1]
+            if res:
+                B[3] = -self._res_s * B[0]
         if res:
-            P1[3] = -self._res_s * P1[0]
-        self._P1 = P1
-        self._lin = (feats, nf, A0, A1, cols)
-        # the entries that depend on u, as Python floats (the batch's A1 u + A0 entrywise)
-        self._P1_u = [(int(i), cols[int(j)], float(A0[i, j]), float(A1[i, j])) for i, j in np.argwhere(A1 != 0.0)]
-        self._P1_ucols = sorted({j for _, j, _, _ in self._P1_u})
+            B2[3, 3 + nf] = self._res_s
+        for B in (B0, B1, B2):
+            B += 0.0  # no negative zeros: an entry then equals its batched twin B1 u + B0 + B2 y exactly
+        self._B = (B0, B1, B2)
+        self._P1 = B0.copy()  # the single filter's product rows
+        self._lin = (feats, nf, cols)
+        # the entries that depend on u or y, as Python floats (the batch's B1 u + B0 + B2 y entrywise)
+        self._P1_uy = [(int(i), int(j), float(B0[i, j]), float(B1[i, j]), float(B2[i, j]))
+                       for i, j in np.argwhere((B1 != 0.0) | (B2 != 0.0))]
         self._W_a, self._W_b = np.empty((n_rows, P)), np.empty((n_rows, P))
         self._W_a[3 + nf] = self._W_b[3 + nf] = 1.0
         self._make_views()
@@ -478,21 +486,13 @@ class ParticleFilter(Estimator):
             x0, x1, y0, feat, noise = self._Wv_a if Win is self._W_a else self._Wv_b
             self._rng.standard_normal(out=noise)
             u0 = u.item(0)
+            yv = y.item(0) if y is not None else 0.0
             P1 = self._P1
-            for i, j, a0, a1 in self._P1_u:
-                P1[i, j] = a1 * u0 + a0
-            h = self._h_sub
-            s_r = self._res_s
-            for j in self._P1_ucols:
-                P1[2, j] = P1[0, j] + h * P1[1, j]
-                if s_r is not None:
-                    P1[3, j] = -s_r * P1[0, j]
-            if s_r is not None:
-                oc = 3 + self._lin[1]
-                P1[3, oc] = s_r * y.item(0) - s_r * P1[0, oc] if y is not None else 0.0
+            for i, j, b0, b1, b2 in self._P1_uy:
+                P1[i, j] = b1 * u0 + b0 + b2 * yv
             rows = self._heun_linear(Win, x0, x1, y0, feat, u0, P1, Wout[:len(P1)])
             Xn = rows[:2]
-            if s_r is not None:
+            if self._res_s is not None:
                 r_scaled = rows[3]
         else:
             # draw into whichever of the two work buffers does not hold the particles (no allocation)
@@ -717,7 +717,7 @@ class ParticleFilter(Estimator):
         r_scaled = None  # scaled residuals s (y - x0) from the propagation's product, where it makes them
         # prediction, eq. (13): x_i^- = Phi_dt(x_i^+, u) + dt w_i
         if self._lin is not None:
-            _, nf, A0, A1, cols = self._lin
+            nf = self._lin[1]
             h = self._h_sub
             W = np.empty((E, 6 + nf, N))
             W[:, :2] = X
@@ -729,22 +729,16 @@ class ParticleFilter(Estimator):
             W[:, 3 + nf] = 1.0
             W[:, 4 + nf:] = Z
             u0 = np.ascontiguousarray(u[:, 0])
-            s_r = self._res_s
-            Pb = np.empty((E, len(self._P1), 6 + nf))
-            Pb[:] = self._P1
-            Pb[:, :2, cols] = A1 * u0[:, None, None] + A0  # the single filter's products and sums
-            Pb[:, 2] = Pb[:, 0] + h * Pb[:, 1]
-            if s_r is not None:
-                Pb[:, 3] = -s_r * Pb[:, 0]
-                oc = 3 + nf
-                Pb[:, 3, oc] = np.where(has_y, s_r * y[:, 0] - s_r * Pb[:, 0, oc], 0.0)
+            yv = np.where(has_y, y[:, 0], 0.0)
+            B0, B1, B2 = self._B
+            Pb = B1 * u0[:, None, None] + B0 + B2 * yv[:, None, None]  # the single filter's operations
             out = np.empty((E, len(self._P1), N))
             self._heun_linear(W, W[:, 0], W[:, 1], W[:, 2], W[:, 3:3 + nf], u0, Pb, out)
             X[:] = out[:, :2]
             if Y0 is not None and y0_ok is not None:
                 Y0[:] = out[:, 2]
                 y0_ok[:] = True
-            if s_r is not None:
+            if self._res_s is not None:
                 r_scaled = out[:, 3]
         elif self._fcol is not None:
             self._scale_noise(Z)
