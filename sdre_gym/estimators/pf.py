@@ -175,23 +175,29 @@ class ParticleFilter(Estimator):
     propagates with the model's ``flow``: the env's own RK4, or a model's own
     discretisation (the default for models that override ``flow``).
 
-    **Layout and speed.** The particles are kept as contiguous columns ``(n, N)``;
-    for 2-state, 1-input models with a column twin (``f_columns``: both paper
-    systems) the propagation runs on the columns directly, through the model's
-    own ``heun_columns`` where it has a trusted one (the pendulum: Heun's method
-    rearranged to 15 array operations a step instead of 20). Per step the filter
-    draws ``standard_normal((n, N))`` into a preallocated buffer and, when it
-    resamples, one uniform. The step is the one-copy case of
-    :meth:`_step_batch`, the kernel of
-    :class:`~sdre_gym.estimators.batched.BatchedParticleFilter`: the same
+    **Layout and speed.** The particles are kept as contiguous columns ``(n, N)``.
+    Where the model gives Heun's step in *linear-feature form* (``heun_features``,
+    ``heun_matrix``: both paper systems, see :class:`~sdre_gym.models.SDCModel`),
+    the particles are rows of a work array ``[x0, x1, y0, features, 1, z0, z1]``
+    and one matrix product ``P @ W`` gives the propagated particles with their
+    process noise, the next step's Heun predictor ``y0 = x0 + h x1`` and, where
+    the measurement is ``x0``, the scaled residuals ``s (y - x0)`` (so the
+    log-likelihood is ``-r^2``). ``P = B0 + u B1 + y B2`` is affine in the action
+    and the measurement, so a step sets a few of its entries. The features are
+    two ``sin`` for the pendulum and four products for Van der Pol. Other 2-state
+    models with a column twin (``f_columns``) run Heun's method on the columns;
+    the rest go through the model's ``flow`` on rows. Per step the filter draws
+    ``standard_normal((n, N))`` into a preallocated buffer and, when it resamples,
+    one uniform. The step is the one-copy case of :meth:`_step_batch`, the kernel
+    of :class:`~sdre_gym.estimators.batched.BatchedParticleFilter`: the same
     floating-point operations, so a batched copy equals this filter bit for bit.
     The common step (finite particles, an informative measurement) is settled
     with one reduction over the log-weights; anything else takes the general
     path, which handles each case separately. With 500 particles an update
-    takes about 46-50 us here on the pendulum and 41-44 us on Van der Pol. Timed
-    inside the update loop, ~12 us are the 1000 normal draws and the other ~35
-    numpy calls cost about 1 us each (twice their cost when timed alone): the
-    per-call cost, not the arithmetic, dominates (``scripts/benchmark.py``).
+    takes about 41-44 us here on the pendulum and 37-39 us on Van der Pol
+    (``scripts/benchmark.py``). Timed inside the update loop, ~12 us are the 1000
+    normal draws and each of the ~20 other numpy calls costs about 1 us, twice
+    its cost when timed alone: the per-call cost, not the arithmetic, dominates.
 
     **Degenerate steps.** When every likelihood vanishes (all log-likelihoods
     ``-inf``) or the best particle is absurdly unlikely (max log-likelihood
@@ -412,9 +418,24 @@ class ParticleFilter(Estimator):
         nf = self._lin[1]
         self._Wv_a, self._Wv_b = ((W[0], W[1], W[2], W[3:3 + nf], W[4 + nf:]) for W in (self._W_a, self._W_b))
 
+    def _batch_work(self, E: int, N: int) -> tuple[np.ndarray, np.ndarray]:
+        """The batch kernel's work rows ``(E, 6 + nf, N)`` (ones row set) and product rows, kept per shape
+        (a fresh multi-megabyte array every step costs its page faults)."""
+        cache = self.__dict__.setdefault("_batch_buffers", {})
+        key = (E, N)
+        bufs = cache.get(key)
+        if bufs is None:
+            if len(cache) >= 4:
+                cache.clear()
+            nf = self._lin[1]
+            W = np.empty((E, 6 + nf, N))
+            W[:, 3 + nf] = 1.0
+            bufs = cache[key] = (W, np.empty((E, len(self._P1), N)))
+        return bufs
+
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        for key in ("_Wv_a", "_Wv_b"):
+        for key in ("_Wv_a", "_Wv_b", "_batch_buffers"):
             state.pop(key, None)
         if self._lin is not None and self._X2 is not None:  # which work array the particles live in
             base = self._X2.base
@@ -719,20 +740,18 @@ class ParticleFilter(Estimator):
         if self._lin is not None:
             nf = self._lin[1]
             h = self._h_sub
-            W = np.empty((E, 6 + nf, N))
+            W, out = self._batch_work(E, N)
             W[:, :2] = X
             if Y0 is not None and y0_ok is not None and y0_ok.all():
                 W[:, 2] = Y0
             else:  # fresh particles: the predictor row explicitly (the single filter's operations)
                 explicit = X[:, 1] * h + X[:, 0]
                 W[:, 2] = explicit if Y0 is None or y0_ok is None else np.where(y0_ok[:, None], Y0, explicit)
-            W[:, 3 + nf] = 1.0
             W[:, 4 + nf:] = Z
             u0 = np.ascontiguousarray(u[:, 0])
             yv = np.where(has_y, y[:, 0], 0.0)
             B0, B1, B2 = self._B
             Pb = B1 * u0[:, None, None] + B0 + B2 * yv[:, None, None]  # the single filter's operations
-            out = np.empty((E, len(self._P1), N))
             self._heun_linear(W, W[:, 0], W[:, 1], W[:, 2], W[:, 3:3 + nf], u0, Pb, out)
             X[:] = out[:, :2]
             if Y0 is not None and y0_ok is not None:
