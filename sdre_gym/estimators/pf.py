@@ -415,8 +415,12 @@ class ParticleFilter(Estimator):
     def _make_views(self) -> None:
         """The views the single filter's step writes through (rebuilt after a copy or unpickling,
         which turn views into arrays of their own)."""
-        nf = self._lin[1]
-        self._Wv_a, self._Wv_b = ((W[0], W[1], W[2], W[3:3 + nf], W[4 + nf:]) for W in (self._W_a, self._W_b))
+        nf, m = self._lin[1], len(self._P1)
+        # per work array: its rows x0, x1, y0, features, normals, and the other array's product rows
+        self._Wv_a, self._Wv_b = (
+            (W[0], W[1], W[2], W[3:3 + nf], W[4 + nf:], other[:m])
+            for W, other in ((self._W_a, self._W_b), (self._W_b, self._W_a))
+        )
 
     def _batch_work(self, E: int, N: int) -> tuple[np.ndarray, np.ndarray]:
         """The batch kernel's work rows ``(E, 6 + nf, N)`` (ones row set) and product rows, kept per shape
@@ -503,15 +507,18 @@ class ParticleFilter(Estimator):
                 np.copyto(Win[:2], X)
                 np.multiply(Win[1], self._h_sub, out=Win[2])
                 np.add(Win[2], Win[0], out=Win[2])
-            Wout = self._W_b if Win is self._W_a else self._W_a
-            x0, x1, y0, feat, noise = self._Wv_a if Win is self._W_a else self._Wv_b
+            x0, x1, y0, feat, noise, out = self._Wv_a if Win is self._W_a else self._Wv_b
             self._rng.standard_normal(out=noise)
             u0 = u.item(0)
             yv = y.item(0) if y is not None else 0.0
             P1 = self._P1
             for i, j, b0, b1, b2 in self._P1_uy:
                 P1[i, j] = b1 * u0 + b0 + b2 * yv
-            rows = self._heun_linear(Win, x0, x1, y0, feat, u0, P1, Wout[:len(P1)])
+            if self._k == 1:  # _heun_linear's one sub-step, inline
+                self._lin[0](x0, x1, y0, u0, self._h_sub, feat)
+                rows = np.matmul(P1, Win, out=out)
+            else:
+                rows = self._heun_linear(Win, x0, x1, y0, feat, u0, P1, out)
             Xn = rows[:2]
             if self._res_s is not None:
                 r_scaled = rows[3]
