@@ -13,7 +13,10 @@ randomised initial states and next-step autoresets every
   (held gains, Riccati failures, degenerate steps, ...), the agent's
   ``fallback_steps``, terminations and truncations;
 * memory, over the first and over the last ``--window`` steps: the resident set
-  size (``VmRSS``, which the allocator moves by a MiB or two either way), and
+  size (``VmRSS``, which the allocator moves by a MiB or two either way) before
+  the run, after the first window and after the last (the growth between the
+  last two is the leak figure: the first window holds the one-time allocations,
+  such as the batched particle filter's work arrays), and
   from ``tracemalloc`` the peak of the traced Python/numpy allocations (the
   working set of a step) and what the window allocated and still holds (a leak
   shows there as growth; there must be none);
@@ -105,6 +108,7 @@ def soak_one(system: str, name: str, num_envs: int, steps: int, episode_steps: i
                 m = memory["start" if k == window - 1 else "end"]
                 m["traced_peak_mib"] = peak / 2**20  # the largest working set within the window
                 m["traced_retained_mib"] = current / 2**20  # allocated in the window and still held
+                m["rss_after_mib"] = rss_mib()  # after the window: past the one-time allocations of warm-up
     except FloatingPointError as exc:  # reported, not raised: the soak's job is to find it
         error = str(exc)
         if tracemalloc.is_tracing():
@@ -131,7 +135,8 @@ def one_line(r: dict[str, Any]) -> str:
                                                       "reset_gain_at_target") and v}
     m = r["memory"]
     nan = float("nan")
-    mem = (f"rss {m['start']['rss_mib']:.1f}->{m['end']['rss_mib']:.1f} MiB, traced peak "
+    mem = (f"rss {m['start']['rss_mib']:.1f}->{m['start'].get('rss_after_mib', nan):.1f}->"
+           f"{m['end'].get('rss_after_mib', nan):.1f} MiB, traced peak "
            f"{m['start'].get('traced_peak_mib', nan):.2f}->{m['end'].get('traced_peak_mib', nan):.2f} MiB, retained "
            f"{m['start'].get('traced_retained_mib', nan):.2f}->{m['end'].get('traced_retained_mib', nan):.2f} MiB"
            ) if "end" in m else "memory: incomplete"
@@ -171,12 +176,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             print(one_line(r), flush=True)
     total = sum(r["env_steps"] for r in runs)
     ok = all(r["ok"] for r in runs)
-    growth = max((r["memory"]["end"]["rss_mib"] - r["memory"]["start"]["rss_mib"]) for r in runs
-                 if "end" in r["memory"]) if runs else 0.0
+    # growth after warm-up: from the end of the first window (work arrays and caches of the first steps
+    # are in place by then) to the end of the last; a leak grows it, one-time allocations do not
+    growth = max((r["memory"]["end"]["rss_after_mib"] - r["memory"]["start"]["rss_after_mib"]) for r in runs
+                 if "rss_after_mib" in r["memory"].get("end", {})) if runs else 0.0
     summary_line = (f"soak {'OK' if ok else 'FAIL'}: {total:,} env-steps over {len(runs)} runs "
                     f"({args.num_envs} copies x {args.steps} steps, autoreset every {args.episode_steps}); "
                     f"non-finite {sum(sum(r['non_finite'].values()) for r in runs)}; "
-                    f"max RSS growth first->last window {growth:+.1f} MiB")
+                    f"max RSS growth after the first window {growth:+.1f} MiB")
     print(summary_line)
     summary = {"summary": summary_line, "ok": ok, "settings": {k: (str(v) if isinstance(v, Path) else v)
                                                                 for k, v in vars(args).items()},

@@ -423,19 +423,16 @@ class ParticleFilter(Estimator):
         )
 
     def _batch_work(self, E: int, N: int) -> tuple[np.ndarray, np.ndarray]:
-        """The batch kernel's work rows ``(E, 6 + nf, N)`` (ones row set) and product rows, kept per shape
-        (a fresh multi-megabyte array every step costs its page faults)."""
-        cache = self.__dict__.setdefault("_batch_buffers", {})
-        key = (E, N)
-        bufs = cache.get(key)
-        if bufs is None:
-            if len(cache) >= 4:
-                cache.clear()
+        """The batch kernel's work rows ``(E, 6 + nf, N)`` (ones row set) and product rows: leading slices
+        of one pair of arrays kept for the largest batch seen (a fresh multi-megabyte array every step
+        costs its page faults; one pair bounds the memory whatever subsets of copies step)."""
+        bufs = self.__dict__.get("_batch_buffers")
+        if bufs is None or bufs[0].shape[0] < E or bufs[0].shape[2] != N:
             nf = self._lin[1]
             W = np.empty((E, 6 + nf, N))
             W[:, 3 + nf] = 1.0
-            bufs = cache[key] = (W, np.empty((E, len(self._P1), N)))
-        return bufs
+            bufs = self._batch_buffers = (W, np.empty((E, len(self._P1), N)))
+        return bufs[0][:E], bufs[1][:E]
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
