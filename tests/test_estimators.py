@@ -415,22 +415,22 @@ def test_heun_linear_feature_form_is_heun(model_cls: type, substeps: int) -> Non
     assert pf._lin is not None
     rng = np.random.default_rng(9)
     h = model.dt / substeps
-    W = np.empty((8, 400))
-    W[0] = model.x_target[0] + rng.uniform(-3.0, 3.0, 400)
-    W[1] = rng.uniform(-8.0, 8.0, 400)
-    W[2] = W[1] * h + W[0]
+    W = np.empty((8, 400))  # rows [y0, x0, x1, features (2), 1, z0, z1]
+    W[1] = model.x_target[0] + rng.uniform(-3.0, 3.0, 400)
+    W[2] = rng.uniform(-8.0, 8.0, 400)
+    W[0] = W[2] * h + W[1]
     W[5] = 1.0
     W[6:] = rng.standard_normal((2, 400))
-    X0 = W[:2].copy()
+    X0 = W[1:3].copy()
     for u0 in (0.0, -3.7, 12.5):
         ref = np.stack(heun_columns(model.f_columns, X0[0], X0[1], u0, h, substeps))
-        ref += np.diag(pf._P1[:2, 6:])[:, None] * W[6:]
+        ref += np.diag(pf._P1[1:3, 6:])[:, None] * W[6:]
         Wk = W.copy()
         B0, B1, _ = pf._B
         P = B1 * u0 + B0
-        out = pf._heun_linear(Wk, Wk[0], Wk[1], Wk[2], Wk[3:5], u0, P, np.empty((len(P), 400)))
-        np.testing.assert_allclose(out[:2], ref, rtol=0, atol=1e-13 * (1.0 + np.abs(ref).max()))
-        np.testing.assert_allclose(out[2], ref[0] + h * ref[1], rtol=0, atol=1e-12 * (1.0 + np.abs(ref).max()))
+        out = pf._heun_linear(Wk, Wk[0:2], Wk[2], Wk[3:5], u0, P, np.empty((len(P), 400)))
+        np.testing.assert_allclose(out[1:3], ref, rtol=0, atol=1e-13 * (1.0 + np.abs(ref).max()))
+        np.testing.assert_allclose(out[0], ref[0] + h * ref[1], rtol=0, atol=1e-12 * (1.0 + np.abs(ref).max()))
     # the batched kernel takes the same path and gives each copy the single filter's bits
     seeds = [np.random.SeedSequence(40 + i) for i in range(3)]
     batched = BatchedParticleFilter(model, 3, n_particles=100)

@@ -373,9 +373,10 @@ class ParticleFilter(Estimator):
     def _init_linear(self, feats: Any, mat: Any, noise_std: np.ndarray) -> None:
         """Set up Heun's step as one matrix product (the model's ``heun_features`` and ``heun_matrix``).
 
-        Work rows ``W``: ``[x0, x1, y0, features (nf), 1, z0, z1]`` with Heun's predictor ``y0 = x0 +
-        h x1`` and the standard normals ``z``. Product rows ``P``: the new ``x0``, ``x1`` (``A0 + u A1``
-        and the noise factor), the next step's ``y0 = x0' + h x1'``, and, where the measurement is
+        Work rows ``W``: ``[y0, x0, x1, features (nf), 1, z0, z1]`` with Heun's predictor ``y0 = x0 +
+        h x1`` (next to ``x0``: the model takes both as one block) and the standard normals ``z``.
+        Product rows ``P``: the next step's ``y0 = x0' + h x1'``, the new ``x0``, ``x1`` (``A0 + u A1``
+        and the noise factor), and, where the measurement is
         ``x0`` itself (its column twin returns its first argument), the scaled residual ``s (y - x0')``
         with ``s^2 = -ll_scale``, so that ``ll = -r^2``. One product then yields the propagated
         particles with their noise, their next predictor row and their residuals.
@@ -384,7 +385,7 @@ class ParticleFilter(Estimator):
         h = model.dt / k
         nf = int(model.heun_n_features)
         A0, A1 = (np.ascontiguousarray(a, dtype=np.float64) for a in mat(h))
-        cols = [0, 1, *range(3, 3 + nf), 3 + nf]  # the model's [x0, x1, features, 1] in the work rows
+        cols = [1, 2, *range(3, 3 + nf), 3 + nf]  # the model's [x0, x1, features, 1] in the work rows
         probe = np.zeros(1)
         res = self._hcol is not None and self._hcol(probe, np.zeros(1)) is probe
         self._res_s = math.sqrt(-float(self._ll_scale)) if res else None
@@ -392,12 +393,12 @@ class ParticleFilter(Estimator):
         # the product rows are affine in the action and the measurement: P = B0 + u B1 + y B2
         B0, B1 = np.zeros((4 if res else 3, n_rows)), np.zeros((4 if res else 3, n_rows))
         B2 = np.zeros_like(B0)
-        B0[:2, cols], B1[:2, cols] = A0, A1
-        B0[:2, 4 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
+        B0[1:3, cols], B1[1:3, cols] = A0, A1
+        B0[1:3, 4 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
         for B in (B0, B1):
-            B[2] = B[0] + h * B[1]
+            B[0] = B[1] + h * B[2]
             if res:
-                B[3] = -self._res_s * B[0]
+                B[3] = -self._res_s * B[1]
         if res:
             B2[3, 3 + nf] = self._res_s
         for B in (B0, B1, B2):
@@ -416,9 +417,9 @@ class ParticleFilter(Estimator):
         """The views the single filter's step writes through (rebuilt after a copy or unpickling,
         which turn views into arrays of their own)."""
         nf, m = self._lin[1], len(self._P1)
-        # per work array: its rows x0, x1, y0, features, normals, and the other array's product rows
+        # per work array: its rows [y0, x0], x1, features, normals, and the other array's product rows
         self._Wv_a, self._Wv_b = (
-            (W[0], W[1], W[2], W[3:3 + nf], W[4 + nf:], other[:m])
+            (W[0:2], W[2], W[3:3 + nf], W[4 + nf:], other[:m])
             for W, other in ((self._W_a, self._W_b), (self._W_b, self._W_a))
         )
 
@@ -449,7 +450,7 @@ class ParticleFilter(Estimator):
         if self._lin is not None:
             self._make_views()
             if where is not None:  # the particles as a view again, with their predictor row
-                self._X2 = (self._W_a if where == "a" else self._W_b)[:2]
+                self._X2 = (self._W_a if where == "a" else self._W_b)[1:3]
 
     def _jitter_factor(self, cov: np.ndarray) -> np.ndarray:
         """``h G`` with ``G G' = cov`` (the weighted covariance before resampling) and ``h`` the bandwidth."""
@@ -501,10 +502,10 @@ class ParticleFilter(Estimator):
             Win = base if (base is self._W_a or base is self._W_b) else None
             if Win is None:  # fresh particles (reset, resampling): their predictor row explicitly
                 Win = self._W_a
-                np.copyto(Win[:2], X)
-                np.multiply(Win[1], self._h_sub, out=Win[2])
-                np.add(Win[2], Win[0], out=Win[2])
-            x0, x1, y0, feat, noise, out = self._Wv_a if Win is self._W_a else self._Wv_b
+                np.copyto(Win[1:3], X)
+                np.multiply(Win[2], self._h_sub, out=Win[0])
+                np.add(Win[0], Win[1], out=Win[0])
+            yx, x1, feat, noise, out = self._Wv_a if Win is self._W_a else self._Wv_b
             self._rng.standard_normal(out=noise)
             u0 = u.item(0)
             yv = y.item(0) if y is not None else 0.0
@@ -512,11 +513,11 @@ class ParticleFilter(Estimator):
             for i, j, b0, b1, b2 in self._P1_uy:
                 P1[i, j] = b1 * u0 + b0 + b2 * yv
             if self._k == 1:  # _heun_linear's one sub-step, inline
-                self._lin[0](x0, x1, y0, u0, self._h_sub, feat)
+                self._lin[0](yx, x1, u0, self._h_sub, feat)
                 rows = np.matmul(P1, Win, out=out)
             else:
-                rows = self._heun_linear(Win, x0, x1, y0, feat, u0, P1, out)
-            Xn = rows[:2]
+                rows = self._heun_linear(Win, yx, x1, feat, u0, P1, out)
+            Xn = rows[1:3]
             if self._res_s is not None:
                 r_scaled = rows[3]
         else:
@@ -623,13 +624,13 @@ class ParticleFilter(Estimator):
             w /= w.sum()
         self._commit(X, log_w, w, X @ w, log_w is not prior_log_w, n_bad)
 
-    def _heun_linear(self, W: np.ndarray, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, feat: np.ndarray,
-                     u0: Any, P: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def _heun_linear(self, W: np.ndarray, yx: np.ndarray, x1: np.ndarray, feat: np.ndarray, u0: Any,
+                     P: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Heun's step plus noise through the model's linear-feature form (see :meth:`_init_linear`).
 
         :param W: work rows ``(..., 6 + nf, N)`` with the particles, their predictor ``y0``, the ones and
-            the standard normals filled in (``x0``, ``x1``, ``y0``: views of rows 0-2); the features
-            go into ``feat`` (the view of rows ``3 .. 3 + nf``).
+            the standard normals filled in (``yx``: the view of rows 0-1, ``[y0, x0]``; ``x1``: row 2);
+            the features go into ``feat`` (the view of rows ``3 .. 3 + nf``).
         :param u0: the action: a float (one filter) or ``(E,)`` (the copies of a batch).
         :param P: the product rows ``(..., 3 or 4, 6 + nf)``.
         :param out: ``(..., 3 or 4, N)``, not overlapping ``W``: ``P @ W``.
@@ -637,9 +638,9 @@ class ParticleFilter(Estimator):
         feats, nf = self._lin[0], self._lin[1]
         h = self._h_sub
         for _ in range(self._k - 1):  # the sub-steps before the last: no noise yet
-            feats(x0, x1, y0, u0, h, feat)
+            feats(yx, x1, u0, h, feat)
             W[..., :3, :] = np.matmul(np.ascontiguousarray(P[..., :3, :4 + nf]), W[..., :4 + nf, :])
-        feats(x0, x1, y0, u0, h, feat)
+        feats(yx, x1, u0, h, feat)
         return np.matmul(P, W, out=out)
 
     def _heun_into(self, X: np.ndarray, u0: Any, Z: np.ndarray, T: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -745,21 +746,21 @@ class ParticleFilter(Estimator):
             nf = self._lin[1]
             h = self._h_sub
             W, out = self._batch_work(E, N)
-            W[:, :2] = X
+            W[:, 1:3] = X
             if Y0 is not None and y0_ok is not None and y0_ok.all():
-                W[:, 2] = Y0
+                W[:, 0] = Y0
             else:  # fresh particles: the predictor row explicitly (the single filter's operations)
                 explicit = X[:, 1] * h + X[:, 0]
-                W[:, 2] = explicit if Y0 is None or y0_ok is None else np.where(y0_ok[:, None], Y0, explicit)
+                W[:, 0] = explicit if Y0 is None or y0_ok is None else np.where(y0_ok[:, None], Y0, explicit)
             W[:, 4 + nf:] = Z
             u0 = np.ascontiguousarray(u[:, 0])
             yv = np.where(has_y, y[:, 0], 0.0)
             B0, B1, B2 = self._B
             Pb = B1 * u0[:, None, None] + B0 + B2 * yv[:, None, None]  # the single filter's operations
-            self._heun_linear(W, W[:, 0], W[:, 1], W[:, 2], W[:, 3:3 + nf], u0, Pb, out)
-            X[:] = out[:, :2]
+            self._heun_linear(W, W[:, 0:2], W[:, 2], W[:, 3:3 + nf], u0, Pb, out)
+            X[:] = out[:, 1:3]
             if Y0 is not None and y0_ok is not None:
-                Y0[:] = out[:, 2]
+                Y0[:] = out[:, 0]
                 y0_ok[:] = True
             if self._res_s is not None:
                 r_scaled = out[:, 3]

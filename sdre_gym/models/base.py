@@ -264,11 +264,12 @@ class SDCModel(ABC):
     h_columns: Any = None
 
     #: Optional *linear-feature form* of Heun's method (the particle filter's default
-    #: propagation) for 2-state, 1-input companion models: ``heun_features(x0, x1, y0, u0, h,
-    #: out)`` writes ``heun_n_features`` feature rows into ``out`` ``(..., heun_n_features, N)``
-    #: (``x0``, ``x1`` and Heun's predictor ``y0 = x0 + h x1``: ``(..., N)``; ``u0`` a float, or
-    #: ``(E,)`` for ``E`` copies with ``x0`` ``(E, N)``, with the same floating-point operations
-    #: per entry), and ``heun_matrix(h) -> (A0, A1)``, each ``(2, 3 + heun_n_features)``, such
+    #: propagation) for 2-state, 1-input companion models: ``heun_features(yx, x1, u0, h, out)``
+    #: writes ``heun_n_features`` feature rows into ``out`` ``(..., heun_n_features, N)`` from
+    #: ``yx = [y0, x0]`` ``(..., 2, N)`` (Heun's predictor ``y0 = x0 + h x1`` stacked on ``x0``, so
+    #: one call can treat both) and ``x1`` ``(..., N)``; ``u0`` a float, or ``(E,)`` for ``E``
+    #: copies (``(E, 2, N)`` blocks), with the same floating-point operations per entry. And
+    #: ``heun_matrix(h) -> (A0, A1)``, each ``(2, 3 + heun_n_features)``, such
     #: that one Heun step of ``h`` seconds is ``[x0', x1'] = (A0 + u A1) [x0, x1, features, 1]``,
     #: exactly in real arithmetic. The particle filter then moves all particles, with their
     #: process noise, in one matrix product.

@@ -126,16 +126,14 @@ class PendulumModel(SDCModel):
 
     heun_n_features = 2
 
-    def heun_features(self, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, u0: Any, h: float,
-                      out: np.ndarray) -> None:
-        """``[sin(x0), sin(y0)]`` into ``out (..., 2, N)``, with Heun's predictor ``y0 = x0 + h x1`` (given).
-        The drift is ``x1' = -(g/l) sin(x0) - (k/m) x1 + b T``, so Heun's step is linear in ``x0``,
-        ``x1``, these two and ``T`` (:meth:`heun_matrix`); ``u0`` does not enter."""
-        np.sin(x0, out=out[..., 0, :])
-        np.sin(y0, out=out[..., 1, :])
+    def heun_features(self, yx: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
+        """``[sin(y0), sin(x0)]`` into ``out (..., 2, N)`` from ``yx = [y0, x0]`` ``(..., 2, N)``, with Heun's
+        predictor ``y0 = x0 + h x1``: one ``sin`` call. The drift is ``x1' = -(g/l) sin(x0) - (k/m) x1 +
+        b T``, so Heun's step is linear in ``x0``, ``x1``, these two and ``T`` (:meth:`heun_matrix`)."""
+        np.sin(yx, out=out)
 
     def heun_matrix(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + T A1) [x0, x1, sin(x0), sin(y0), 1]`` (see
+        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + T A1) [x0, x1, sin(y0), sin(x0), 1]`` (see
         :meth:`heun_features`). With ``F = -(g/l) sin``, ``c = -k/m``, ``a1 = F(x0) + c x1 + b T``, the
         predictor ``y = x + h f(x)`` and ``b1 = F(y0) + c y1 + b T``::
 
@@ -144,8 +142,8 @@ class PendulumModel(SDCModel):
         """
         c, b, G = -self._k_m, self._b, -self._g_l
         hc = h * c
-        A0 = np.array([[1.0, h + 0.5 * h * hc, 0.5 * h * h * G, 0.0, 0.0],
-                       [0.0, 1.0 + hc + 0.5 * hc * hc, 0.5 * h * (1.0 + hc) * G, 0.5 * h * G, 0.0]])
+        A0 = np.array([[1.0, h + 0.5 * h * hc, 0.0, 0.5 * h * h * G, 0.0],
+                       [0.0, 1.0 + hc + 0.5 * hc * hc, 0.5 * h * G, 0.5 * h * (1.0 + hc) * G, 0.0]])
         A1 = np.zeros((2, 5))
         A1[:, 4] = 0.5 * h * h * b, h * b * (1.0 + 0.5 * hc)
         return A0, A1

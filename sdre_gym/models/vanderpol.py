@@ -96,25 +96,23 @@ class VanDerPolModel(SDCModel):
 
     heun_n_features = 2
 
-    def heun_features(self, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray, u0: Any, h: float,
-                      out: np.ndarray) -> None:
-        """``[x0^2 x1, y0^2 y1]`` into ``out (..., 2, N)``, with Heun's predictor ``y = x + h f(x)``
-        (``y0 = x0 + h x1`` given).
+    def heun_features(self, yx: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
+        """``[y0^2 y1, x0^2 x1]`` into ``out (..., 2, N)`` from ``yx = [y0, x0]`` ``(..., 2, N)``, with Heun's
+        predictor ``y = x + h f(x)`` (``y0 = x0 + h x1`` given).
 
         The drift is ``x1' = (u - 1) x0 - mu x1 + mu x0^2 x1``: linear in ``x0``, ``x1`` and
         ``x0^2 x1`` (with ``u``-dependent coefficients), so Heun's step is linear in ``x0``, ``x1``
         and these two features (:meth:`heun_matrix`). ``y1 = h (u - 1) x0 + (1 - h mu) x1 + h mu x0^2 x1``.
         """
         u = u0 if isinstance(u0, float) else u0[..., None]
-        p1, p2 = out[..., 0, :], out[..., 1, :]
-        np.multiply(x0, x0, out=p1)
+        np.multiply(yx, yx, out=out)  # [y0^2, x0^2]
+        p2, p1 = out[..., 0, :], out[..., 1, :]
         np.multiply(p1, x1, out=p1)
-        y1 = (h * (u - 1.0)) * x0 + (1.0 - h * self.mu) * x1 + (h * self.mu) * p1
-        np.multiply(y0, y0, out=p2)
+        y1 = (h * (u - 1.0)) * yx[..., 1, :] + (1.0 - h * self.mu) * x1 + (h * self.mu) * p1
         np.multiply(p2, y1, out=p2)
 
     def heun_matrix(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + u A1) [x0, x1, x0^2 x1, y0^2 y1, 1]`` (see
+        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + u A1) [x0, x1, y0^2 y1, x0^2 x1, 1]`` (see
         :meth:`heun_features`). With ``al = u - 1``::
 
             x0' = (1 + h^2 al/2) x0 + (h - h^2 mu/2) x1 + h^2 mu/2 x0^2 x1
@@ -123,9 +121,9 @@ class VanDerPolModel(SDCModel):
         """
         mu = self.mu
         k = h * (1.0 - 0.5 * mu * h)
-        A0 = np.array([[1.0 - 0.5 * h * h, h - 0.5 * h * h * mu, 0.5 * h * h * mu, 0.0, 0.0],
-                       [-k, 1.0 + 0.5 * h * (h * mu * mu - 2.0 * mu - h), 0.5 * h * mu * (1.0 - h * mu),
-                        0.5 * h * mu, 0.0]])
+        A0 = np.array([[1.0 - 0.5 * h * h, h - 0.5 * h * h * mu, 0.0, 0.5 * h * h * mu, 0.0],
+                       [-k, 1.0 + 0.5 * h * (h * mu * mu - 2.0 * mu - h), 0.5 * h * mu,
+                        0.5 * h * mu * (1.0 - h * mu), 0.0]])
         A1 = np.zeros((2, 5))
         A1[0, 0] = 0.5 * h * h
         A1[1, 0] = k
