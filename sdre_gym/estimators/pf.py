@@ -171,7 +171,9 @@ class ParticleFilter(Estimator):
     paper's tuning). Over 200 paired reproduction runs (``reproduce_paper.py
     --runs 200``) the PF's MSE and MAE with Heun differ from RK4's by at most
     1.3 standard errors, and in 600 pendulum runs (seeds 1000-1599) each lost
-    track in 2. Heun is 17-28% cheaper per update. ``integrator="rk4"``
+    track in 2. Through the linear-feature product (see "Layout and speed") a Heun
+    update takes 40-41 us on the pendulum and 36 us on Van der Pol, against 71-75
+    and 57-58 us with RK4 (paper tuning, 500 particles). ``integrator="rk4"``
     propagates with the model's ``flow``: the env's own RK4, or a model's own
     discretisation (the default for models that override ``flow``).
 
@@ -194,7 +196,7 @@ class ParticleFilter(Estimator):
     The common step (finite particles, an informative measurement) is settled
     with one reduction over the log-weights; anything else takes the general
     path, which handles each case separately. With 500 particles an update
-    takes about 41-44 us here on the pendulum and 37-39 us on Van der Pol
+    takes about 40-43 us here on the pendulum and 35-37 us on Van der Pol
     (``scripts/benchmark.py``). Timed inside the update loop, ~12 us are the 1000
     normal draws and each of the ~20 other numpy calls costs about 1 us, twice
     its cost when timed alone: the per-call cost, not the arithmetic, dominates.
