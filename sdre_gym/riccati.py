@@ -246,6 +246,31 @@ def _value_range(v: Any) -> tuple[float, float]:
     return float(v.min()), float(v.max())
 
 
+def _stable_root(x: Any, root: Any, num: Any, x_range: tuple[float, float], inv_s: Any) -> Any:
+    """The stabilising root ``(x + root) / s = num / (root - x)`` of ``s p^2 - 2 x p - num = 0``
+    (``root = sqrt(x^2 + s num)``), in the form free of cancellation for the sign of ``x``: both forms
+    for every entry and a select only where ``x`` takes both signs in the batch, under an error-state
+    guard (the discarded form may divide by 0)."""
+    if x_range[0] > 0.0:
+        return (x + root) * inv_s
+    if not x_range[1] > 0.0:
+        return num / (root - x)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return np.where(x > 0.0, (x + root) * inv_s, num / (root - x))
+
+
+def _companion_roots(
+    a: Any, c: Any, s: Any, inv_s: Any, q11: Any, q22: Any,
+    a_range: tuple[float, float], c_range: tuple[float, float],
+) -> tuple[Any, Any, Any, Any]:
+    """``d, p2, e, p3`` of the closed form (see :func:`companion_care`), the scalar's operations entrywise."""
+    d = np.sqrt(a * a + s * q11)
+    p2 = _stable_root(a, d, q11, a_range, inv_s)
+    r2 = q22 + 2.0 * p2
+    e = np.sqrt(c * c + s * r2)
+    return d, p2, e, _stable_root(c, e, r2, c_range, inv_s)
+
+
 def _companion_care_batch(
     a: np.ndarray, c: Any, s: Any, q11: Any, q12: Any, q22: Any,
     a_range: tuple[float, float] | None = None, c_range: tuple[float, float] | None = None,
@@ -284,23 +309,7 @@ def _companion_care_batch(
     )
     if proven:
         inv_s = 1.0 / fs  # type: ignore[operator]
-        d = np.sqrt(a * a + s * q11)
-        if a_min > 0.0:
-            p2 = (a + d) * inv_s
-        elif not a_max > 0.0:
-            p2 = q11 / (d - a)
-        else:  # both branches on every entry: the discarded one may divide by 0
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                p2 = np.where(a > 0.0, (a + d) * inv_s, q11 / (d - a))
-        r2 = q22 + 2.0 * p2
-        e = np.sqrt(c * c + s * r2)
-        if c_min > 0.0:
-            p3 = (c + e) * inv_s
-        elif not c_max > 0.0:
-            p3 = r2 / (e - c)
-        else:
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                p3 = np.where(c > 0.0, (c + e) * inv_s, r2 / (e - c))
+        d, p2, e, p3 = _companion_roots(a, c, s, inv_s, q11, q22, (a_min, a_max), (c_min, c_max))
         if not need_p1:
             return None, p2, p3, None, d
         p1 = d * p3 - c * p2
@@ -308,22 +317,8 @@ def _companion_care_batch(
             p1 = p1 - q12
         return p1, p2, p3, None, d
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv_s = 1.0 / s
-        d = np.sqrt(a * a + s * q11)
-        if a_min > 0.0:  # the branches: one side for every entry, or both and a select
-            p2 = (a + d) * inv_s
-        elif not a_max > 0.0:
-            p2 = q11 / (d - a)
-        else:
-            p2 = np.where(a > 0.0, (a + d) * inv_s, q11 / (d - a))
-        r2 = q22 + 2.0 * p2
-        e = np.sqrt(c * c + s * r2)
-        if c_min > 0.0:
-            p3 = (c + e) * inv_s
-        elif not c_max > 0.0:
-            p3 = r2 / (e - c)
-        else:
-            p3 = np.where(c > 0.0, (c + e) * inv_s, r2 / (e - c))
+        # np.divide: a number s = 0 gives inf here (its entries fail the tests below), not ZeroDivisionError
+        d, p2, e, p3 = _companion_roots(a, c, s, np.divide(1.0, s), q11, q22, (a_min, a_max), (c_min, c_max))
         # the scalar's tests: d, e > tol; B = 0 with an unstable A; finiteness of p1 (finite only if
         # p2 and p3 are). Bounds over the batch settle them in the common case.
         sure = float(np.min(d)) > tol_max and float(np.min(e)) > tol_max and _value_range(s)[0] > 0.0

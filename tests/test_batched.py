@@ -179,7 +179,7 @@ def test_riccati_with_number_coefficients_matches_the_scalar(weights: tuple, c_k
         a = np.abs(a) if a_sign == "positive" else (-np.abs(a) if a_sign == "negative" else a)
         a[:3] = (0.0, 1e-300, -1e-300) if a_sign == "mixed" else a[:3]
         c = -1.0 if c_kind == "number" else rng.standard_normal(300)
-        for s in (np.float64(0.79), np.array(2.5), 1e-35):
+        for s in (np.float64(0.79), np.array(2.5), 1e-35, 0.0):  # 0.0: B = 0, the Lyapunov limit where A is Hurwitz
             p1, p2, p3, ok = companion_care_batch(a, c, s, *weights)
             for i in range(300):
                 ci = c if c_kind == "number" else c[i]
