@@ -499,7 +499,7 @@ class ParticleFilter(Estimator):
         # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
         # allows (each costs ~1 us at 500 particles inside the loop, more than its arithmetic)
         X = self._X2
-        if self._lin is not None:  # the particles are rows 0-1 of one of two work arrays
+        if self._lin is not None:  # the particles are rows 1-2 of one of two work arrays
             base = X.base
             Win = base if (base is self._W_a or base is self._W_b) else None
             if Win is None:  # fresh particles (reset, resampling): their predictor row explicitly
