@@ -539,6 +539,32 @@ def test_particle_filter_survives_vanishing_likelihoods_and_dead_particles() -> 
     assert pf.diagnostics["nonfinite_particles"] > 0 and pf.diagnostics["resampling_steps"] == 1
     assert np.all(np.isfinite(m)) and np.all(np.isfinite(pf.particles))
 
+    # the one-product propagation (the default for the paper systems) hands a non-finite particle to
+    # the general path too: weight 0, counted, replaced at the forced resampling; single = batched
+    from sdre_gym.estimators.batched import BatchedParticleFilter
+
+    for model in (PendulumModel(), VanDerPolModel()):
+        pf = ParticleFilter(model, seed=3, resample_threshold=0.0)
+        batched = BatchedParticleFilter(model, 1, seed=[np.random.SeedSequence(3)], resample_threshold=0.0)
+        assert pf._lin is not None
+        x0 = np.asarray(model.x_target) + 0.1
+        pf.reset(x0, 0.01 * np.eye(2))
+        batched.reset(x0, 0.01 * np.eye(2), seed=[3])
+        for _ in range(3):
+            pf.update(np.zeros(1), x0[:1])
+            batched.update(np.zeros((1, 1)), x0[None, :1])
+        pf._X2[1, 7] = np.inf  # one particle's velocity
+        batched._particles[0, 1, 7] = np.inf
+        with np.errstate(invalid="ignore"):
+            m = pf.update(np.zeros(1), x0[:1])
+        mb = batched.update(np.zeros((1, 1)), x0[None, :1])
+        assert pf.diagnostics["nonfinite_particles"] == 1 and pf.diagnostics["resampling_steps"] == 1
+        assert np.all(np.isfinite(m)) and np.all(np.isfinite(pf.particles))
+        np.testing.assert_array_equal(mb[0], m)
+        np.testing.assert_array_equal(batched.particles[0], pf.particles)
+        m = pf.update(np.zeros(1), x0[:1])  # and on from the resampled cloud
+        np.testing.assert_array_equal(batched.update(np.zeros((1, 1)), x0[None, :1])[0], m)
+
 
 # ------------------------------------------------------------------ SDRE-KF fallbacks
 @pytest.mark.parametrize("companion", [True, False])
