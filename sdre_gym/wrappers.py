@@ -28,7 +28,7 @@ from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["EstimatedObservation", "make_estimated_env", "ESTIMATOR_SPAWN_KEY"]
+__all__ = ["EstimatedObservation", "make_estimated_env", "with_estimator", "ESTIMATOR_SPAWN_KEY"]
 
 #: spawn key that separates the estimator's random stream from the env's: the
 #: estimator is seeded with ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``
@@ -229,10 +229,20 @@ def make_estimated_env(
         env = env_cls_or_id(**env_kwargs)
     else:
         raise ValueError(f"env_cls_or_id must be an env class, a callable or an env id, got {env_cls_or_id!r}")
+    return with_estimator(env, estimator, EstimatedObservation, estimator_kwargs, include_covariance)
+
+
+def with_estimator(
+    env: Any, estimator: Any, wrapper: Callable[..., Any], estimator_kwargs: dict[str, Any] | None,
+    include_covariance: bool,
+) -> Any:
+    """``env`` itself when ``estimator`` is ``None`` (then no estimator option may be given), else
+    ``wrapper(env, estimator, ...)``: the rule of :func:`make_estimated_env` and the vector entry points.
+
+    :raises ValueError: on ``include_covariance``/``estimator_kwargs`` without an estimator.
+    """
     if estimator is None:
         if include_covariance or estimator_kwargs:
             raise ValueError("include_covariance/estimator_kwargs need an estimator (e.g. estimator='sdre-kf')")
         return env
-    return EstimatedObservation(
-        env, estimator, include_covariance=include_covariance, estimator_kwargs=estimator_kwargs
-    )
+    return wrapper(env, estimator, include_covariance=include_covariance, estimator_kwargs=estimator_kwargs)

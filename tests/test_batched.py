@@ -225,7 +225,7 @@ def test_sdre_kf_rate_bound_covers_every_copy(system: str, tuning: str) -> None:
     for miss in (None, rng.random(64) < 0.3):
         for scale in (0.01, 0.3, 1.5):
             Xs = np.asarray(x0[0])[:, None] + scale * (X - np.asarray(x0[0])[:, None])
-            a, c, _, g, G, observable, ok, rho_peak = batched._gains(Xs)
+            a, c, _, g, G, observable, ok, rho_peak = batched._gains(Xs, bound_rate=True)
             if rho_peak is None:
                 continue
             bounded += 1

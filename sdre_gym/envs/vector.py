@@ -434,15 +434,10 @@ class SDREVanDerPolVectorEnv(SDREVectorEnv):
 def _with_estimator(
     venv: SDREVectorEnv, estimator: Any, estimator_kwargs: dict[str, Any] | None, include_covariance: bool
 ) -> Any:
-    if estimator is None:
-        if estimator_kwargs or include_covariance:
-            raise ValueError("include_covariance/estimator_kwargs need an estimator (e.g. estimator='sdre-kf')")
-        return venv
     from sdre_gym.vector_wrappers import EstimatedVectorObservation
+    from sdre_gym.wrappers import with_estimator
 
-    return EstimatedVectorObservation(
-        venv, estimator, estimator_kwargs=estimator_kwargs, include_covariance=include_covariance
-    )
+    return with_estimator(venv, estimator, EstimatedVectorObservation, estimator_kwargs, include_covariance)
 
 
 def make_pendulum_vector(

@@ -51,6 +51,7 @@ from sdre_gym._validation import as_finite_array, check_covariance, check_positi
 from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step_batch
 from sdre_gym.estimators.base import Estimator
 from sdre_gym.estimators.pf import ParticleFilter
+from sdre_gym.estimators.ukf import sigma_point_parameters
 from sdre_gym.models.base import SDCModel, batch_companion_functions, companion_constants, scalar_twin
 from sdre_gym.riccati import RiccatiError, _companion_care_batch, _scalar, _value_range, companion_care_ranges
 
@@ -451,7 +452,7 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             return self._hcol(X[0], X[1])
         return np.asarray(self.model.h(X.T))[:, 0]
 
-    def _gains(self, X: np.ndarray) -> tuple[Any, ...]:
+    def _gains(self, X: np.ndarray, bound_rate: bool = False) -> tuple[Any, ...]:
         """Companion coefficients and the filter gain at columns ``X (2, k)``: paper eqs. (15)-(16).
 
         :func:`~sdre_gym.estimators.sdre_kf.companion_filter_gain` elementwise.
@@ -459,7 +460,8 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
             s12, s22)`` of ``(k,)`` arrays, meaningful where the pair is observable (eq. 16:
             ``observable``) and the ARE solved (``ok``); each mask is ``None`` when it holds for
             every copy. ``rho_peak`` bounds the sub-step rate ``rho`` (see :meth:`_rho`) of every
-            copy, or is ``None`` when no bound comes from the batch's ranges alone.
+            copy, or is ``None`` when no bound comes from the batch's ranges alone or ``bound_rate``
+            is false (the caller has no use for it).
         """
         Xv = X.T
         a, c, b = self._coeffs(Xv)
@@ -478,15 +480,12 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         _, p2, p3, ok, d = _companion_care_batch(a, c, s, h11, h12, w11, a_range, c_range, need_p1=False)
         s12 = p2 + c * p3
         s22 = (d + c * c) * p3 + c * p2 - h12  # p1 + 2 c p2 + c^2 p3, p1 = d p3 - c p2 - h12
-        if self._g_one:  # x * (1.0 * (1 / r)) is x * (1 / r)
-            gr = self._inv_r
-            G = (p3 * gr, s12 * gr, p3, s12, s22)
-        else:
-            gr = g * self._inv_r
-            G = (p3 * gr, s12 * gr, p3, s12, s22)
+        gr = self._inv_r if self._g_one else g * self._inv_r  # x * (1.0 * (1 / r)) is x * (1 / r)
+        G = (p3 * gr, s12 * gr, p3, s12, s22)
         rho_peak = None
         fs, fg, f11, f12 = _scalar(s), _scalar(g), _scalar(h11), _scalar(h12)
-        if observable is None and ok is None and None not in (fs, fg, f11, f12) and c_range[0] == c_range[1]:
+        if bound_rate and observable is None and ok is None and None not in (fs, fg, f11, f12) \
+                and c_range[0] == c_range[1]:
             # interval bounds: p2, p3 from the ends of the range of a (c is one number), then
             # l1 = g p3 / r, l2 = g (p2 + c p3) / r and rho = max(1 + |l1|, |a - l2| + |c|), or
             # max(1, |a| + |c|) without a measurement
@@ -572,7 +571,8 @@ class BatchedSDREKalmanFilter(BatchedEstimator):
         held = None
         while True:
             Xc = X if cur is None else X[:, cur]
-            a, c, b, g, G, observable, ok, rho_peak = self._gains(Xc)
+            # the rate bound decides a first, adaptive sub-step of every copy; nothing else reads it
+            a, c, b, g, G, observable, ok, rho_peak = self._gains(Xc, bound_rate=cur is None and not fixed)
             if observable is not None or ok is not None:
                 k = Xc.shape[1]
                 valid = self._valid(observable, ok, k)
@@ -707,7 +707,6 @@ class BatchedExtendedKalmanFilter(BatchedEstimator):
         W = self.process_cov
         self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1]))
         self._r = float(self.meas_intensity[0, 0])
-        self._inv_r = 1.0 / self._r
         self._fcol = scalar_twin(model, "f_columns", "f") if self.n_action == 1 else None
         self._hcol = scalar_twin(model, "h_columns", "h")
         self._P3: np.ndarray | None = None  # (3, N): p11, p12, p22
@@ -1036,13 +1035,7 @@ class BatchedUnscentedKalmanFilter(BatchedEstimator):
         n, p = self.n_state, self.n_obs
         self.process_cov = Estimator._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
         self.meas_cov = Estimator._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        alpha = check_positive(alpha, "alpha")
-        if alpha > 1.0:
-            raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
-        beta = float(as_finite_array(beta, "beta", ()))
-        kappa = float(max(3 - n, 0)) if kappa is None else float(as_finite_array(kappa, "kappa", ()))
-        if n + kappa <= 0:
-            raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
+        alpha, beta, kappa = sigma_point_parameters(alpha, beta, kappa, n)
         self.alpha, self.beta, self.kappa = alpha, beta, kappa
         # MerweScaledSigmaPoints._compute_weights
         lam = alpha**2 * (n + kappa) - n

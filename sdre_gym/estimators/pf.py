@@ -407,7 +407,7 @@ class ParticleFilter(Estimator):
             B += 0.0  # no negative zeros: an entry then equals its batched twin B1 u + B0 + B2 y exactly
         self._B = (B0, B1, B2)
         self._P1 = B0.copy()  # the single filter's product rows
-        self._lin = (feats, nf, cols)
+        self._lin = (feats, nf)
         # the entries that depend on u or y, as Python floats (the batch's B1 u + B0 + B2 y entrywise)
         self._P1_uy = [(int(i), int(j), float(B0[i, j]), float(B1[i, j]), float(B2[i, j]))
                        for i, j in np.argwhere((B1 != 0.0) | (B2 != 0.0))]
@@ -499,6 +499,7 @@ class ParticleFilter(Estimator):
         # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
         # allows (each costs ~1 us at 500 particles inside the loop, more than its arithmetic)
         X = self._X2
+        r_scaled = None  # the scaled residuals, where the propagation's product makes them
         if self._lin is not None:  # the particles are rows 1-2 of one of two work arrays
             base = X.base
             Win = base if (base is self._W_a or base is self._W_b) else None
@@ -537,12 +538,11 @@ class ParticleFilter(Estimator):
                 Xn = Z
         # the common case: finite particles (one cheap test) and an informative measurement; anything
         # else takes the general path
-        res = self._lin is not None and self._res_s is not None
         if not math.isfinite(Xn.sum()):
-            return self._update_general(Xn, y, r_scaled if res else None)
+            return self._update_general(Xn, y, r_scaled)
         log_w, w = self._log_w, self._w
         if y is not None:
-            if res:
+            if r_scaled is not None:
                 candidate = log_w - r_scaled * r_scaled
             elif self._hcol is not None:
                 r = y.item(0) - self._hcol(Xn[0], Xn[1])
@@ -552,7 +552,7 @@ class ParticleFilter(Estimator):
             c_max = candidate.max()
             # log_w <= 0, so c_max >= the threshold implies max(ll) >= it (NaN fails: general path)
             if not c_max >= self.min_log_likelihood:
-                return self._update_general(Xn, y, r_scaled if res else None)
+                return self._update_general(Xn, y, r_scaled)
             log_w = candidate - c_max  # shifted to a maximum of 0: nothing can underflow to all-zero
             w = np.exp(log_w)
             w /= w.sum()

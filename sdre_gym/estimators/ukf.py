@@ -20,7 +20,20 @@ from sdre_gym._validation import as_finite_array, check_positive
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["UnscentedKalmanFilter", "ukf_predict", "ukf_correct"]
+__all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "ukf_predict", "ukf_correct"]
+
+
+def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[float, float, float]:
+    """Validated Merwe sigma-point parameters for ``n`` states: ``alpha`` in ``(0, 1]``, ``beta`` finite,
+    ``kappa`` in ``(-n, inf)`` (``None``: ``max(3 - n, 0)``). Shared by the single and the batched UKF."""
+    alpha = check_positive(alpha, "alpha")
+    if alpha > 1.0:
+        raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
+    beta = float(as_finite_array(beta, "beta", ()))
+    kappa = float(max(3 - n, 0)) if kappa is None else float(as_finite_array(kappa, "kappa", ()))
+    if n + kappa <= 0:
+        raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
+    return alpha, beta, kappa
 
 
 def ukf_predict(ukf: Any, u: np.ndarray) -> None:
@@ -88,13 +101,7 @@ class UnscentedKalmanFilter(Estimator):
         n, p = self.n_state, self.n_obs
         self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
         self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        alpha = check_positive(alpha, "alpha")
-        if alpha > 1.0:
-            raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
-        beta = float(as_finite_array(beta, "beta", ()))
-        kappa = float(max(3 - n, 0)) if kappa is None else float(as_finite_array(kappa, "kappa", ()))
-        if n + kappa <= 0:
-            raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
+        alpha, beta, kappa = sigma_point_parameters(alpha, beta, kappa, n)
         self.alpha, self.beta, self.kappa = alpha, beta, kappa
 
         from filterpy.kalman import MerweScaledSigmaPoints
