@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from sdre_gym._validation import as_finite_array, check_covariance
+from sdre_gym.kernels import njit
 
 __all__ = [
     "RiccatiError",
@@ -56,6 +57,8 @@ __all__ = [
     "companion_care_scalar",
     "companion_care_batch",
     "companion_care_ranges",
+    "companion_care_row",
+    "observer_companion_care_row",
 ]
 
 _EPS = np.finfo(np.float64).eps
@@ -656,3 +659,49 @@ def kalman_gain_batch(A: Any, C: Any, W: Any, V: Any, *, method: str = "auto") -
     else:
         S = solve_care_batch(np.swapaxes(A, -1, -2), np.swapaxes(C, -1, -2), W, V, method=method)
     return S @ np.swapaxes(C, -1, -2) @ np.linalg.inv(V), S
+
+
+# ------------------------------------------------------------------ compiled closed forms
+@njit
+def companion_care_row(a: float, c: float, s: float, q11: float, q12: float, q22: float):  # pragma: no cover
+    """Closed-form stabilising CARE solution for ``A = [[0, 1], [a, c]]``, ``B R^{-1} B' = diag(0, s)``.
+
+    The compiled row form of :func:`companion_care` (same equations, see there), for kernels:
+    returns ``(ok, d, p1, p2, p3)`` with ``ok`` false where no stabilising solution exists
+    (then the values are unspecified) instead of raising. ``d = sqrt(a^2 + s q11)``.
+    """
+    d = math.sqrt(a * a + s * q11)
+    tol = 1e-13 * (1.0 + abs(a) + abs(c))
+    if not d > tol:
+        return False, d, 0.0, 0.0, 0.0
+    if (a > 0.0 or c > 0.0) and not s > 0.0:
+        return False, d, 0.0, 0.0, 0.0
+    inv_s = 1.0 / s if s > 0.0 else 0.0  # used only where s > 0
+    p2 = (a + d) * inv_s if a > 0.0 else q11 / (d - a)
+    r2 = q22 + 2.0 * p2
+    e = math.sqrt(c * c + s * r2)
+    if not e > tol:
+        return False, d, 0.0, 0.0, 0.0
+    p3 = (c + e) * inv_s if c > 0.0 else r2 / (e - c)
+    p1 = d * p3 - c * p2 - q12
+    ok = math.isfinite(p1) and math.isfinite(p2) and math.isfinite(p3)
+    return ok, d, p1, p2, p3
+
+
+@njit
+def observer_companion_care_row(a: float, c: float, g: float, w11: float, w12: float, w22: float, r: float):  # pragma: no cover
+    """Closed-form filter ARE ``A S + S A' - S C' r^{-1} C S + W = 0`` for ``A = [[0, 1], [a, c]]``,
+    ``C = [g, 0]``, scalar ``r > 0``: the observer dual of :func:`companion_care_row`.
+
+    The constant similarity ``T = [[0, 1], [1, c]]`` maps the filter equation onto the
+    companion control ARE with ``s = g^2 / r`` and weights ``h11 = c^2 w11 - 2 c w12 + w22``,
+    ``h12 = w12 - c w11``, ``h22 = w11``; then ``S = T' P T``. Returns
+    ``(ok, s11, s12, s22)``; ``ok`` is false where ``(A, C)`` is not detectable.
+    """
+    h11 = c * c * w11 - 2.0 * c * w12 + w22
+    h12 = w12 - c * w11
+    ok, d, p1, p2, p3 = companion_care_row(a, c, g * g / r, h11, h12, w11)
+    s11 = p3
+    s12 = p2 + c * p3
+    s22 = (d + c * c) * p3 + c * p2 - h12
+    return ok, s11, s12, s22

@@ -1,4 +1,4 @@
-"""The one interface every state estimator implements.
+"""The one interface every state estimator implements, for one env and for a batch.
 
 Time line (the env's convention, ``dt = model.dt``)::
 
@@ -8,20 +8,21 @@ Time line (the env's convention, ``dt = model.dt``)::
 
 After ``reset(mean, cov)`` the estimate describes ``x_0`` *before* any
 measurement. Each ``update(u_k, y_{k+1})`` carries the estimate from ``t_k`` to
-``t_{k+1}`` with the action ``u_k`` that was applied over the interval and
-conditions it on the measurement ``y_{k+1}`` taken at its end, so after the
-call ``mean`` estimates ``x_{k+1}`` given ``y_1 .. y_{k+1}``. The
-continuous-time filters (SDRE-KF, EKF) integrate their ODE over the interval
-with explicit Euler sub-steps, using ``u_k`` and the end-of-interval
-measurement ``y_{k+1}`` held constant over the interval; the innovation
-``y_{k+1} - h(x_hat(tau))`` is re-evaluated at every sub-step. The
-discrete-time filters (PF, UKF, discrete EKF) predict with the RK4 flow (the
-PF by default with Heun's method, see :class:`~sdre_gym.estimators.ParticleFilter`)
-and then correct with ``y_{k+1}``.
+``t_{k+1}`` with the action ``u_k`` applied over the interval and conditions it
+on the measurement ``y_{k+1}`` taken at its end, so after the call ``mean``
+estimates ``x_{k+1}`` given ``y_1 .. y_{k+1}``.
 
-Missing measurements: a ``y`` containing NaN means "no measurement this step"
-when ``nan_policy="skip"`` (the default): the filter only predicts and
-``diagnostics["missing_measurements"]`` counts the step. With
+**One env or a batch.** Every filter takes either one state or a leading batch
+axis, decided by the prior given to :meth:`Estimator.reset`: a mean ``(n,)``
+gives one filter (``update(u (m,), y (p,))``, ``mean (n,)``, ``cov (n, n)``); a
+mean ``(N, n)`` gives ``N`` independent copies (``update(u (N, m), y (N, p))``,
+``mean (N, n)``, ``cov (N, n, n)``), as the native vector envs need. Internally
+both are a batch: one env is a batch of one, and each filter's equations exist
+once, in a kernel that loops over the batch (:mod:`sdre_gym.kernels`).
+
+**Missing measurements.** A ``y`` (or a row of a batch) containing NaN means
+"no measurement this step" when ``nan_policy="skip"`` (the default): the filter
+only predicts and the ``missing_measurements`` counter counts the step. With
 ``nan_policy="raise"`` such a ``y`` raises :class:`ValueError`. An infinite
 ``y`` always raises.
 """
@@ -29,7 +30,6 @@ when ``nan_policy="skip"`` (the default): the filter only predicts and
 from __future__ import annotations
 
 import math
-from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
 import numpy as np
@@ -43,27 +43,20 @@ __all__ = ["Estimator", "SeedLike"]
 SeedLike = int | np.random.SeedSequence | np.random.Generator | None
 
 _NAN_POLICIES = ("skip", "raise")
-
-
 _F64 = np.dtype(np.float64)
 
 
-def _all_finite(a: np.ndarray) -> bool:
-    """``np.isfinite(a).all()``, without numpy's per-call overhead for the small vectors of a step."""
-    size = a.size
-    if size <= 16:
-        if size == 1:
-            return math.isfinite(a.item())
-        # a sum of finite floats is finite unless it overflows; NaN and inf propagate
-        return math.isfinite(sum(a.tolist() if a.ndim == 1 else a.ravel().tolist())) or bool(np.isfinite(a).all())
-    return bool(np.isfinite(a).all())
+def _finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()``: one sum (finite unless an entry is NaN/inf or it overflows)."""
+    return math.isfinite(a.sum()) or bool(np.isfinite(a).all())
 
 
-class Estimator(ABC):
-    """Abstract state estimator: ``reset(mean, cov)``, then ``update(u, y)`` once per sample interval.
+class Estimator:
+    """State estimator: ``reset(mean, cov)``, then ``update(u, y)`` once per sample interval.
 
-    Subclasses implement :meth:`_reset` and :meth:`_update` and keep the
-    estimate in ``self._x`` ``(n,)`` and its covariance in ``self._P`` ``(n, n)``.
+    Subclasses implement :meth:`_reset` and :meth:`_update` on the batch arrays
+    ``self._X (N, n)`` (and, where they keep one, ``self._P (N, n, n)``), and may
+    extend :attr:`counters`.
 
     :param model: the :class:`~sdre_gym.models.base.SDCModel` the filter uses
         (dynamics, measurement, ``dt``, default noise levels).
@@ -73,8 +66,10 @@ class Estimator(ABC):
 
     #: registry name, e.g. ``"sdre-kf"``
     name: ClassVar[str] = ""
-    #: ``"continuous"`` (Euler-integrated ODE filter) or ``"discrete"``
+    #: ``"continuous"`` (Kalman-Bucy-type ODE filter) or ``"discrete"``
     time_model: ClassVar[str] = ""
+    #: per-copy event counters (``diagnostics`` keys); the first two are kept by this base class
+    counters: ClassVar[tuple[str, ...]] = ("steps", "missing_measurements")
 
     def __init__(self, model: SDCModel, *, nan_policy: str = "skip") -> None:
         if not isinstance(model, SDCModel):
@@ -85,117 +80,222 @@ class Estimator(ABC):
         self.nan_policy = nan_policy
         self.n_state, self.n_action, self.n_obs = model.n_state, model.n_action, model.n_obs
         self.dt = float(model.dt)
-        self._u_shape, self._y_shape = (self.n_action,), (self.n_obs,)
-        self._x: np.ndarray | None = None
+        self.batched = False
+        self.num_envs = 1
+        self._X: np.ndarray | None = None
         self._P: np.ndarray | None = None
-        self.diagnostics: dict[str, Any] = self._new_diagnostics()
+        self._counts = np.zeros((1, len(self.counters)), dtype=np.int64)
+        self._lifetime = np.zeros(len(self.counters), dtype=np.int64)
+        self._all = np.ones(1, dtype=bool)
+        self._none = np.zeros(1, dtype=bool)
+
+    # ------------------------------------------------------------------ kernels
+    @property
+    def rows(self) -> Any:
+        """The model's row functions (:class:`~sdre_gym.kernels.ModelRows`)."""
+        return self.model.rows()
+
+    @property
+    def _params(self) -> np.ndarray:
+        """The model's parameter vector as one row ``(1, k)``, shared by every copy."""
+        p = self.__dict__.get("_params_cache")
+        if p is None:
+            p = np.ascontiguousarray(self.rows.params.reshape(1, -1))
+            self.__dict__["_params_cache"] = p
+        return p
+
+    def _kernel(self) -> Any:
+        """This filter's update kernel (built once per instance from :meth:`_build_kernel`)."""
+        k = self.__dict__.get("_kernel_cache")
+        if k is None:
+            k = self._build_kernel()
+            self.__dict__["_kernel_cache"] = k
+        return k
+
+    def _build_kernel(self) -> Any:
+        raise NotImplementedError
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_kernel_cache", None)  # compiled closures: rebuilt on demand
+        state.pop("_params_cache", None)
+        return state
 
     # ----------------------------------------------------------------- public API
-    def reset(self, mean: Any, cov: Any, seed: SeedLike = None) -> np.ndarray:
-        """Start from the prior ``x_0 ~ N(mean, cov)``; clears :attr:`diagnostics`.
+    def reset(self, mean: Any, cov: Any, seed: SeedLike = None, mask: Any = None) -> np.ndarray:
+        """Start from the prior ``x_0 ~ N(mean, cov)``; clears the counters of the copies reset.
 
-        :param mean: prior mean ``(n,)``, finite.
-        :param cov: prior covariance ``(n, n)`` symmetric PSD (a scalar or a
-            vector of variances means a diagonal matrix).
-        :param seed: seeds the estimator's own random generator (only the
-            particle filter draws random numbers); ``None`` keeps its current
-            generator.
-        :returns: the estimate after the reset, ``(n,)``.
+        :param mean: prior mean ``(n,)`` (one filter) or ``(N, n)`` (a batch of ``N``), finite.
+        :param cov: prior covariance ``(n, n)`` (every copy) or ``(N, n, n)``,
+            symmetric PSD (a scalar or a vector of variances means a diagonal matrix).
+        :param seed: seeds the estimator's own random generator (only the particle
+            filter draws); ``None`` keeps its current generator.
+        :param mask: batches only: ``(N,)`` booleans, reset only these copies
+            (``None``: all). Requires an earlier reset of the same batch size.
+        :returns: the estimate after the reset, ``(n,)`` or ``(N, n)``.
         :raises ValueError: on a wrong shape, NaN/inf, or a non-PSD ``cov``.
         """
         n = self.n_state
-        mean = as_finite_array(mean, "mean", (n,)).copy()
-        cov = check_covariance(cov, "cov", n).copy()
-        self.diagnostics = self._new_diagnostics()
-        self._reset(mean, cov, seed)
+        mean = as_finite_array(mean, "mean")
+        if mean.ndim == 1 and mean.shape == (n,):
+            batched, N = False, 1
+            means = mean.reshape(1, n)
+        elif mean.ndim == 2 and mean.shape[1] == n and mean.shape[0] >= 1:
+            batched, N = True, mean.shape[0]
+            means = mean
+        else:
+            raise ValueError(f"mean must have shape ({n},) or (N, {n}), got {mean.shape}")
+        if mask is not None:
+            if not batched or self._X is None or self._X.shape[0] != N or not self.batched:
+                raise ValueError("mask needs a batch (mean of shape (N, n)) reset before with the same N")
+            m = np.asarray(mask)
+            if m.shape != (N,) or m.dtype != bool:
+                raise ValueError(f"mask must be a boolean array of shape ({N},), got {m.dtype} {m.shape}")
+            idx = np.flatnonzero(m)
+        else:
+            idx = np.arange(N)
+        cov_arr = np.asarray(cov, dtype=np.float64) if not np.isscalar(cov) else cov
+        if batched and np.ndim(cov_arr) == 3:
+            if np.shape(cov_arr) != (N, n, n):
+                raise ValueError(f"cov must have shape ({n}, {n}) or ({N}, {n}, {n}), got {np.shape(cov_arr)}")
+            covs = np.stack([check_covariance(c, "cov", n) for c in cov_arr[idx]]) if len(idx) else cov_arr[idx]
+        else:
+            covs = np.broadcast_to(check_covariance(cov, "cov", n), (len(idx), n, n))
+        if mask is None:
+            self.batched, self.num_envs = batched, N
+            if self._counts.shape[0] != N:
+                self._lifetime += self._counts.sum(axis=0)
+                self._counts = np.zeros((N, len(self.counters)), dtype=np.int64)
+                self._all = np.ones(N, dtype=bool)
+                self._none = np.zeros(N, dtype=bool)
+            if self._X is None or self._X.shape != (N, n):
+                self._X = np.empty((N, n))
+        self._lifetime += self._counts[idx].sum(axis=0)
+        self._counts[idx] = 0
+        if len(idx):
+            self._reset(idx, np.ascontiguousarray(means[idx]), np.ascontiguousarray(covs), seed)
         return self.mean
 
-    def update(self, u: Any, y: Any) -> np.ndarray:
+    def update(self, u: Any, y: Any, active: Any = None) -> np.ndarray:
         """Advance the estimate over one sample interval and condition on the new measurement.
 
-        :param u: the action ``u_k`` ``(m,)`` actually applied over ``[t_k, t_{k+1}]``
-            (after any clipping), finite.
-        :param y: the measurement ``y_{k+1}`` ``(p,)`` taken at ``t_{k+1}``; NaN
-            marks a missing measurement (see ``nan_policy``).
-        :returns: the new mean ``(n,)`` (a copy).
-        :raises ValueError: on a wrong shape or a non-finite ``u``/``y``.
+        :param u: the action ``u_k`` applied over ``[t_k, t_{k+1}]`` (after any
+            clipping): ``(m,)`` for one filter, ``(N, m)`` (or ``(N,)`` when ``m == 1``)
+            for a batch; finite.
+        :param y: the measurement ``y_{k+1}`` at ``t_{k+1}``: ``(p,)``, or ``(N, p)``
+            (``(N,)`` when ``p == 1``); NaN marks a missing measurement (``nan_policy``).
+        :param active: batches only: ``(N,)`` booleans, update only these copies.
+        :returns: the new mean ``(n,)`` or ``(N, n)`` (a copy).
+        :raises ValueError: on a wrong shape or a non-finite ``u``, an infinite ``y``.
         :raises RuntimeError: when :meth:`reset` has not been called.
-        :raises FloatingPointError: when the estimate diverges to NaN/inf.
+        :raises FloatingPointError: naming the filter when the estimate becomes NaN/inf.
         """
-        if self._x is None:
+        if self._X is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) before update(u, y)")
-        # common case first: float64 arrays of the right shape with finite entries (a few attribute
-        # reads); anything else goes through the full checks and their error messages
-        if not (type(u) is np.ndarray and u.dtype is _F64 and u.shape == self._u_shape and _all_finite(u)):
-            u = self._check_action(u)
-        if not (type(y) is np.ndarray and y.dtype is _F64 and y.shape == self._y_shape and _all_finite(y)):
-            y = self._check_measurement(y)
-        diag = self.diagnostics
-        diag["steps"] += 1
-        if y is None:
-            diag["missing_measurements"] += 1
-        self._update(u, y)
-        x = self._x
-        if not _all_finite(x):
+        N, m, p = self.num_envs, self.n_action, self.n_obs
+        U = self._as_batch(u, m, "u")
+        Y = self._as_batch(y, p, "y")
+        if not _finite(U):
+            raise ValueError(f"u must be finite (no NaN or inf), got {u!r}")
+        miss = self._none
+        if not math.isfinite(Y.sum()):
+            if np.isinf(Y).any():
+                raise ValueError(f"y must not be infinite, got {y!r}")
+            rows = np.isnan(Y).any(axis=1)
+            if rows.any():
+                if self.nan_policy == "raise":
+                    raise ValueError(f"y must be finite (nan_policy='raise'), got {y!r}")
+                miss = rows
+        if active is None:
+            act = self._all
+        else:
+            if not self.batched:
+                raise ValueError("active is for batches (reset with a mean of shape (N, n))")
+            act = np.asarray(active)
+            if act.shape != (N,) or act.dtype != bool:
+                raise ValueError(f"active must be a boolean array of shape ({N},), got {act.dtype} {act.shape}")
+        counts = self._counts
+        if N == 1:
+            if act[0]:
+                counts[0, 0] += 1
+                if miss[0]:
+                    counts[0, 1] += 1
+        else:
+            counts[:, 0] += act
+            counts[:, 1] += miss & act
+        self._update(U, Y, miss, act)
+        X = self._X
+        if not _finite(X):
+            bad = np.flatnonzero(~np.isfinite(X).all(axis=1)).tolist()
+            where = f"copies {bad[:10]}" if self.batched else f"step {int(counts[0, 0])}"
             raise FloatingPointError(
-                f"{type(self).__name__} diverged at step {diag['steps']}: estimate {x!r}; "
-                "reduce max_step / raise substeps, or check the noise parameters"
+                f"{type(self).__name__} diverged in {where}: the estimate is no longer finite; "
+                "check the noise parameters and the prior"
             )
-        return x.copy()
+        return self.mean
 
     @property
     def mean(self) -> np.ndarray:
-        """Current state estimate ``(n,)`` (a copy)."""
-        if self._x is None:
+        """Current state estimate ``(n,)`` or ``(N, n)`` (a copy)."""
+        if self._X is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._x.copy()
+        return self._X.copy() if self.batched else self._X[0].copy()
 
     @property
     def cov(self) -> np.ndarray:
-        """Current estimate covariance ``(n, n)`` (a copy); see each filter for what it means."""
-        if self._P is None:
+        """Current estimate covariance ``(n, n)`` or ``(N, n, n)`` (a copy); see each filter."""
+        if self._X is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._P.copy()
+        P = self._cov()
+        return P.copy() if self.batched else P[0].copy()
+
+    @property
+    def diagnostics(self) -> dict[str, Any]:
+        """Counters since the last reset: ints for one filter, ``(N,)`` arrays for a batch."""
+        if self.batched:
+            return {k: self._counts[:, j].copy() for j, k in enumerate(self.counters)}
+        return {k: int(self._counts[0, j]) for j, k in enumerate(self.counters)}
+
+    def totals(self) -> dict[str, int]:
+        """Every counter summed over the copies and over all episodes since construction."""
+        tot = self._lifetime + self._counts.sum(axis=0)
+        return {k: int(tot[j]) for j, k in enumerate(self.counters)}
 
     # ---------------------------------------------------------------- to override
-    @abstractmethod
-    def _reset(self, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        """Set ``self._x``/``self._P`` (and any internal state) from a validated prior."""
+    def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
+        """Reset copies ``idx (k,)`` from validated ``mean (k, n)`` and ``cov (k, n, n)``."""
+        raise NotImplementedError
 
-    @abstractmethod
-    def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        """One sample interval with validated ``u (m,)`` and ``y (p,)`` (``None``: missing)."""
+    def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
+        """One interval: ``U (N, m)``, ``Y (N, p)``; ``miss (N,)`` rows without a measurement
+        (their ``Y`` holds NaN), ``active (N,)`` the copies to advance."""
+        raise NotImplementedError
 
-    def _new_diagnostics(self) -> dict[str, Any]:
-        """Fresh counters; subclasses extend the dict."""
-        return {"steps": 0, "missing_measurements": 0}
+    def _cov(self) -> np.ndarray:
+        """Covariances ``(N, n, n)`` (may be an internal array: the caller copies)."""
+        if self._P is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
+        return self._P
 
     # ------------------------------------------------------------------- helpers
-    def _check_action(self, u: Any) -> np.ndarray:
-        try:
-            u = np.asarray(u, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"u must be a real numeric array of shape ({self.n_action},), got {u!r}") from exc
-        if u.shape != (self.n_action,):
-            raise ValueError(f"u must have shape ({self.n_action},), got {u.shape}")
-        if not _all_finite(u):
-            raise ValueError(f"u must be finite (no NaN or inf), got {u!r}")
-        return u
-
-    def _check_measurement(self, y: Any) -> np.ndarray | None:
-        try:
-            y = np.asarray(y, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"y must be a real numeric array of shape ({self.n_obs},), got {y!r}") from exc
-        if y.shape != (self.n_obs,):
-            raise ValueError(f"y must have shape ({self.n_obs},), got {y.shape}")
-        if not _all_finite(y):
-            if np.isinf(y).any():
-                raise ValueError(f"y must not be infinite, got {y!r}")
-            if self.nan_policy == "raise":
-                raise ValueError(f"y must be finite (nan_policy='raise'), got {y!r}")
-            return None
-        return y
+    def _as_batch(self, a: Any, k: int, name: str) -> np.ndarray:
+        N = self.num_envs
+        if type(a) is not np.ndarray or a.dtype is not _F64:
+            if np.iscomplexobj(a):
+                raise ValueError(f"{name} must be real, got {a!r}")
+            try:
+                a = np.asarray(a, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{name} must be a real numeric array, got {a!r}") from exc
+        if self.batched:
+            if a.shape == (N,) and k == 1:
+                return a.reshape(N, 1)
+            if a.shape != (N, k):
+                raise ValueError(f"{name} must have shape ({N}, {k}), got {a.shape}")
+            return a
+        if a.shape != (k,):
+            raise ValueError(f"{name} must have shape ({k},), got {a.shape}")
+        return a.reshape(1, k)
 
     @staticmethod
     def _validated_noise(value: Any, default: np.ndarray, name: str, n: int, *, definite: bool) -> np.ndarray:
@@ -203,4 +303,5 @@ class Estimator(ABC):
         return check_covariance(arr, name, n, definite=definite)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(model={self.model!r})"
+        shape = f", num_envs={self.num_envs}" if self.batched else ""
+        return f"{type(self).__name__}(model={self.model!r}{shape})"

@@ -280,7 +280,6 @@ class ConvexCombinationModel(SDCModel):
         self._A2 = other.A if isinstance(other, SDCModel) else other
         self.n_state, self.n_action, self.n_obs = model.n_state, model.n_action, model.n_obs
         self.state_names, self.action_names = model.state_names, model.action_names
-        self.companion_form = False
         # share the validated parameters of the base model
         for key in (
             "dt", "substeps", "process_cov", "meas_cov", "Q", "R", "x_target", "u_target",

@@ -22,19 +22,48 @@ from typing import Any
 import numpy as np
 
 from sdre_gym._validation import check_positive
+from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
 
 __all__ = ["PendulumModel"]
 
 
 
-def _sin_ratio(e: np.ndarray) -> np.ndarray:
-    """``sin(e)/e`` elementwise, exactly 1 where ``e == 0`` (NaN stays NaN)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.sin(e) / e
-    if not math.isfinite(r.sum()):  # 0/0 where e == 0 exactly (or a non-finite e)
-        r = np.where(e == 0.0, 1.0, r)
-    return r
+@njit
+def _f(x, u, p, out):  # pragma: no cover - compiled
+    """``(omega, -(g/l) sin(theta) - (k/m) omega + T / (m l^2))``; ``p = (g/l, k/m, 1/(m l^2), pi)``."""
+    out[0] = x[1]
+    out[1] = -p[0] * math.sin(x[0]) - p[1] * x[1] + p[2] * u[0]
+
+
+@njit
+def _h(x, p, out):  # pragma: no cover
+    out[0] = x[0]
+
+
+@njit
+def _sdc(x, p, A, B, C):  # pragma: no cover
+    e = x[0] - p[3]
+    A[0, 0] = 0.0
+    A[0, 1] = 1.0
+    A[1, 0] = p[0] * (math.sin(e) / e) if e != 0.0 else p[0]
+    A[1, 1] = -p[1]
+    B[0, 0] = 0.0
+    B[1, 0] = p[2]
+    C[0, 0] = 1.0
+    C[0, 1] = 0.0
+
+
+@njit
+def _jac(x, u, p, Fx, Fu, H):  # pragma: no cover
+    Fx[0, 0] = 0.0
+    Fx[0, 1] = 1.0
+    Fx[1, 0] = -p[0] * math.cos(x[0])
+    Fx[1, 1] = -p[1]
+    Fu[0, 0] = 0.0
+    Fu[1, 0] = p[2]
+    H[0, 0] = 1.0
+    H[0, 1] = 0.0
 
 
 class PendulumModel(SDCModel):
@@ -62,7 +91,6 @@ class PendulumModel(SDCModel):
     n_obs = 1
     state_names = ("theta", "theta_dot")
     action_names = ("torque",)
-    companion_form = True
 
     def __init__(
         self,
@@ -101,125 +129,9 @@ class PendulumModel(SDCModel):
             action_high=max_torque,
             substeps=substeps,
         )
-        self._g_l = self.g / self.l
-        self._k_m = self.k / self.m
-        self._b = 1.0 / (self.m * self.l**2)
-        self._ngl0, self._km0, self._b0 = np.array(-self._g_l), np.array(self._k_m), np.array(self._b)
 
-    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
-        u = np.asarray(u, dtype=np.float64)
-        theta, omega = x[..., 0], x[..., 1]
-        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (2,)))
-        out[..., 0] = omega
-        out[..., 1] = -self._g_l * np.sin(theta) - self._k_m * omega + self._b * u[..., 0]
-        return out
+    _jit_rows = (_f, _h, _sdc, _jac)
+    _companion = True
 
-    def f_scalar(self, x0: float, x1: float, u0: float) -> tuple[float, float]:
-        """:meth:`f` of one state in plain floats (``(theta, omega, T) -> (omega, omega')``)."""
-        return x1, -self._g_l * math.sin(x0) - self._k_m * x1 + self._b * u0
-
-    def f_columns(self, x0: np.ndarray, x1: np.ndarray, u0: Any) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`f` on columns (arrays of one shape), the same operations elementwise."""
-        # 0-d array constants: the values of -g/l, k/m, b as in f, without numpy's per-call float conversion
-        return x1, self._ngl0 * np.sin(x0) - self._km0 * x1 + self._b0 * u0
-
-    heun_n_features = 2
-
-    def heun_features(self, yx: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
-        """``[sin(y0), sin(x0)]`` into ``out (..., 2, N)`` from ``yx = [y0, x0]`` ``(..., 2, N)``, with Heun's
-        predictor ``y0 = x0 + h x1``: one ``sin`` call. The drift is ``x1' = -(g/l) sin(x0) - (k/m) x1 +
-        b T``, so Heun's step is linear in ``x0``, ``x1``, these two and ``T`` (:meth:`heun_matrix`)."""
-        np.sin(yx, out=out)
-
-    def heun_matrix(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + T A1) [x0, x1, sin(y0), sin(x0), 1]`` (see
-        :meth:`heun_features`). With ``F = -(g/l) sin``, ``c = -k/m``, ``a1 = F(x0) + c x1 + b T``, the
-        predictor ``y = x + h f(x)`` and ``b1 = F(y0) + c y1 + b T``::
-
-            x0' = x0 + (h + h^2 c/2) x1 + h^2/2 F(x0)                       + h^2 b/2 T
-            x1' = (1 + h c + (h c)^2/2) x1 + h/2 (1 + h c) F(x0) + h/2 F(y0) + h b (1 + h c/2) T
-        """
-        c, b, G = -self._k_m, self._b, -self._g_l
-        hc = h * c
-        A0 = np.array([[1.0, h + 0.5 * h * hc, 0.0, 0.5 * h * h * G, 0.0],
-                       [0.0, 1.0 + hc + 0.5 * hc * hc, 0.5 * h * G, 0.5 * h * (1.0 + hc) * G, 0.0]])
-        A1 = np.zeros((2, 5))
-        A1[:, 4] = 0.5 * h * h * b, h * b * (1.0 + 0.5 * hc)
-        return A0, A1
-
-    def h(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x, dtype=np.float64)[..., :1].copy()
-
-    def h_columns(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-        """:meth:`h` on columns: the angle column itself (not a copy)."""
-        return x0
-
-    def A(self, x: np.ndarray) -> np.ndarray:
-        e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
-        out = np.zeros(e.shape + (2, 2))
-        out[..., 0, 1] = 1.0
-        out[..., 1, 0] = self._g_l * _sin_ratio(e)
-        out[..., 1, 1] = -self._k_m
-        return out
-
-    def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(a, c, b)`` of ``A(x)``, ``B``: ``a = (g/l) sin(e)/e`` as in :meth:`A`; ``c``, ``b`` are
-        constant (cached read-only arrays)."""
-        e = np.asarray(x, dtype=np.float64)[..., 0] - np.pi
-        a = self._g_l * _sin_ratio(e)
-        shape = a.shape
-        return a, self._constant_array("c", shape, -self._k_m), self._constant_array("b", shape, self._b)
-
-    def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
-        """:meth:`companion_coeffs` of one state in plain floats (the same operations, so the
-        scalar, the vectorised and the matrix forms agree bit for bit wherever ``math.sin`` and
-        ``np.sin`` do)."""
-        e = x0 - math.pi
-        a = self._g_l * (math.sin(e) / e) if e != 0.0 else self._g_l
-        return a, -self._k_m, self._b
-
-    def companion_output(self, x: np.ndarray) -> np.ndarray:
-        """``g = 1`` (``C = [1, 0]``), shape ``(...)`` (a cached read-only array)."""
-        return self._constant_array("g", np.shape(x)[:-1], 1.0)
-
-    def companion_constants(self) -> dict[str, float]:
-        """``c = -k/m``, ``b = 1/(m l^2)`` and ``g = 1`` do not depend on the state."""
-        return {"c": -self._k_m, "b": self._b, "g": 1.0}
-
-    def companion_output_scalar(self, x0: float, x1: float) -> float:
-        return 1.0
-
-    def h_scalar(self, x0: float, x1: float) -> float:
-        """:meth:`h` of one state in plain floats: the angle."""
-        return x0
-
-    def B(self, x: np.ndarray) -> np.ndarray:
-        lead = np.asarray(x).shape[:-1]
-        out = np.zeros(lead + (2, 1))
-        out[..., 1, 0] = self._b
-        return out
-
-    def C(self, x: np.ndarray) -> np.ndarray:
-        lead = np.asarray(x).shape[:-1]
-        out = np.zeros(lead + (1, 2))
-        out[..., 0, 0] = 1.0
-        return out
-
-    def jac_x(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
-        lead = np.broadcast_shapes(x.shape[:-1], np.asarray(u).shape[:-1])
-        out = np.zeros(lead + (2, 2))
-        out[..., 0, 1] = 1.0
-        out[..., 1, 0] = -self._g_l * np.cos(x[..., 0])
-        out[..., 1, 1] = -self._k_m
-        return out
-
-    def jac_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        lead = np.broadcast_shapes(np.asarray(x).shape[:-1], np.asarray(u).shape[:-1])
-        out = np.zeros(lead + (2, 1))
-        out[..., 1, 0] = self._b
-        return out
-
-    def jac_h(self, x: np.ndarray) -> np.ndarray:
-        return self.C(x)
+    def _row_params(self) -> tuple[float, ...]:
+        return (self.g / self.l, self.k / self.m, 1.0 / (self.m * self.l**2), math.pi)

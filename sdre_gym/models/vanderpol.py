@@ -17,11 +17,46 @@ from typing import Any
 import numpy as np
 
 from sdre_gym._validation import check_positive
+from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
 
 __all__ = ["VanDerPolModel"]
 
-_ONE = np.array(1.0)
+
+@njit
+def _f(x, u, p, out):  # pragma: no cover - compiled
+    """``(x2, -x1 - mu (1 - x1^2) x2 + x1 u)``; ``p = (mu,)``."""
+    out[0] = x[1]
+    out[1] = -x[0] - p[0] * (1.0 - x[0] * x[0]) * x[1] + x[0] * u[0]
+
+
+@njit
+def _h(x, p, out):  # pragma: no cover
+    out[0] = x[0]
+
+
+@njit
+def _sdc(x, p, A, B, C):  # pragma: no cover
+    A[0, 0] = 0.0
+    A[0, 1] = 1.0
+    A[1, 0] = -1.0
+    A[1, 1] = -p[0] * (1.0 - x[0] * x[0])
+    B[0, 0] = 0.0
+    B[1, 0] = x[0]
+    C[0, 0] = 1.0
+    C[0, 1] = 0.0
+
+
+@njit
+def _jac(x, u, p, Fx, Fu, H):  # pragma: no cover
+    Fx[0, 0] = 0.0
+    Fx[0, 1] = 1.0
+    Fx[1, 0] = -1.0 + 2.0 * p[0] * x[0] * x[1] + u[0]
+    Fx[1, 1] = -p[0] * (1.0 - x[0] * x[0])
+    Fu[0, 0] = 0.0
+    Fu[1, 0] = x[0]
+    H[0, 0] = 1.0
+    H[0, 1] = 0.0
 
 
 class VanDerPolModel(SDCModel):
@@ -44,7 +79,6 @@ class VanDerPolModel(SDCModel):
     n_obs = 1
     state_names = ("x1", "x2")
     action_names = ("u",)
-    companion_form = True
 
     def __init__(
         self,
@@ -75,128 +109,9 @@ class VanDerPolModel(SDCModel):
             action_high=max_action,
             substeps=substeps,
         )
-        self._mu0 = np.array(self.mu)
 
-    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
-        u = np.asarray(u, dtype=np.float64)
-        x1, x2 = x[..., 0], x[..., 1]
-        out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (2,)))
-        out[..., 0] = x2
-        out[..., 1] = -x1 - self.mu * (1.0 - x1 * x1) * x2 + x1 * u[..., 0]
-        return out
+    _jit_rows = (_f, _h, _sdc, _jac)
+    _companion = True
 
-    def f_scalar(self, x0: float, x1: float, u0: float) -> tuple[float, float]:
-        """:meth:`f` of one state in plain floats."""
-        return x1, -x0 - self.mu * (1.0 - x0 * x0) * x1 + x0 * u0
-
-    def f_columns(self, x0: np.ndarray, x1: np.ndarray, u0: Any) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`f` on columns (arrays of one shape), the same operations elementwise."""
-        return x1, -x0 - self._mu0 * (_ONE - x0 * x0) * x1 + x0 * u0
-
-    heun_n_features = 2
-
-    def heun_features(self, yx: np.ndarray, x1: np.ndarray, u0: Any, h: float, out: np.ndarray) -> None:
-        """``[y0^2 y1, x0^2 x1]`` into ``out (..., 2, N)`` from ``yx = [y0, x0]`` ``(..., 2, N)``, with Heun's
-        predictor ``y = x + h f(x)`` (``y0 = x0 + h x1`` given).
-
-        The drift is ``x1' = (u - 1) x0 - mu x1 + mu x0^2 x1``: linear in ``x0``, ``x1`` and
-        ``x0^2 x1`` (with ``u``-dependent coefficients), so Heun's step is linear in ``x0``, ``x1``
-        and these two features (:meth:`heun_matrix`). ``y1 = h (u - 1) x0 + (1 - h mu) x1 + h mu x0^2 x1``.
-        """
-        u = u0 if isinstance(u0, float) else u0[..., None]
-        np.multiply(yx, yx, out=out)  # [y0^2, x0^2]
-        p2, p1 = out[..., 0, :], out[..., 1, :]
-        np.multiply(p1, x1, out=p1)
-        y1 = (h * (u - 1.0)) * yx[..., 1, :] + (1.0 - h * self.mu) * x1 + (h * self.mu) * p1
-        np.multiply(p2, y1, out=p2)
-
-    def heun_matrix(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        """``(A0, A1)`` ``(2, 5)`` of Heun's step ``x' = (A0 + u A1) [x0, x1, y0^2 y1, x0^2 x1, 1]`` (see
-        :meth:`heun_features`). With ``al = u - 1``::
-
-            x0' = (1 + h^2 al/2) x0 + (h - h^2 mu/2) x1 + h^2 mu/2 x0^2 x1
-            x1' = h al (1 - h mu/2) x0 + (1 + h/2 (h al - 2 mu + h mu^2)) x1 + h/2 mu (1 - h mu) x0^2 x1
-                  + h mu/2 y0^2 y1
-        """
-        mu = self.mu
-        k = h * (1.0 - 0.5 * mu * h)
-        A0 = np.array([[1.0 - 0.5 * h * h, h - 0.5 * h * h * mu, 0.0, 0.5 * h * h * mu, 0.0],
-                       [-k, 1.0 + 0.5 * h * (h * mu * mu - 2.0 * mu - h), 0.5 * h * mu,
-                        0.5 * h * mu * (1.0 - h * mu), 0.0]])
-        A1 = np.zeros((2, 5))
-        A1[0, 0] = 0.5 * h * h
-        A1[1, 0] = k
-        A1[1, 1] = 0.5 * h * h
-        return A0, A1
-
-    def h(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x, dtype=np.float64)[..., :1].copy()
-
-    def h_columns(self, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-        """:meth:`h` on columns: the ``x1`` column itself (not a copy)."""
-        return x0
-
-    def A(self, x: np.ndarray) -> np.ndarray:
-        x1 = np.asarray(x, dtype=np.float64)[..., 0]
-        out = np.zeros(x1.shape + (2, 2))
-        out[..., 0, 1] = 1.0
-        out[..., 1, 0] = -1.0
-        out[..., 1, 1] = -self.mu * (1.0 - x1 * x1)
-        return out
-
-    def companion_coeffs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(a, c, b) = (-1, -mu (1 - x1^2), x1)``; ``a`` is a cached read-only array."""
-        x1 = np.asarray(x, dtype=np.float64)[..., 0]
-        return self._constant_array("a", x1.shape, -1.0), -self.mu * (1.0 - x1 * x1), x1.copy()
-
-    def companion_coeffs_scalar(self, x0: float, x1: float) -> tuple[float, float, float]:
-        return -1.0, -self.mu * (1.0 - x0 * x0), x0
-
-    def companion_output(self, x: np.ndarray) -> np.ndarray:
-        """``g = 1`` (``C = [1, 0]``), shape ``(...)`` (a cached read-only array)."""
-        return self._constant_array("g", np.shape(x)[:-1], 1.0)
-
-    def companion_constants(self) -> dict[str, float]:
-        """``a = -1`` and ``g = 1`` do not depend on the state."""
-        return {"a": -1.0, "g": 1.0}
-
-    def companion_output_scalar(self, x0: float, x1: float) -> float:
-        return 1.0
-
-    def h_scalar(self, x0: float, x1: float) -> float:
-        """:meth:`h` of one state in plain floats: ``x1``."""
-        return x0
-
-    def B(self, x: np.ndarray) -> np.ndarray:
-        x1 = np.asarray(x, dtype=np.float64)[..., 0]
-        out = np.zeros(x1.shape + (2, 1))
-        out[..., 1, 0] = x1
-        return out
-
-    def C(self, x: np.ndarray) -> np.ndarray:
-        lead = np.asarray(x).shape[:-1]
-        out = np.zeros(lead + (1, 2))
-        out[..., 0, 0] = 1.0
-        return out
-
-    def jac_x(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=np.float64)
-        u = np.asarray(u, dtype=np.float64)
-        x1, x2 = x[..., 0], x[..., 1]
-        lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-        out = np.zeros(lead + (2, 2))
-        out[..., 0, 1] = 1.0
-        out[..., 1, 0] = -1.0 + 2.0 * self.mu * x1 * x2 + u[..., 0]
-        out[..., 1, 1] = -self.mu * (1.0 - x1 * x1)
-        return out
-
-    def jac_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x1 = np.asarray(x, dtype=np.float64)[..., 0]
-        lead = np.broadcast_shapes(x1.shape, np.asarray(u).shape[:-1])
-        out = np.zeros(lead + (2, 1))
-        out[..., 1, 0] = x1
-        return out
-
-    def jac_h(self, x: np.ndarray) -> np.ndarray:
-        return self.C(x)
+    def _row_params(self) -> tuple[float, ...]:
+        return (self.mu,)

@@ -1,0 +1,216 @@
+"""How the one implementation of each algorithm runs: compiled kernels that loop over a batch.
+
+Every algorithm of the library (the simulator's step, each filter's update, the
+SDRE gain) is written once, as a plain Python function over a leading batch axis
+``(N, ...)`` that loops over the copies and, inside the loop, calls a model's
+*row functions* on one state at a time. One env is a batch of one.
+
+How that function runs depends on the model (see ``docs/design.md``, "How the
+code runs"):
+
+* a model that offers :class:`ModelRows` with ``jit=True`` (both paper systems)
+  has row functions compiled by numba's ``@njit``; the algorithm is then
+  compiled too, once per process and model class, and one call costs well
+  under a microsecond of overhead at N = 1;
+* any other model (a user's :class:`~sdre_gym.models.ODEModel` of plain numpy
+  functions) gets row functions that call its numpy methods, and the *same*
+  algorithm runs as ordinary Python, row by row.
+
+The row-function protocol (``x (n,)``, ``u (m,)``, ``p (k,)`` the model's
+parameter vector; results are written into the trailing ``out`` arrays)::
+
+    f(x, u, p, dx)               drift dx/dt = f(x, u), (n,)
+    h(x, p, y)                   measurement y = h(x), (p,)
+    sdc(x, p, A, B, C)           SDC matrices A(x) (n, n), B(x) (n, m), C(x) (p, n) about the target
+    jac(x, u, p, Fx, Fu, H)      Jacobians df/dx (n, n), df/du (n, m), dh/dx (p, n)
+
+A kernel factory takes a :class:`ModelRows` and returns the compiled (or plain)
+function; factories are memoised, so each kernel is compiled once per process.
+This module imports nothing from the rest of the project.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numba
+import numpy as np
+
+__all__ = ["ModelRows", "jit_if", "kernel_factory", "flow_kernel", "rows_kernels", "njit", "chol_psd", "model_params"]
+
+#: numba's ``@njit`` with the project's settings (no fastmath: results are bit-reproducible)
+njit = functools.partial(numba.njit, cache=False, fastmath=False, nogil=True)
+
+
+def jit_if(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
+    """``njit(fn)`` when ``jit`` is true, else ``fn`` itself (the same code, run as Python)."""
+    return njit(fn) if jit else fn
+
+
+@dataclass(frozen=True, eq=False)
+class ModelRows:
+    """A model's row functions (the protocol in the module docstring) and how to run them.
+
+    :param f, h, sdc, jac: the row functions.
+    :param params: the parameter vector ``p`` ``(k,)`` handed to every row function.
+    :param jit: the row functions are numba-compiled; kernels built on them are compiled too.
+    :param companion: for every state, ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` and
+        ``C = [g, 0]`` (single input and output, two states): the Riccati equations of SDRE
+        control and of the SDRE-KF then have a closed form
+        (:func:`sdre_gym.riccati.companion_care`).
+    :param key: identifies the row functions for memoising kernels (same key, same
+        functions); ``params`` is not part of it, so models that differ only in their
+        parameters share compiled kernels.
+    """
+
+    f: Callable[..., Any]
+    h: Callable[..., Any]
+    sdc: Callable[..., Any]
+    jac: Callable[..., Any]
+    params: np.ndarray
+    jit: bool = False
+    companion: bool = False
+    key: Any = field(default=None)
+
+    def kernel_key(self) -> Any:
+        """The memoisation key of kernels built on these rows."""
+        return self.key if self.key is not None else (self.f, self.h, self.sdc, self.jac, self.jit)
+
+
+_FACTORY_CACHE: dict[tuple[str, Any, tuple[Any, ...]], Any] = {}
+
+
+def kernel_factory(build: Callable[..., Any]) -> Callable[..., Any]:
+    """Memoise a kernel factory ``build(rows, *options)`` on the rows' key and the options.
+
+    The factory receives the :class:`ModelRows` of the first model it is built for; its
+    kernel must take the parameter vector as an argument (never close over ``rows.params``).
+    """
+
+    @functools.wraps(build)
+    def get(rows: ModelRows, *options: Any) -> Any:
+        if not rows.jit:  # Python rows close over one model: nothing to share, nothing to compile
+            return build(rows, *options)
+        key = (build.__qualname__, rows.kernel_key(), options)
+        kern = _FACTORY_CACHE.get(key)
+        if kern is None:
+            kern = build(rows, *options)
+            _FACTORY_CACHE[key] = kern
+        return kern
+
+    return get
+
+
+# ------------------------------------------------------------------------------ the flow
+@kernel_factory
+def flow_kernel(rows: ModelRows) -> Callable[..., None]:
+    """The RK4 flow of one state under zero-order hold, ``k`` steps of ``h`` seconds.
+
+    ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` receives
+    ``Phi(x, u)``; ``work`` is scratch space. ``out`` may be ``x`` itself.
+    """
+    f = rows.f
+
+    def flow(x, u, p, h, k, out, work):  # pragma: no cover - compiled or run as is
+        n = x.shape[0]
+        k1, k2, k3, k4, z = work[0], work[1], work[2], work[3], work[4]
+        for j in range(n):
+            out[j] = x[j]
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        for _ in range(k):
+            f(out, u, p, k1)
+            for j in range(n):
+                z[j] = out[j] + h2 * k1[j]
+            f(z, u, p, k2)
+            for j in range(n):
+                z[j] = out[j] + h2 * k2[j]
+            f(z, u, p, k3)
+            for j in range(n):
+                z[j] = out[j] + h * k3[j]
+            f(z, u, p, k4)
+            for j in range(n):
+                out[j] = out[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+
+    return jit_if(flow, rows.jit)
+
+
+@kernel_factory
+def rows_kernels(rows: ModelRows) -> tuple[Callable[..., None], ...]:
+    """Batch evaluators of the row functions, for a model's numpy methods.
+
+    Returns ``(f, h, sdc, jac, flow)``, each looping over a leading batch axis of
+    broadcast inputs ``X (N, n)``, ``U (N, m)`` and parameters ``P (Np, k)`` with
+    ``Np`` 1 or ``N``::
+
+        f(X, U, P, out (N, n))    h(X, P, out (N, p))    sdc(X, P, A, B, C)
+        jac(X, U, P, Fx, Fu, H)   flow(X, U, P, h, k, out (N, n))
+    """
+    f, hrow, sdc, jac = rows.f, rows.h, rows.sdc, rows.jac
+    flow1 = flow_kernel(rows)
+
+    def f_b(X, U, P, out):  # pragma: no cover
+        for i in range(X.shape[0]):
+            f(X[i], U[i], P[min(i, P.shape[0] - 1)], out[i])
+
+    def h_b(X, P, out):  # pragma: no cover
+        for i in range(X.shape[0]):
+            hrow(X[i], P[min(i, P.shape[0] - 1)], out[i])
+
+    def sdc_b(X, P, A, B, C):  # pragma: no cover
+        for i in range(X.shape[0]):
+            sdc(X[i], P[min(i, P.shape[0] - 1)], A[i], B[i], C[i])
+
+    def jac_b(X, U, P, Fx, Fu, H):  # pragma: no cover
+        for i in range(X.shape[0]):
+            jac(X[i], U[i], P[min(i, P.shape[0] - 1)], Fx[i], Fu[i], H[i])
+
+    def flow_b(X, U, P, h, k, out):  # pragma: no cover
+        work = np.empty((5, X.shape[1]))
+        for i in range(X.shape[0]):
+            flow1(X[i], U[i], P[min(i, P.shape[0] - 1)], h, k, out[i], work)
+
+    jit = rows.jit
+    return tuple(jit_if(fn, jit) for fn in (f_b, h_b, sdc_b, jac_b, flow_b))
+
+
+# ----------------------------------------------------------------- model-independent helpers
+@njit
+def chol_psd(M: np.ndarray, L: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Lower Cholesky factor of a symmetric PSD ``M (n, n)`` into ``L``; zero pivots allowed.
+
+    A pivot below ``1e-14`` of the diagonal's scale counts as zero (a semi-definite
+    direction); a clearly negative one returns ``False`` (``L`` then unspecified).
+    """
+    n = M.shape[0]
+    scale = 0.0
+    for i in range(n):
+        scale = max(scale, abs(M[i, i]))
+    tol = 1e-14 * scale
+    for j in range(n):
+        s = M[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s < -1e-10 * (scale + 1e-300) or not math.isfinite(s):
+            return False
+        d = math.sqrt(s) if s > tol else 0.0
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = M[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d if d > 0.0 else 0.0
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+def model_params(*values: float) -> np.ndarray:
+    """A read-only parameter vector ``(k,)`` from floats."""
+    arr = np.array(values, dtype=np.float64)
+    arr.flags.writeable = False
+    return arr
