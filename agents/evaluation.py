@@ -84,7 +84,7 @@ def _settling_time(err_norm: np.ndarray, dt: float, tol: float) -> float:
 
 def evaluate(
     agent: Predictor,
-    env: gym.Env,
+    env: gym.Env | gym.vector.VectorEnv,
     n_episodes: int = 10,
     seed: int = 0,
     *,
@@ -92,71 +92,136 @@ def evaluate(
     settle_tol: float = DEFAULT_SETTLE_TOL,
     max_steps: int | None = None,
 ) -> list[EpisodeMetrics]:
-    """Run ``n_episodes`` seeded episodes and return their metrics.
+    """Run ``n_episodes`` seeded episodes and return their metrics: the one rollout loop.
 
-    :param agent: any object with ``predict(obs, state, episode_start, deterministic)``.
-    :param env: a single (non-vector) Gymnasium env; the true state is read from
+    A single env runs its episodes one after the other; a vector env (Gymnasium's
+    ``VectorEnv`` with ``NEXT_STEP`` autoreset, e.g. ``gym.make_vec("SDREPendulum-v0",
+    num_envs=N, rng="per-env")``) runs them ``N`` at a time, as stable-baselines3's
+    ``evaluate_policy`` does with a ``VecEnv``: round ``r`` resets with seed
+    ``seed + r N``, so copy ``i`` runs the episode of seed ``seed + r N + i``, and each
+    copy's first episode of the round is recorded (the steps after its end are ignored).
+    With the per-env seeding of the native vector envs both give the same episodes.
+
+    :param agent: any object with ``predict(obs, state, episode_start, deterministic)``;
+        with a vector env it receives the batch of observations ``(N, ...)``.
+    :param env: a single env or a vector env; the true state is read from
         ``info["state"]`` and the applied action from ``info["action"]`` when present.
     :param n_episodes: episodes to run, >= 1.
     :param seed: episode ``i`` is reset with ``seed + i``.
     :param deterministic: passed to ``predict``.
     :param settle_tol: settling band on ``||x - x*||``, in state units (> 0).
     :param max_steps: optional cap on steps per episode (the env's own limit applies anyway).
-    :returns: one :class:`EpisodeMetrics` per episode.
+    :returns: one :class:`EpisodeMetrics` per episode, in seed order.
     """
-    if int(n_episodes) != n_episodes or n_episodes < 1:
+    if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
         raise ValueError(f"n_episodes must be an integer in [1, inf), got {n_episodes!r}")
     if not settle_tol > 0:
         raise ValueError(f"settle_tol must be in (0, inf), got {settle_tol!r}")
+    if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
+        raise ValueError(f"max_steps must be None or an integer in [1, inf), got {max_steps!r}")
+    vector = isinstance(env, gym.vector.VectorEnv)
+    N = int(env.num_envs) if vector else 1
+    results: list[EpisodeMetrics] = []
+    first = int(seed)
+    while len(results) < n_episodes:
+        batch = _rollout(agent, env, vector, N, first, deterministic, max_steps)
+        results.extend(_metrics(env, ep, settle_tol) for ep in batch[: n_episodes - len(results)])
+        first += N
+    return results
+
+
+@dataclass
+class _Episode:
+    seed: int
+    states: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    est_err: list[np.ndarray] = field(default_factory=list)
+    ret: float = 0.0
+    steps: int = 0
+    terminated: bool = False
+    done: bool = False
+    policy_time: float = 0.0
+
+
+def _row(info: dict[str, Any], key: str, i: int, vector: bool) -> np.ndarray | None:
+    """Copy ``i``'s entry of ``info[key]`` (``None`` when absent or masked out)."""
+    if key not in info:
+        return None
+    if not vector:
+        return np.asarray(info[key], dtype=np.float64)
+    mask = info.get("_" + key)
+    if mask is not None and not mask[i]:
+        return None
+    return np.asarray(info[key][i], dtype=np.float64)
+
+
+def _rollout(
+    agent: Predictor, env: Any, vector: bool, N: int, seed: int, deterministic: bool, max_steps: int | None
+) -> list[_Episode]:
+    """One episode per copy (one for a single env), starting from ``seed + i``."""
+    obs, info = env.reset(seed=seed)
+    eps = [_Episode(seed=seed + i) for i in range(N)]
+    for i, ep in enumerate(eps):
+        x = _row(info, "state", i, vector)
+        if x is not None:
+            ep.states.append(x)
+    rnn_state, episode_start = None, np.ones((N,), dtype=bool)
+    while not all(ep.done for ep in eps):
+        t0 = time.perf_counter()
+        action, rnn_state = agent.predict(obs, state=rnn_state, episode_start=episode_start,
+                                          deterministic=deterministic)
+        dt_policy = time.perf_counter() - t0
+        episode_start = np.zeros((N,), dtype=bool)
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards = np.atleast_1d(np.asarray(reward, dtype=np.float64))
+        term = np.atleast_1d(np.asarray(terminated, dtype=bool))
+        trunc = np.atleast_1d(np.asarray(truncated, dtype=bool))
+        act = np.asarray(action, dtype=np.float64).reshape(N, -1)
+        for i, ep in enumerate(eps):
+            if ep.done:
+                continue
+            ep.policy_time += dt_policy
+            ep.ret += float(rewards[i])
+            ep.steps += 1
+            u = _row(info, "action", i, vector)
+            ep.actions.append((act[i] if u is None else u).ravel())
+            x = _row(info, "state", i, vector)
+            if x is not None:
+                ep.states.append(x)
+            err = _row(info, "estimation_error", i, vector)
+            if err is not None:
+                ep.est_err.append(err)
+            if term[i] or trunc[i] or (max_steps is not None and ep.steps >= max_steps):
+                ep.done, ep.terminated = True, bool(term[i])
+    return eps
+
+
+def _metrics(env: Any, ep: _Episode, settle_tol: float) -> EpisodeMetrics:
     model = getattr(env.unwrapped, "model", None)
     dt = float(getattr(env.unwrapped, "dt", getattr(model, "dt", 1.0)))
-    results: list[EpisodeMetrics] = []
-    for i in range(int(n_episodes)):
-        obs, info = env.reset(seed=int(seed) + i)
-        rnn_state, episode_start = None, np.ones((1,), dtype=bool)
-        states = [np.asarray(info["state"], dtype=np.float64)] if "state" in info else []
-        actions, est_err = [], []
-        ret, steps, terminated, t_policy = 0.0, 0, False, 0.0
-        while True:
-            t0 = time.perf_counter()
-            action, rnn_state = agent.predict(obs, state=rnn_state, episode_start=episode_start,
-                                              deterministic=deterministic)
-            t_policy += time.perf_counter() - t0
-            episode_start = np.zeros((1,), dtype=bool)
-            obs, reward, terminated, truncated, info = env.step(action)
-            ret += float(reward)
-            steps += 1
-            actions.append(np.asarray(info.get("action", action), dtype=np.float64).ravel())
-            if "state" in info:
-                states.append(np.asarray(info["state"], dtype=np.float64))
-            if "estimation_error" in info:
-                est_err.append(np.asarray(info["estimation_error"], dtype=np.float64))
-            if terminated or truncated or (max_steps is not None and steps >= max_steps):
-                break
-        U = np.array(actions)
-        u_norm = np.linalg.norm(U, axis=-1)
-        if model is not None and len(states) == steps + 1:
-            X = np.array(states)
-            E = X - model.x_target
-            stage = np.einsum("ki,ij,kj->k", E[:-1], model.Q, E[:-1]) + np.einsum("ki,ij,kj->k", U, model.R, U)
-            cost = float(stage.sum() * dt)
-            err_norm = np.linalg.norm(E, axis=-1)
-            final_error, settle = float(err_norm[-1]), _settling_time(err_norm, dt, settle_tol)
-        else:
-            cost, final_error, settle = math.nan, math.nan, math.nan
-        if est_err:
-            err = np.array(est_err)
-            mse, mae = (err**2).mean(axis=0).tolist(), np.abs(err).mean(axis=0).tolist()
-        else:
-            n = model.n_state if model is not None else 1
-            mse, mae = [math.nan] * n, [math.nan] * n
-        results.append(EpisodeMetrics(
-            seed=int(seed) + i, episode_return=ret, cost=cost, length=steps, terminated=bool(terminated),
-            final_error=final_error, settling_time=settle, peak_control=float(u_norm.max()),
-            rms_control=float(np.sqrt(np.mean(u_norm**2))), est_mse=mse, est_mae=mae,
-            policy_time=t_policy / steps,
-        ))
-    return results
+    U = np.array(ep.actions)
+    u_norm = np.linalg.norm(U, axis=-1)
+    if model is not None and len(ep.states) == ep.steps + 1:
+        X = np.array(ep.states)
+        E = X - model.x_target
+        stage = np.einsum("ki,ij,kj->k", E[:-1], model.Q, E[:-1]) + np.einsum("ki,ij,kj->k", U, model.R, U)
+        cost = float(stage.sum() * dt)
+        err_norm = np.linalg.norm(E, axis=-1)
+        final_error, settle = float(err_norm[-1]), _settling_time(err_norm, dt, settle_tol)
+    else:
+        cost, final_error, settle = math.nan, math.nan, math.nan
+    if ep.est_err:
+        err = np.array(ep.est_err)
+        mse, mae = (err**2).mean(axis=0).tolist(), np.abs(err).mean(axis=0).tolist()
+    else:
+        n = model.n_state if model is not None else 1
+        mse, mae = [math.nan] * n, [math.nan] * n
+    return EpisodeMetrics(
+        seed=ep.seed, episode_return=ep.ret, cost=cost, length=ep.steps, terminated=ep.terminated,
+        final_error=final_error, settling_time=settle, peak_control=float(u_norm.max()),
+        rms_control=float(np.sqrt(np.mean(u_norm**2))), est_mse=mse, est_mae=mae,
+        policy_time=ep.policy_time / ep.steps,
+    )
 
 
 def summarize(metrics: list[EpisodeMetrics]) -> dict[str, dict[str, Any]]:

@@ -22,9 +22,11 @@ the paper's tuning and prior, transient included):
   actions for every copy (``gym.make_vec(<id>, N, estimator="sdre-kf")`` plus
   the batched ``SDREAgent.predict``);
 * ``riccati``: ``scipy.linalg.solve_continuous_are`` against ``solve_care``'s
-  closed form (with and without its input validation), the plain-float
-  ``companion_care_scalar`` and the batched ``companion_care_batch`` (per state,
-  1024 at once), on the pendulum's SDC pair.
+  closed form (with and without its input validation) and the array closed form
+  ``companion_care`` (per state, 1024 at once), on the pendulum's SDC pair;
+* ``compile``: the wall time of each kernel's first use in a fresh process (numba
+  compiles each kernel once per process);
+* ``targets``: the speed targets of the project, each a ratio to a baseline of the same run.
 
 Each time is the best of ``--repeats`` passes (the least disturbed pass). Each
 baseline is measured before and after the figures it normalises, and the faster
@@ -33,7 +35,8 @@ disturbed once would otherwise flatter every ratio. BLAS
 threads are pinned to 1 before numpy is imported: 2 x 2 algebra only loses time
 to threading (the default OpenBLAS threading made 2 x 2 solves 5x slower on 2
 cores). Results go to ``--out`` as JSON; ``scripts/soak.py`` merges a ``"soak"``
-entry into the same file.
+entry into the same file. ``--docs`` (default ``docs/benchmarks.md``) receives the
+same figures as a generated Markdown page; both writes are atomic.
 
 Run: ``python scripts/benchmark.py [--steps 2000] [--repeats 5] [--out results/benchmark.json]``.
 """
@@ -62,7 +65,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
 from sdre_gym.estimators import ESTIMATORS, make_estimator, paper_tuning  # noqa: E402
-from sdre_gym.riccati import companion_care_batch, companion_care_scalar, solve_care  # noqa: E402
+from sdre_gym.riccati import companion_care, solve_care  # noqa: E402
 from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
 SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
@@ -257,7 +260,7 @@ def riccati_rows(repeats: int, n: int = 2000) -> dict[str, Any]:
     xs = model.x_target + rng.uniform(-1.0, 1.0, (n, 2))
     As, Bs = model.A(xs), model.B(xs)
     Q, R = model.Q, model.R
-    a, c, b = model.companion_coeffs(xs)
+    a, c, b = As[:, 1, 0].copy(), As[:, 1, 1].copy(), Bs[:, 1, 0].copy()
     s = b * b / float(R[0, 0])
     q = (float(Q[0, 0]), float(Q[0, 1]), float(Q[1, 1]))
     k = min(n, 200)
@@ -273,18 +276,15 @@ def riccati_rows(repeats: int, n: int = 2000) -> dict[str, Any]:
     scipy_us = per_item(lambda: [solve_continuous_are(As[i], Bs[i], Q, R) for i in range(k)], k)
     auto_us = per_item(lambda: [solve_care(As[i], Bs[i], Q, R) for i in range(n)], n)
     raw_us = per_item(lambda: [solve_care(As[i], Bs[i], Q, R, validate=False) for i in range(n)], n)
-    scalar_us = per_item(lambda: [companion_care_scalar(ai, ci, si, *q)
-                                  for ai, ci, si in zip(a.tolist(), c.tolist(), s.tolist(), strict=True)], n)
     m = min(n, 1024)
-    batch_us = per_item(lambda: companion_care_batch(a[:m], c[:m], s[:m], *q), m)
+    batch_us = per_item(lambda: companion_care(a[:m], c[:m], s[:m], *q), m)
     err = max(float(np.abs(solve_care(As[i], Bs[i], Q, R) - solve_continuous_are(As[i], Bs[i], Q, R)).max())
               for i in range(0, n, max(1, n // 20)))
     return {
         "scipy_care_us": scipy_us,
         "solve_care_us": auto_us, "solve_care_speedup": scipy_us / auto_us,
         "solve_care_unvalidated_us": raw_us, "solve_care_unvalidated_speedup": scipy_us / raw_us,
-        "companion_care_scalar_us": scalar_us, "companion_care_scalar_speedup": scipy_us / scalar_us,
-        "companion_care_batch_us_per_state": batch_us, "companion_care_batch_speedup": scipy_us / batch_us,
+        "companion_care_us_per_state": batch_us, "companion_care_speedup": scipy_us / batch_us,
         "batch_size": m, "max_abs_difference_to_scipy": err,
     }
 
@@ -306,6 +306,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--vector-steps", type=int, default=300, help="steps per timed vector pass (default 300)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/benchmark.json"))
+    parser.add_argument("--docs", type=Path, default=Path("docs/benchmarks.md"),
+                        help="generated Markdown page (default docs/benchmarks.md; '' to skip)")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.vector_steps < 1:
         parser.error("--steps, --vector-steps and --repeats must be >= 1")
@@ -402,11 +404,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"  {'scipy solve_continuous_are':34s} {ric['scipy_care_us']:9.2f} {1.0:7.1f}")
     for key, label in (("solve_care", "solve_care (closed form)"),
                        ("solve_care_unvalidated", "solve_care(validate=False)"),
-                       ("companion_care_scalar", "companion_care_scalar"),
-                       ("companion_care_batch", f"companion_care_batch (/{ric['batch_size']})")):
-        us = ric[f"{key}_us"] if key != "companion_care_batch" else ric["companion_care_batch_us_per_state"]
+                       ("companion_care", f"companion_care (/{ric['batch_size']})")):
+        us = ric[f"{key}_us"] if key != "companion_care" else ric["companion_care_us_per_state"]
         print(f"  {label:34s} {us:9.2f} {ric[f'{key}_speedup']:7.1f}")
     print(f"  max |P - P_scipy| = {ric['max_abs_difference_to_scipy']:.2e}")
+
+    results["compile"] = compile_times()
+    print("\nfirst use in a fresh process (compilation included), s: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in results["compile"].items()))
+    results["targets"] = targets(results)
+    print("\ntargets:")
+    for t in results["targets"]:
+        print(f"  {t['name']:58s} {t['measured']:8.2f} (bound {t['op']} {t['bound']:g}): "
+              f"{'met' if t['met'] else 'MISSED'}")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.exists():  # keep a soak summary written by scripts/soak.py
@@ -416,9 +426,134 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             previous = {}
         if "soak" in previous:
             results["soak"] = previous["soak"]
-    args.out.write_text(json.dumps(results, indent=2))
+    atomic_write(args.out, json.dumps(results, indent=2))
     print(f"\nwrote {args.out}")
+    if str(args.docs):
+        atomic_write(args.docs, markdown(results))
+        print(f"wrote {args.docs}")
     return results
+
+
+def atomic_write(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (no half-written file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+_COMPILE_SNIPPET = """
+import json, time, numpy as np
+t0 = time.perf_counter()
+import sdre_gym, gymnasium as gym
+from agents import SDREAgent
+from sdre_gym.estimators import make_estimator
+from sdre_gym.models import PendulumModel
+out = {"import": time.perf_counter() - t0}
+m = PendulumModel()
+for name in ("sdre-kf", "ekf", "dekf", "ukf", "pf"):
+    t0 = time.perf_counter()
+    f = make_estimator(name, m)
+    f.reset(m.x_target, np.eye(2), seed=0)
+    f.update(np.zeros(1), np.array([m.x_target[0]]))
+    out[name] = time.perf_counter() - t0
+t0 = time.perf_counter()
+SDREAgent(m).predict(m.x_target + 0.1)
+out["sdre-agent"] = time.perf_counter() - t0
+t0 = time.perf_counter()
+env = gym.make("SDREPendulum-v0"); env.reset(seed=0); env.step(np.zeros(1))
+out["env-step"] = time.perf_counter() - t0
+print(json.dumps(out))
+"""
+
+
+def compile_times() -> dict[str, float]:
+    """Seconds to first use of each kernel in a fresh interpreter (import, compilation, one call)."""
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-c", _COMPILE_SNIPPET], capture_output=True, text=True, check=True,
+                          cwd=str(Path(__file__).resolve().parents[1]))
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def targets(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The project's speed targets, each a ratio to a baseline measured in this run."""
+    out: list[dict[str, Any]] = []
+
+    def add(name: str, measured: float, op: str, bound: float) -> None:
+        met = measured <= bound if op == "<=" else measured >= bound
+        out.append({"name": name, "measured": measured, "op": op, "bound": bound, "met": bool(met)})
+
+    for system, row in results["systems"].items():
+        add(f"{system}: raw env step / Pendulum-v1 step", row["env_step_ratio_to_pendulum_v1"], "<=", 1.0)
+        add(f"{system}: SDRE-KF wrapper + SDREAgent.predict / Pendulum-v1", row["closed_loop_ratio_to_pendulum_v1"],
+            "<=", 2.0)
+        pf = row["estimators"].get("pf")
+        if pf is not None:
+            add(f"{system}: PF wrapped step / Pendulum-v1", pf["wrapped_ratio_to_pendulum_v1"], "<=", 5.0)
+    for system, rows in results.get("vector", {}).items():
+        for r in rows:
+            if r["num_envs"] == 1024:
+                add(f"{system}: N=1024 SDRE-KF+SDRE / SyncVectorEnv(Pendulum-v1, 16)",
+                    r["sdre_kf_sdre_ratio_to_sync16"], ">=", 40.0)
+    return out
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The benchmark page (``docs/benchmarks.md``), generated from ``results``."""
+    mach = results["machine"]
+    base = results["baseline"]
+    lines = [
+        "# Benchmarks",
+        "",
+        "Generated by `python scripts/benchmark.py`; do not edit by hand. Every figure is a ratio to a",
+        "baseline measured in the same run on the same machine.",
+        "",
+        f"Machine: {mach['platform']}, {mach['cpu_count']} cores, Python {mach['python']}, "
+        f"numpy {mach['numpy']}, gymnasium {mach['gymnasium']}.",
+        "",
+        f"Baselines: `gym.make('Pendulum-v1').step` {base['pendulum_v1_step_us']:.2f} µs",
+    ]
+    if "sync_vector_steps_per_s" in base:
+        lines[-1] += f"; `SyncVectorEnv(Pendulum-v1, 16)` {base['sync_vector_steps_per_s']:,.0f} env-steps/s."
+    lines += ["", "## Targets", "", "| target | measured | bound | status |", "|---|---|---|---|"]
+    for t in results["targets"]:
+        lines.append(f"| {t['name']} | {t['measured']:.2f} | {t['op']} {t['bound']:g} | "
+                     f"{'met' if t['met'] else 'missed'} |")
+    for row in results["systems"].values():
+        lines += ["", f"## {row['env_id']}: one env", "", "| step | µs | × Pendulum-v1 |", "|---|---|---|",
+                  f"| env.step (raw) | {row['env_step_us']:.2f} | {row['env_step_ratio_to_pendulum_v1']:.2f} |"]
+        base_us = base["pendulum_v1_step_us"]
+        for name, e in row["estimators"].items():
+            lines.append(f"| {name} update | {e['update_us']:.2f} | {e['update_us'] / base_us:.2f} |")
+            lines.append(f"| {name} wrapped step | {e['wrapped_step_us']:.2f} | "
+                         f"{e['wrapped_ratio_to_pendulum_v1']:.2f} |")
+        lines.append(f"| SDREAgent.predict | {row['agent_predict_us']:.2f} | {row['agent_ratio_to_pendulum_v1']:.2f} |")
+        lines.append(f"| closed loop (SDRE-KF wrapper + SDRE) | {row['closed_loop_us']:.2f} | "
+                     f"{row['closed_loop_ratio_to_pendulum_v1']:.2f} |")
+    for system, rows in results.get("vector", {}).items():
+        lines += ["", f"## {SYSTEMS[system]}: native vector env", "",
+                  "| N | raw env-steps/s | × sync16 | SDRE-KF + SDRE env-steps/s | × sync16 |", "|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['num_envs']} | {r['raw_steps_per_s']:,.0f} | {r['raw_ratio_to_sync16']:.1f} | "
+                         f"{r['sdre_kf_sdre_steps_per_s']:,.0f} | {r['sdre_kf_sdre_ratio_to_sync16']:.1f} |")
+    ric = results["riccati"]
+    lines += ["", "## Riccati (pendulum SDC pair)", "", "| solver | µs per solve | speed-up over scipy |",
+              "|---|---|---|",
+              f"| scipy solve_continuous_are | {ric['scipy_care_us']:.2f} | 1.0 |",
+              f"| solve_care | {ric['solve_care_us']:.2f} | {ric['solve_care_speedup']:.1f} |",
+              f"| solve_care(validate=False) | {ric['solve_care_unvalidated_us']:.2f} | "
+              f"{ric['solve_care_unvalidated_speedup']:.1f} |",
+              f"| companion_care (per state, {ric['batch_size']} at once) | {ric['companion_care_us_per_state']:.3f} | "
+              f"{ric['companion_care_speedup']:.0f} |",
+              "", f"Largest difference from scipy: {ric['max_abs_difference_to_scipy']:.1e}."]
+    lines += ["", "## Compilation", "", "Seconds to the first use of each part in a fresh process "
+              "(numba compiles each kernel once per process):", "", "| part | s |", "|---|---|"]
+    for k, v in results["compile"].items():
+        lines.append(f"| {k} | {v:.2f} |")
+    if "soak" in results:
+        lines += ["", "## Soak", "", "```", json.dumps(results["soak"], indent=2), "```"]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ time), and the paper's Figures 1-6 as PNGs.
 
 ``--backend batched`` (default) runs each filter's ``--runs`` runs as one batch:
 a native vector env (``rng="per-env"``, copy ``i`` seeded ``seed + i``), the
-batched filter of :mod:`sdre_gym.estimators.batched` and the SDRE agent on the
+estimator class run as one batch and the SDRE agent on the
 whole batch. It gives the sequential path's numbers (``--backend sequential``,
 one single env per run): the same bits for the SDRE-KF, EKF and PF, the UKF to
 ~1e-12 (the sequential UKF is filterpy's, the batched one numpy's).
@@ -34,7 +34,7 @@ one single env per run): the same bits for the SDRE-KF, EKF and PF, the UKF to
     results["paper"][system][metric][filter] -> the paper's published values (Tables I-IV; no UKF)
     results["settings"] -> every setting used
 
-Settings the paper leaves open, and the reading used here (DESIGN.md, "Reading the
+Settings the paper leaves open, and the reading used here (docs/design.md, "Reading the
 paper's numbers"): the paper's noise "0.1" is a standard deviation (Sigma_w = 0.01 I
 on the derivative, per step; Sigma_v = 0.01); the filters get the paper's numbers as
 their own covariances (Q = 0.1 I, R = 0.1; R_c = R dt in the continuous-time
@@ -121,18 +121,9 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def _timed(estimator: Any, clock: list[float]) -> None:
-    """Accumulate the wall time of ``estimator.update`` into ``clock[0]`` (calls in ``clock[1]``)."""
-    update = estimator.update
-
-    def timed_update(*args: Any, **kwargs: Any) -> Any:
-        t0 = time.perf_counter()
-        out = update(*args, **kwargs)
-        clock[0] += time.perf_counter() - t0
-        clock[1] += 1
-        return out
-
-    estimator.update = timed_update
+def update_time(estimator: Any) -> float:
+    """Mean wall time of one ``estimator.update`` call, in s, from the estimator's own counters."""
+    return estimator.update_seconds / max(estimator.update_calls, 1)
 
 
 def filter_kwargs(system: str, filt: str, n_particles: int, pf_regularization: float = 0.0) -> dict[str, Any]:
@@ -162,8 +153,6 @@ def run_closed_loop(
     env = gym.make(SYSTEMS[system], max_episode_steps=steps)
     kwargs = filter_kwargs(system, filt, n_particles, pf_regularization)
     wrapped = EstimatedObservation(env, filt, estimator_kwargs=kwargs)
-    clock = [0.0, 0]
-    _timed(wrapped.estimator, clock)
     agent = SDREAgent.for_env(wrapped)
     obs, info = wrapped.reset(seed=seed)
     xs, xh, ys = [info["state"]], [obs.copy()], [info["measurement"][0]]
@@ -183,7 +172,7 @@ def run_closed_loop(
         "mae": np.abs(err).mean(axis=0).tolist(),
         "final_error": float(np.linalg.norm(X[-1] - model.x_target)),
         "terminated": bool(terminated),
-        "update_time": clock[0] / max(clock[1], 1),
+        "update_time": update_time(wrapped.estimator),
         "diagnostics": dict(getattr(wrapped.estimator, "diagnostics", {})),
     }
     if record:
@@ -219,8 +208,6 @@ def run_batched(
     kwargs = filter_kwargs(system, filt, n_particles, pf_regularization)
     wrapped = EstimatedVectorObservation(venv, filt, estimator_kwargs=kwargs)
     est = wrapped.estimator
-    clock = [0.0, 0]
-    _timed(est, clock)
     agent = SDREAgent.for_env(wrapped)
     model = venv.unwrapped.model
     obs, info = wrapped.reset(seed=seed)
@@ -259,7 +246,7 @@ def run_batched(
             "mae": (ab[i] / count[i]).tolist(),
             "final_error": float(np.linalg.norm(last_state[i] - model.x_target)),
             "terminated": bool(terminated_any[i]),
-            "update_time": clock[0] / max(clock[1], 1) / runs,
+            "update_time": update_time(est) / runs,
             "diagnostics": {k: (float(v[i]) if k == "ess" else int(v[i])) for k, v in diag_final.items()},
         }
         if record and i == 0:

@@ -1,9 +1,9 @@
 """Vector wrappers: a vector env whose observation is the state estimate of every copy.
 
-:class:`EstimatedVectorObservation` is the batched twin of
-:class:`~sdre_gym.wrappers.EstimatedObservation`: it runs one
-:mod:`batched estimator <sdre_gym.estimators.batched>` over all copies of a
-vector env whose observations are measurements ``(N, p)``::
+:class:`EstimatedVectorObservation` does for a vector env what
+:class:`~sdre_gym.wrappers.EstimatedObservation` does for one env, with the same
+estimator classes run as one batch over all copies of a vector env whose
+observations are measurements ``(N, p)``::
 
     venv = gym.make_vec("SDREPendulum-v0", num_envs=1024)          # obs (1024, 1)
     venv = EstimatedVectorObservation(venv, "sdre-kf")              # obs (1024, 2)
@@ -24,9 +24,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from sdre_gym._validation import as_finite_array, check_covariance
-from sdre_gym.estimators.batched import BatchedEstimator, make_batched_estimator
+from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
-from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY
+from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY, check_flag
 
 __all__ = ["EstimatedVectorObservation"]
 
@@ -50,8 +50,8 @@ class EstimatedVectorObservation(VectorWrapper):
     layout (copy ``i`` seeded ``seed + i``) copy ``i``'s estimator gets
     ``SeedSequence(seed + i, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, so copy ``i``
     equals the single wrapper reset with ``seed + i``: bit for bit for the
-    SDRE-KF, EKF and PF, to ~1e-12 for the UKF (tests/test_vector_wrappers.py).
-    With ``rng="shared"`` the batched PF draws from one generator seeded
+    SDRE-KF, EKF, UKF and PF (tests/test_vector_wrappers.py). With
+    ``rng="shared"`` the estimator gets the one seed
     ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``.
 
     **info** gains ``"measurement" (N, p)`` (the env's observation, which the
@@ -62,19 +62,18 @@ class EstimatedVectorObservation(VectorWrapper):
         autoreset mode ``NEXT_STEP``.
     :param estimator: a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``, ``"ukf"``,
         ``"dekf"``), built with ``env.unwrapped.model`` and ``estimator_kwargs``; or a ready
-        :class:`~sdre_gym.estimators.batched.BatchedEstimator` with ``num_envs == env.num_envs``.
+        :class:`~sdre_gym.estimators.Estimator` (the same classes as for one env).
     :param include_covariance: append each copy's ``diag(cov)`` to its observation.
     :param prior_mean: prior mean ``(n,)`` (default ``env.unwrapped.prior_mean``).
     :param prior_cov: prior covariance ``(n, n)`` (default ``env.unwrapped.prior_cov``).
-    :param estimator_kwargs: constructor keywords when ``estimator`` is a name (the PF's
-        ``rng`` defaults to the env's ``rng_layout``).
+    :param estimator_kwargs: constructor keywords when ``estimator`` is a name.
     :raises ValueError: on mismatched spaces, an unsupported autoreset mode, or no prior.
     """
 
     def __init__(
         self,
         env: VectorEnv,
-        estimator: str | BatchedEstimator,
+        estimator: str | Estimator,
         *,
         include_covariance: bool = False,
         prior_mean: Any = None,
@@ -92,21 +91,16 @@ class EstimatedVectorObservation(VectorWrapper):
             if not isinstance(model, SDCModel):
                 raise ValueError(
                     f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`; "
-                    "pass a BatchedEstimator instance instead"
+                    "pass an Estimator instance instead"
                 )
-            kwargs = dict(estimator_kwargs or {})
-            if estimator.strip().lower() == "pf" and "rng" not in kwargs:
-                kwargs["rng"] = getattr(base, "rng_layout", "per-env")
-            estimator = make_batched_estimator(estimator, model, N, **kwargs)
-        elif isinstance(estimator, BatchedEstimator):
+            estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
+        elif isinstance(estimator, Estimator):
             if estimator_kwargs:
                 raise ValueError("estimator_kwargs only apply when estimator is a name")
-            if estimator.num_envs != N:
-                raise ValueError(f"the estimator has {estimator.num_envs} copies, the env {N}")
         else:
-            raise ValueError(f"estimator must be a name or a BatchedEstimator, got {type(estimator).__name__}")
+            raise ValueError(f"estimator must be a name or an Estimator, got {type(estimator).__name__}")
         self.estimator = estimator
-        self.include_covariance = bool(include_covariance)
+        self.include_covariance = check_flag(include_covariance, "include_covariance")
         n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
         obs_space = getattr(env, "single_observation_space", None)
         act_space = getattr(env, "single_action_space", None)
@@ -122,6 +116,7 @@ class EstimatedVectorObservation(VectorWrapper):
             raise ValueError(f"no prior: {type(base).__name__} has no prior_mean/prior_cov; pass them")
         self._prior_mean = as_finite_array(prior_mean, "prior_mean", (n,))
         self._prior_cov = check_covariance(prior_cov, "prior_cov", n)
+        self._prior_means = np.tile(self._prior_mean, (N, 1))
         dim = 2 * n if self.include_covariance else n
         self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float64)
         self.observation_space = batch_space(self.single_observation_space, N)
@@ -133,15 +128,12 @@ class EstimatedVectorObservation(VectorWrapper):
             return None
         N = self.num_envs
         per_env = getattr(self.env.unwrapped, "rng_layout", "per-env") == "per-env"
-        shared_pf = getattr(self.estimator, "rng_layout", None) == "shared"
         if isinstance(seed, int | np.integer):
-            if shared_pf or not per_env:
+            if not per_env:
                 return np.random.SeedSequence(int(seed), spawn_key=(ESTIMATOR_SPAWN_KEY,))
             seeds = [int(seed) + i for i in range(N)]
         else:
             seeds = [int(s) for s in seed]
-            if shared_pf:
-                return np.random.SeedSequence(seeds[0], spawn_key=(ESTIMATOR_SPAWN_KEY,))
         return [np.random.SeedSequence(s, spawn_key=(ESTIMATOR_SPAWN_KEY,)) for s in seeds]
 
     def _observation(self, mean: np.ndarray) -> np.ndarray:
@@ -175,7 +167,7 @@ class EstimatedVectorObservation(VectorWrapper):
         :returns: ``(estimates (N, n) or (N, 2n), info)``.
         """
         y, info = self.env.reset(seed=seed, options=options)
-        mean = self.estimator.reset(self._prior_mean, self._prior_cov, seed=self._estimator_seeds(seed))
+        mean = self.estimator.reset(self._prior_means, self._prior_cov, seed=self._estimator_seeds(seed))
         self._prev_done[:] = False
         return self._observation(mean), self._augment(info, mean, y)
 
@@ -186,7 +178,7 @@ class EstimatedVectorObservation(VectorWrapper):
         done = self._prev_done
         if done.any():
             self.estimator.update(u, y, active=~done)
-            mean = self.estimator.reset(self._prior_mean, self._prior_cov, mask=done.copy())
+            mean = self.estimator.reset(self._prior_means, self._prior_cov, mask=done.copy())
         else:
             mean = self.estimator.update(u, y)
         self._prev_done = np.logical_or(terminated, truncated)

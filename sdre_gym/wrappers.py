@@ -28,7 +28,17 @@ from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["EstimatedObservation", "make_estimated_env", "with_estimator", "ESTIMATOR_SPAWN_KEY"]
+__all__ = ["EstimatedObservation", "make_estimated_env", "with_estimator", "check_flag", "ESTIMATOR_SPAWN_KEY"]
+
+
+def check_flag(value: Any, name: str) -> bool:
+    """``value`` as a bool: ``True``/``False`` (or numpy bools) only; a string such as ``"no"`` is refused.
+
+    :raises ValueError: naming ``name`` for anything else.
+    """
+    if isinstance(value, bool | np.bool_):
+        return bool(value)
+    raise ValueError(f"{name} must be True or False, got {value!r}")
 
 #: spawn key that separates the estimator's random stream from the env's: the
 #: estimator is seeded with ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``
@@ -117,7 +127,7 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             raise ValueError(f"estimator must be a name or an Estimator instance, got {type(estimator).__name__}")
         self.estimator = estimator
-        self.include_covariance = bool(include_covariance)
+        self.include_covariance = check_flag(include_covariance, "include_covariance")
         n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
 
         obs_space, act_space = env.observation_space, env.action_space

@@ -5,10 +5,11 @@ Every estimator is an :class:`Estimator`: ``reset(mean, cov, seed=None)``, then
 over the interval, ``y`` the measurement at its end), with ``mean``, ``cov``
 and ``diagnostics``. Build one by name with :func:`make_estimator`.
 
-Batched twins that run one filter per copy of a vector env, over a leading env
-axis, are in :mod:`sdre_gym.estimators.batched` (``make_batched_estimator``);
-:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` runs them beside
-the native vector envs.
+Each class serves one env and a batch alike: a prior mean ``(n,)`` gives one
+filter, a prior mean ``(N, n)`` gives ``N`` independent copies over a leading
+axis (see :mod:`sdre_gym.estimators.base`).
+:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` runs the same
+classes beside the native vector envs.
 
 Noise parameters
 ----------------
@@ -36,7 +37,7 @@ continuous white noise of intensity ``Sigma_w dt``; a sampled measurement of
 covariance ``R`` stands for continuous noise of intensity ``R dt``. So the
 defaults are the matched (true) noise levels for every filter.
 
-The paper-faithful tuning that reproduces the paper's tables (DESIGN.md,
+The paper-faithful tuning that reproduces the paper's tables (``docs/design.md``,
 "Reading the paper's numbers") is :func:`paper_tuning`: ``Q = 0.1 I`` and
 ``R = 0.1`` in every filter, read as above (``R_c = 0.1 dt`` in the
 continuous ones), 500 particles, and the prior ``P0 = I`` around the env's
@@ -47,9 +48,8 @@ Which to use: with the matched defaults every filter is consistent (NEES ~ n;
 the SDRE-KF near the upright pendulum) and at least as accurate. The particle
 filter owes that to its regularisation (see
 :class:`~sdre_gym.estimators.ParticleFilter`): as the paper's plain bootstrap
-filter (``regularization=0``) with the tiny matched process noise its cloud
-collapses after resampling, and about 40% of pendulum runs from ``P0 = I``
-lose track. The SDRE-KF on Van der Pol recovers from the prior's unit error
+filter with the tiny matched process noise its cloud collapses after
+resampling and many pendulum runs from ``P0 = I`` lose track. The SDRE-KF on Van der Pol recovers from the prior's unit error
 much faster with :func:`paper_tuning` (its matched gain is ~1/s).
 """
 
@@ -104,7 +104,7 @@ PAPER_PROCESS_COV = 0.1
 PAPER_MEAS_COV = 0.1
 #: the paper's particle count
 PAPER_N_PARTICLES = 500
-#: prior covariance ``P0 = PAPER_PRIOR_COV * I`` that reproduces the paper's figures (DESIGN.md)
+#: prior covariance ``P0 = PAPER_PRIOR_COV * I`` that reproduces the paper's figures (docs/design.md)
 PAPER_PRIOR_COV = 1.0
 
 _SYSTEMS = {"pendulum": "pendulum", "vanderpol": "vanderpol", "vdp": "vanderpol"}
@@ -141,7 +141,7 @@ def estimator_key(name: Any) -> str:
 def paper_tuning(
     system: str = "pendulum", estimator: str | None = None, *, n_particles: int = PAPER_N_PARTICLES
 ) -> dict[str, Any]:
-    """The filter tuning that reproduces the paper (DESIGN.md, "Reading the paper's numbers").
+    """The filter tuning that reproduces the paper (``docs/design.md``, "Reading the paper's numbers").
 
     ``process_cov = 0.1 I`` and ``meas_cov = 0.1`` for every filter, read per
     filter as in this module's table (continuous filters: intensity ``0.1 I``
@@ -168,9 +168,6 @@ def paper_tuning(
         "meas_cov": np.array([[PAPER_MEAS_COV]]),
     }
     if estimator is not None:
-        est = estimator.strip().lower().replace("_", "-")
-        if est not in ESTIMATORS:
-            raise ValueError(f"unknown estimator {estimator!r}; choose one of {sorted(ESTIMATORS)}")
-        if est == "pf":
+        if estimator_key(estimator) == "pf":
             out["n_particles"] = int(n_particles)
     return out

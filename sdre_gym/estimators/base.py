@@ -30,6 +30,7 @@ only predicts and the ``missing_measurements`` counter counts the step. With
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, ClassVar
 
 import numpy as np
@@ -88,6 +89,9 @@ class Estimator:
         self._lifetime = np.zeros(len(self.counters), dtype=np.int64)
         self._all = np.ones(1, dtype=bool)
         self._none = np.zeros(1, dtype=bool)
+        #: wall time spent in :meth:`update` since construction, in s, and the number of calls
+        self.update_seconds = 0.0
+        self.update_calls = 0
 
     # ------------------------------------------------------------------ kernels
     @property
@@ -192,6 +196,7 @@ class Estimator:
         """
         if self._X is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) before update(u, y)")
+        t0 = time.perf_counter()
         N, m, p = self.num_envs, self.n_action, self.n_obs
         U = self._as_batch(u, m, "u")
         Y = self._as_batch(y, p, "y")
@@ -232,7 +237,10 @@ class Estimator:
                 f"{type(self).__name__} diverged in {where}: the estimate is no longer finite; "
                 "check the noise parameters and the prior"
             )
-        return self.mean
+        out = self.mean
+        self.update_seconds += time.perf_counter() - t0
+        self.update_calls += 1
+        return out
 
     @property
     def mean(self) -> np.ndarray:

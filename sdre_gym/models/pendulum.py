@@ -75,7 +75,7 @@ class PendulumModel(SDCModel):
     :param g: gravity in m/s^2, in ``[0, inf)`` (9.81).
     :param dt: sample time in s (paper: 0.01).
     :param process_cov: ``Sigma_w`` (default ``0.01 I``: the paper's "0.1" read
-        as a standard deviation, see DESIGN.md).
+        as a standard deviation, see docs/design.md).
     :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``).
     :param Q: state weight (paper: ``diag(10, 10)``).
     :param R: action weight (paper: ``0.1``).

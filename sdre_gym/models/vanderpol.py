@@ -14,8 +14,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
 from sdre_gym._validation import check_positive
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
@@ -64,7 +62,7 @@ class VanDerPolModel(SDCModel):
 
     :param mu: nonlinearity coefficient, in ``[0, inf)`` (paper: 0.7).
     :param dt: sample time in s (paper: 0.01).
-    :param process_cov: ``Sigma_w`` (default ``0.01 I``, see DESIGN.md).
+    :param process_cov: ``Sigma_w`` (default ``0.01 I``, see docs/design.md).
     :param meas_cov: ``Sigma_v`` (default ``0.01``).
     :param Q: state weight (paper: ``I``).
     :param R: action weight (paper: ``0.1``).
