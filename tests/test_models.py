@@ -188,83 +188,58 @@ def test_complex_step_falls_back_to_central_differences():
 
 
 @pytest.mark.parametrize("cls", [PendulumModel, VanDerPolModel])
-def test_companion_coefficients_match_the_matrices(cls):
+def test_declared_companion_form_holds_for_every_state(cls):
     m = cls()
+    rows = m.rows()
+    assert rows.jit and rows.companion
     rng = np.random.default_rng(8)
     x = random_states(m, rng, n=50)
     x[0, 0] = m.x_target[0]
-    a, c, b = m.companion_coeffs(x)
-    A, B = m.A(x), m.B(x)
+    A, B, C = m.A(x), m.B(x), m.C(x)
     np.testing.assert_array_equal(A[:, 0, 0], 0.0)
     np.testing.assert_array_equal(A[:, 0, 1], 1.0)
     np.testing.assert_array_equal(B[:, 0, 0], 0.0)
-    np.testing.assert_allclose(np.stack([a, c, b]), np.stack([A[:, 1, 0], A[:, 1, 1], B[:, 1, 0]]), rtol=1e-15)
-    for i in range(50):
-        np.testing.assert_allclose(m.companion_coeffs_scalar(*x[i]), (a[i], c[i], b[i]), rtol=1e-14)
-
-
-def test_fast_twins_are_trusted_only_where_they_mirror_the_array_methods():
-    from sdre_gym.models.base import companion_functions, scalar_twin
-
-    m = PendulumModel()
-    assert scalar_twin(m, "f_scalar", "f") is not None and scalar_twin(m, "h_columns", "h") is not None
-    x = np.array([[np.pi + 0.3, 0.2], [np.pi - 1.0, -0.5], [np.pi, 0.0]])
-    coeffs, coeffs_scalar, output, output_scalar = companion_functions(m)
-    for i, xi in enumerate(x):  # the float twins equal the array methods bit for bit
-        assert coeffs_scalar(*xi) == tuple(float(v[i]) for v in coeffs(x))
-        assert output_scalar(*xi) == float(output(x)[i]) == 1.0
-        f0, f1 = m.f_columns(x[:, 0], x[:, 1], 0.3)
-        assert m.f_scalar(*xi, 0.3) == (f0[i], f1[i]) == tuple(m.f(xi, np.array([0.3])))
-
-    class Stiffer(PendulumModel):  # a new A without new companion twins: theirs would be stale
-        def A(self, x):
-            out = super().A(x)
-            out[..., 1, 0] *= 2.0
-            return out
-
-    s = Stiffer()
-    assert scalar_twin(s, "companion_coeffs_scalar", "A", "B", "companion_coeffs") is None
-    coeffs, coeffs_scalar, _, _ = companion_functions(s)
-    np.testing.assert_allclose(coeffs(x)[0], s.A(x)[:, 1, 0])
-    assert coeffs_scalar(*x[0])[0] == pytest.approx(2.0 * m.companion_coeffs_scalar(*x[0])[0])
-    assert scalar_twin(s, "f_scalar", "f") is not None  # f untouched: its twin still holds
+    np.testing.assert_array_equal(C[:, 0, 1], 0.0)
 
 
 @pytest.mark.parametrize("cls", [PendulumModel, VanDerPolModel])
-def test_companion_constants_are_the_coefficients_and_trusted_only_where_they_hold(cls):
-    import pickle
-
-    from sdre_gym.models.base import companion_constants
+def test_compiled_rows_and_the_same_rows_run_as_python_agree(cls):
+    """One implementation, two ways to run it: the compiled kernels and the plain-Python run of the
+    very same row functions and flow give the same numbers."""
+    from sdre_gym.kernels import ModelRows, rows_kernels
 
     m = cls()
-    rng = np.random.default_rng(3)
-    x = random_states(m, rng, n=40)
-    consts = companion_constants(m)
-    assert set(consts) == ({"c", "b", "g"} if cls is PendulumModel else {"a", "g"})
-    values = dict(zip("acb", m.companion_coeffs(x), strict=True), g=m.companion_output(x))
-    for key, v in consts.items():
-        assert isinstance(v, np.float64)
-        np.testing.assert_array_equal(values[key], v)  # the same value everywhere, bit for bit
-        assert not values[key].flags.writeable  # a cached constant array: nobody may change it
-    assert m.companion_coeffs(x)[2 if cls is PendulumModel else 0] is values["b" if cls is PendulumModel else "a"]
-    clone = pickle.loads(pickle.dumps(m))  # the cache does not travel
-    assert "_constant_arrays" not in vars(clone) and companion_constants(clone) == consts
-
-    class Reweighted(cls):  # a new B (pendulum) or C (both): the inherited constants would be stale
-        def C(self, x):
-            return 2.0 * super().C(x)
-
-        def companion_output(self, x):
-            return 2.0 * super().companion_output(x)
-
-    assert companion_constants(Reweighted()) == {}
+    rows = m.rows()
+    py = ModelRows(*(fn.py_func for fn in (rows.f, rows.h, rows.sdc, rows.jac)), rows.params, jit=False)
+    rng = np.random.default_rng(2)
+    X = random_states(m, rng, n=20)
+    U = rng.normal(size=(20, 1))
+    P = rows.params.reshape(1, -1)
+    out_jit, out_py = np.empty_like(X), np.empty_like(X)
+    rows_kernels(rows)[4](X, U, P, m.dt / 3, 3, out_jit)
+    rows_kernels(py)[4](X, U, P, m.dt / 3, 3, out_py)
+    for j in range(4):  # f, h, sdc, jac: the numpy methods come from the compiled rows
+        assert rows_kernels(py)[j] is not rows_kernels(rows)[j]
+    np.testing.assert_allclose(out_jit, out_py, rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(m.flow(X, U, substeps=3), out_jit, rtol=0, atol=0)
 
 
-def test_pendulum_sdc_at_the_upright_is_exactly_g_over_l_in_every_form():
+def test_models_pickle_without_their_compiled_rows():
+    import pickle
+
+    m = PendulumModel(m=0.7)
+    x = np.array([np.pi + 0.3, 0.1])
+    before = m.f(x, np.array([0.5]))
+    clone = pickle.loads(pickle.dumps(m))
+    assert "_rows" not in vars(clone)
+    np.testing.assert_array_equal(clone.f(x, np.array([0.5])), before)
+    assert clone.rows().params.tolist() == m.rows().params.tolist()
+
+
+def test_pendulum_sdc_at_the_upright_is_exactly_g_over_l():
     m = PendulumModel()
     x = np.array([[np.pi, 0.3], [np.pi + 1e-300, 0.0], [np.pi + 0.7, 1.0]])
-    a = m.companion_coeffs(x)[0]
-    assert a[0] == a[1] == m.g / m.l == m.A(x[0])[1, 0] == m.companion_coeffs_scalar(*x[0])[0]
-    for i in range(3):  # scalar, vectorised and matrix forms agree bit for bit
-        assert m.companion_coeffs_scalar(*x[i])[0] == a[i] == m.A(x)[i, 1, 0]
-    assert np.isnan(m.companion_coeffs(np.array([[np.nan, 0.0]]))[0][0])  # a NaN state stays NaN
+    A = m.A(x)
+    assert A[0, 1, 0] == A[1, 1, 0] == m.g / m.l
+    assert A[2, 1, 0] == pytest.approx(m.g / m.l * np.sin(0.7) / 0.7, rel=1e-15)
+    assert np.isnan(m.A(np.array([[np.nan, 0.0]]))[0, 1, 0])  # a NaN state stays NaN
