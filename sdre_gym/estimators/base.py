@@ -36,9 +36,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sdre_gym._validation import as_finite_array, check_covariance
+from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["Estimator", "SeedLike"]
+__all__ = ["Estimator", "SeedLike", "scan_inputs", "all_finite"]
 
 #: what ``reset(..., seed=...)`` accepts: an int, a SeedSequence, a Generator or None
 SeedLike = int | np.random.SeedSequence | np.random.Generator | None
@@ -47,9 +48,36 @@ _NAN_POLICIES = ("skip", "raise")
 _F64 = np.dtype(np.float64)
 
 
-def _finite(a: np.ndarray) -> bool:
-    """``np.isfinite(a).all()``: one sum (finite unless an entry is NaN/inf or it overflows)."""
-    return math.isfinite(a.sum()) or bool(np.isfinite(a).all())
+@njit
+def scan_inputs(U: np.ndarray, Y: np.ndarray, miss: np.ndarray) -> int:  # pragma: no cover - compiled
+    """Check one update's inputs in one pass: returns bit flags, 1 = a non-finite ``U`` entry,
+    2 = an infinite ``Y`` entry, 4 = some row of ``Y`` holds NaN; ``miss (N,)`` marks those rows."""
+    code = 0
+    for i in range(U.shape[0]):
+        for j in range(U.shape[1]):
+            if not math.isfinite(U[i, j]):
+                code |= 1
+        m = False
+        for j in range(Y.shape[1]):
+            v = Y[i, j]
+            if math.isnan(v):
+                m = True
+            elif math.isinf(v):
+                code |= 2
+        miss[i] = m
+        if m:
+            code |= 4
+    return code
+
+
+@njit
+def all_finite(X: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Every entry of the 2-D array ``X`` is finite."""
+    for i in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            if not math.isfinite(X[i, j]):
+                return False
+    return True
 
 
 class Estimator:
@@ -88,7 +116,7 @@ class Estimator:
         self._counts = np.zeros((1, len(self.counters)), dtype=np.int64)
         self._lifetime = np.zeros(len(self.counters), dtype=np.int64)
         self._all = np.ones(1, dtype=bool)
-        self._none = np.zeros(1, dtype=bool)
+        self._miss = np.zeros(1, dtype=bool)
         #: wall time spent in :meth:`update` since construction, in s, and the number of calls
         self.update_seconds = 0.0
         self.update_calls = 0
@@ -171,7 +199,7 @@ class Estimator:
                 self._lifetime += self._counts.sum(axis=0)
                 self._counts = np.zeros((N, len(self.counters)), dtype=np.int64)
                 self._all = np.ones(N, dtype=bool)
-                self._none = np.zeros(N, dtype=bool)
+                self._miss = np.zeros(N, dtype=bool)
             if self._X is None or self._X.shape != (N, n):
                 self._X = np.empty((N, n))
         self._lifetime += self._counts[idx].sum(axis=0)
@@ -197,20 +225,18 @@ class Estimator:
         if self._X is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) before update(u, y)")
         t0 = time.perf_counter()
-        N, m, p = self.num_envs, self.n_action, self.n_obs
-        U = self._as_batch(u, m, "u")
-        Y = self._as_batch(y, p, "y")
-        if not _finite(U):
-            raise ValueError(f"u must be finite (no NaN or inf), got {u!r}")
-        miss = self._none
-        if not math.isfinite(Y.sum()):
-            if np.isinf(Y).any():
+        N = self.num_envs
+        U = self._as_batch(u, self.n_action, "u")
+        Y = self._as_batch(y, self.n_obs, "y")
+        miss = self._miss
+        code = scan_inputs(U, Y, miss)
+        if code:
+            if code & 1:
+                raise ValueError(f"u must be finite (no NaN or inf), got {u!r}")
+            if code & 2:
                 raise ValueError(f"y must not be infinite, got {y!r}")
-            rows = np.isnan(Y).any(axis=1)
-            if rows.any():
-                if self.nan_policy == "raise":
-                    raise ValueError(f"y must be finite (nan_policy='raise'), got {y!r}")
-                miss = rows
+            if self.nan_policy == "raise":
+                raise ValueError(f"y must be finite (nan_policy='raise'), got {y!r}")
         if active is None:
             act = self._all
         else:
@@ -230,14 +256,14 @@ class Estimator:
             counts[:, 1] += miss & act
         self._update(U, Y, miss, act)
         X = self._X
-        if not _finite(X):
+        if not all_finite(X):
             bad = np.flatnonzero(~np.isfinite(X).all(axis=1)).tolist()
             where = f"copies {bad[:10]}" if self.batched else f"step {int(counts[0, 0])}"
             raise FloatingPointError(
                 f"{type(self).__name__} diverged in {where}: the estimate is no longer finite; "
                 "check the noise parameters and the prior"
             )
-        out = self.mean
+        out = X.copy() if self.batched else X[0].copy()
         self.update_seconds += time.perf_counter() - t0
         self.update_calls += 1
         return out

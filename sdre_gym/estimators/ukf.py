@@ -1,89 +1,458 @@
-"""Unscented Kalman filter: filterpy's ``UnscentedKalmanFilter`` on the model's RK4 flow (an extra baseline).
+"""Unscented Kalman filter with Merwe scaled sigma points on the model's RK4 flow (an extra baseline).
 
-The paper does not use a UKF; it is here as a second discrete-time reference.
-``filterpy`` imports ``scipy.stats`` (seconds), so it is imported only when a
-UKF is built, never at ``import sdre_gym``.
+The paper does not use a UKF; it is here as a second discrete-time reference
+beside the particle filter, on the paper's discrete-time model (eq. 12) in the
+env's convention ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``y_{k+1} =
+h(x_{k+1}) + v_{k+1}``. The equations are those of Wan and van der Merwe (2000)
+as filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` runs
+them (it is the reference of the tests); one interval, for each copy::
 
-One step::
+    lambda = alpha^2 (n + kappa) - n
+    Wm_0 = lambda / (n + lambda),  Wc_0 = Wm_0 + 1 - alpha^2 + beta,  Wm_j = Wc_j = 1 / (2 (n + lambda))
+    sigma points of N(x, P):   X_0 = x,  X_j = x + L_j,  X_{n+j} = x - L_j,  L L' = (n + lambda) P
+    predict   X_s <- Phi_dt(X_s, u)                                     (the model's RK4 flow)
+              x- = sum_s Wm_s X_s,   P- = sum_s Wc_s (X_s - x-)(X_s - x-)' + Sigma_w dt^2
+    correct   sigma points X_s of N(x-, P-) (regenerated), Z_s = h(X_s)
+              z = sum_s Wm_s Z_s,    S = sum_s Wc_s (Z_s - z)(Z_s - z)' + R
+              P_xz = sum_s Wc_s (X_s - x-)(Z_s - z)',   K = P_xz S^{-1}
+              x+ = x- + K (y - z),   P+ = P- - K P_xz'    (= P- - K S K')
 
-    predict   sigma points of N(x_hat, P) -> Phi_dt(., u) -> unscented mean/cov + Sigma_w dt^2
-    correct   sigma points -> h(.) -> S, P_xy, K = P_xy S^{-1}, x_hat += K (y - y_hat), P -= K S K'
+A missing measurement (a NaN row of ``y``) skips the correction. Every
+covariance is kept exactly symmetric (its upper triangle is computed and
+mirrored).
+
+**Factorisations.** ``L`` (and the factor of ``S``) come from
+:func:`chol_jitter`: a plain Cholesky factorisation when every pivot is
+clearly positive; when a covariance has lost definiteness by rounding (a pivot
+at or below ``1e-14`` of its diagonal entry, or negative), the factorisation
+is repeated with a diagonal jitter ``r * trace / n``, ``r = 1e-12, 1e-9, ...,
+1`` until it succeeds, and the copy's ``cov_repairs`` counter counts the
+repair. An exact zero row (a state known exactly) needs no repair.
+
+**Failure.** :meth:`UnscentedKalmanFilter.update` raises
+:class:`FloatingPointError` naming the filter, the copy, the step, the
+quantity and the cause when, for a copy, a covariance to factor or the
+updated estimate is not finite, a covariance cannot be factored even with the
+largest jitter, or an estimate has *lost its covariance to rounding*: a
+component's sigma-point offset ``sqrt((n + lambda) P_aa)`` vanishes in the
+rounding of its mean (``x_a + offset == x_a``), so that the unscented
+transform would return rounding noise (the squared rounding error of a mean of
+magnitude ``1e300`` overflows, that of ``1e150`` is a finite ``1e268``). The
+failed copy keeps its estimate from before the step, and the other copies of a
+batch are updated. So a finite but absurd measurement such as ``y = 1e300``,
+which would pull the estimate to ``~1e300``, raises at once and leaves the
+filter where it was; an infinite ``y`` is rejected with :class:`ValueError`
+before the step.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import math
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array, check_positive
+from sdre_gym._validation import as_finite_array
 from sdre_gym.estimators.base import Estimator, SeedLike
+from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, njit
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "ukf_predict", "ukf_correct"]
+__all__ = [
+    "UnscentedKalmanFilter",
+    "sigma_point_parameters",
+    "merwe_weights",
+    "chol_jitter",
+    "sigma_points",
+    "unscented_moments",
+    "resolved",
+    "all_finite",
+    "ukf_kernel",
+]
+
+#: relative diagonal jitters tried, in order, by :func:`chol_jitter` (times ``trace / n``)
+JITTERS: tuple[float, ...] = (1e-12, 1e-9, 1e-6, 1e-3, 1.0)
+_JITTERS = np.array(JITTERS)
+#: a Cholesky pivot at or below this fraction of its diagonal entry counts as lost definiteness
+PIVOT_RTOL = 1e-14
 
 
+# ----------------------------------------------------------------------------- parameters
 def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[float, float, float]:
-    """Validated Merwe sigma-point parameters for ``n`` states: ``alpha`` in ``(0, 1]``, ``beta`` finite,
-    ``kappa`` in ``(-n, inf)`` (``None``: ``max(3 - n, 0)``). Shared by the single and the batched UKF."""
-    alpha = check_positive(alpha, "alpha")
-    if alpha > 1.0:
-        raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
-    beta = float(as_finite_array(beta, "beta", ()))
-    kappa = float(max(3 - n, 0)) if kappa is None else float(as_finite_array(kappa, "kappa", ()))
-    if n + kappa <= 0:
-        raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
-    return alpha, beta, kappa
+    """Validated Merwe sigma-point parameters for ``n`` states.
 
-
-def ukf_predict(ukf: Any, u: np.ndarray) -> None:
-    """Unscented prediction through the RK4 flow (filterpy ``predict``), in place.
-
-    :param ukf: a ``filterpy.kalman.UnscentedKalmanFilter`` whose ``fx`` is the flow.
-    :param u: action ``(m,)`` held over the interval.
+    :param alpha: spread of the sigma points, in ``(0, 1]``.
+    :param beta: prior-knowledge weight of the central point, in ``[0, inf)`` (2 is optimal
+        for Gaussians).
+    :param kappa: secondary scaling, a real number in ``(-n, inf)``; ``None`` means
+        ``max(3 - n, 0)``.
+    :param n: state dimension.
+    :returns: ``(alpha, beta, kappa)`` as floats.
+    :raises ValueError: naming the parameter and its range; also when
+        ``alpha**2 * (n + kappa)`` is not a positive normal number.
     """
-    ukf.predict(u=u)
+    a = _real(alpha, "alpha")
+    if not 0.0 < a <= 1.0:
+        raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
+    b = _real(beta, "beta")
+    if not b >= 0.0:
+        raise ValueError(f"beta must be in [0, inf), got {beta!r}")
+    k = float(max(3 - n, 0)) if kappa is None else _real(kappa, "kappa")
+    if not n + k > 0.0:
+        raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
+    spread = a**2 * (n + k)
+    if not (math.isfinite(spread) and spread >= np.finfo(float).tiny and math.isfinite(0.5 / spread)):
+        raise ValueError(
+            f"alpha**2 * (n + kappa) must be a positive normal number, got {spread!r} "
+            f"(alpha={alpha!r}, kappa={kappa!r})"
+        )
+    return a, b, k
 
 
-def ukf_correct(ukf: Any, y: np.ndarray) -> None:
-    """Unscented measurement update with ``y (p,)`` (filterpy ``update``), in place."""
-    ukf.update(y)
+def _real(value: Any, name: str) -> float:
+    if isinstance(value, bool) or np.iscomplexobj(value):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    return float(as_finite_array(value, name, ()))
 
 
+def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Mean and covariance weights of the ``2 n + 1`` Merwe scaled sigma points.
+
+    Computed with the same floating-point operations as filterpy's ``MerweScaledSigmaPoints``.
+
+    :param n: state dimension. :param alpha, beta, kappa: validated parameters
+        (:func:`sigma_point_parameters`).
+    :returns: ``(Wm (2n+1,), Wc (2n+1,), n + lambda)``; the sigma points of
+        ``N(x, P)`` are ``x`` and ``x +- L_j``, ``L_j`` the columns of the factor
+        of ``(n + lambda) P``.
+    """
+    lam = alpha**2 * (n + kappa) - n
+    c = 0.5 / (n + lam)
+    Wm = np.full(2 * n + 1, c)
+    Wc = np.full(2 * n + 1, c)
+    Wc[0] = lam / (n + lam) + (1 - alpha**2 + beta)
+    Wm[0] = lam / (n + lam)
+    return Wm, Wc, lam + n
+
+
+# ------------------------------------------------------------------ model-independent helpers
+@njit
+def chol_jitter(M: np.ndarray, L: np.ndarray) -> int:  # pragma: no cover - compiled
+    """Lower factor ``L (n, n)`` with ``L L' = M`` of a symmetric ``M (n, n)``, repaired if need be.
+
+    Plain Cholesky when every pivot exceeds :data:`PIVOT_RTOL` times its
+    (jittered) diagonal entry; a pivot that is exactly zero with an exactly zero
+    remaining column (a direction known exactly) gives a zero column. Otherwise
+    the factorisation is repeated for ``M + r (trace(M) / n) I`` with ``r`` from
+    :data:`JITTERS` until it succeeds.
+
+    :returns: 0 (factored as is), 1 (factored after a jitter: ``L L' = M + r (trace / n) I``),
+        2 (``M`` has a NaN or inf entry), 3 (not factorable with the largest jitter).
+    """
+    n = M.shape[0]
+    trace = 0.0
+    for i in range(n):
+        for j in range(n):
+            if not math.isfinite(M[i, j]):
+                return 2
+        trace += M[i, i]
+    if _chol_shifted(M, L, 0.0):
+        return 0
+    mean_var = trace / n
+    if not mean_var > 0.0:
+        return 3
+    for r in _JITTERS:
+        if _chol_shifted(M, L, r * mean_var):
+            return 1
+    return 3
+
+
+@njit
+def _chol_shifted(M: np.ndarray, L: np.ndarray, shift: float) -> bool:  # pragma: no cover - compiled
+    """Cholesky of ``M + shift I`` into ``L``; ``False`` at a pivot that is not clearly positive."""
+    n = M.shape[0]
+    for j in range(n):
+        djj = M[j, j] + shift
+        s = djj
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s > PIVOT_RTOL * abs(djj) and s > 0.0:
+            d = math.sqrt(s)
+            for i in range(j + 1, n):
+                t = M[i, j]
+                for k in range(j):
+                    t -= L[i, k] * L[j, k]
+                L[i, j] = t / d
+        elif s == 0.0 and djj == 0.0:  # an exactly zero row: a direction known exactly
+            d = 0.0
+            for i in range(j + 1, n):
+                t = M[i, j]
+                for k in range(j):
+                    t -= L[i, k] * L[j, k]
+                if t != 0.0:
+                    return False
+                L[i, j] = 0.0
+        else:
+            return False
+        L[j, j] = d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit
+def sigma_points(x: np.ndarray, L: np.ndarray, sig: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Merwe sigma points ``sig (2n+1, n)``: ``x``, then ``x + L_j``, then ``x - L_j`` (``L_j`` the columns
+    of ``L (n, n)``), in filterpy's order."""
+    n = x.shape[0]
+    for a in range(n):
+        sig[0, a] = x[a]
+    for j in range(n):
+        for a in range(n):
+            sig[1 + j, a] = x[a] + L[a, j]
+            sig[1 + n + j, a] = x[a] - L[a, j]
+
+
+@njit
+def resolved(x: np.ndarray, P: np.ndarray, spread: float) -> bool:  # pragma: no cover - compiled
+    """Whether every component of ``x (n,)`` with a positive variance in ``P (n, n)`` moves by its
+    sigma-point offset ``sqrt(spread * P_aa)``; ``False`` when the mean is so large that the offset
+    is lost in its rounding (the unscented transform would return rounding noise)."""
+    for a in range(x.shape[0]):
+        v = spread * P[a, a]
+        if v > 0.0 and x[a] + math.sqrt(v) == x[a]:
+            return False
+    return True
+
+
+@njit
+def all_finite(x: np.ndarray, P: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Whether ``x (n,)`` and ``P (n, n)`` hold only finite numbers."""
+    n = x.shape[0]
+    for a in range(n):
+        if not math.isfinite(x[a]):
+            return False
+        for b in range(n):
+            if not math.isfinite(P[a, b]):
+                return False
+    return True
+
+
+@njit
+def unscented_moments(sig: np.ndarray, Wm: np.ndarray, Wc: np.ndarray, noise: np.ndarray,
+                      mean: np.ndarray, cov: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Unscented transform of ``sig (2n+1, d)``: ``mean (d,) = sum_s Wm_s sig_s`` and
+    ``cov (d, d) = sum_s Wc_s (sig_s - mean)(sig_s - mean)' + noise``, exactly symmetric."""
+    ns, d = sig.shape
+    for a in range(d):
+        acc = 0.0
+        for s in range(ns):
+            acc += Wm[s] * sig[s, a]
+        mean[a] = acc
+    for a in range(d):
+        for b in range(a, d):
+            acc = 0.0
+            for s in range(ns):
+                acc += Wc[s] * (sig[s, a] - mean[a]) * (sig[s, b] - mean[b])
+            cov[a, b] = acc + noise[a, b]
+            cov[b, a] = cov[a, b]
+
+
+# failure codes written by the kernel into status[i]: 4 * stage + kind
+_PRIOR, _PREDICTED, _INNOVATION, _UPDATED = 1, 2, 3, 4
+_NOT_FINITE, _NOT_PSD, _UNRESOLVED = 1, 2, 3
+_STAGES = ("", "prior estimate", "predicted estimate", "innovation covariance S", "updated estimate")
+_KINDS = ("", "is not finite",
+          "is not positive semi-definite (a diagonal jitter up to its mean variance did not make it factorable)",
+          "has lost its covariance to rounding (a sigma-point offset vanishes in the rounding of a mean "
+          "whose magnitude is too large for its variance)")
+
+
+# ------------------------------------------------------------------------------ the kernel
+@kernel_factory
+def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
+    """The UKF's one interval for a batch (the module docstring's equations).
+
+    ``ukf(X (N, n), P (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), params (Np, k),
+    counts (N, C), W (2, 2n+1), spread, Qd (n, n), R (p, p), h, k, status (N,)) -> int``
+
+    ``W`` holds the mean and covariance weights, ``spread = n + lambda``, ``Qd`` the per-step
+    process covariance, ``h`` and ``k`` the RK4 step (s) and steps per interval. Updates ``X``
+    and ``P`` in place for the active copies (a row with ``miss[i]`` only predicts), adds the
+    repaired factorisations to ``counts[i, 2]``, writes a failure code ``4 * stage + kind``
+    (0: none) into ``status[i]`` and returns the number of failed copies, whose ``X`` and ``P``
+    are left as they were.
+    """
+    flow = flow_kernel(rows)
+    hrow = rows.h
+
+    def ukf(X, P, U, Y, miss, active, params, counts, W, spread, Qd, R, h, k, status):  # pragma: no cover
+        N, n = X.shape
+        p = Y.shape[1]
+        ns = 2 * n + 1
+        last = params.shape[0] - 1
+        Wm, Wc = W[0], W[1]
+        sig = np.empty((ns, n))
+        sigh = np.empty((ns, p))
+        M = np.empty((n, n))
+        L = np.empty((n, n))
+        xp = np.empty(n)
+        Pp = np.empty((n, n))
+        zp = np.empty(p)
+        S = np.empty((p, p))
+        Ls = np.empty((p, p))
+        Pxz = np.empty((n, p))
+        K = np.empty((n, p))
+        xn = np.empty(n)
+        Pn = np.empty((n, n))
+        work = np.empty((5, n))
+        failed = 0
+        for i in range(N):
+            status[i] = 0
+            if not active[i]:
+                continue
+            x, Pi, u, pr = X[i], P[i], U[i], params[min(i, last)]
+            # ---- predict: sigma points of N(x, P) through the RK4 flow, unscented transform + Qd
+            for a in range(n):
+                for b in range(n):
+                    M[a, b] = spread * Pi[a, b]
+            code = chol_jitter(M, L)
+            if code < 2 and not resolved(x, Pi, spread):
+                code = 1 + _UNRESOLVED
+            if code >= 2:
+                status[i] = 4 * _PRIOR + code - 1
+                failed += 1
+                continue
+            counts[i, 2] += code
+            sigma_points(x, L, sig)
+            for s in range(ns):
+                flow(sig[s], u, pr, h, k, sig[s], work)
+            unscented_moments(sig, Wm, Wc, Qd, xp, Pp)
+            if miss[i]:  # no measurement: the prediction is the estimate
+                kind = 0
+                if not all_finite(xp, Pp):
+                    kind = _NOT_FINITE
+                elif not resolved(xp, Pp, spread):
+                    kind = _UNRESOLVED
+                if kind:
+                    status[i] = 4 * _PREDICTED + kind
+                    failed += 1
+                    continue
+                for a in range(n):
+                    x[a] = xp[a]
+                    for b in range(n):
+                        Pi[a, b] = Pp[a, b]
+                continue
+            # ---- correct: sigma points of N(x-, P-) (regenerated) through h
+            for a in range(n):
+                for b in range(n):
+                    M[a, b] = spread * Pp[a, b]
+            code = chol_jitter(M, L)
+            if code < 2 and not all_finite(xp, Pp):
+                code = 1 + _NOT_FINITE
+            elif code < 2 and not resolved(xp, Pp, spread):
+                code = 1 + _UNRESOLVED
+            if code >= 2:
+                status[i] = 4 * _PREDICTED + code - 1
+                failed += 1
+                continue
+            counts[i, 2] += code
+            sigma_points(xp, L, sig)
+            for s in range(ns):
+                hrow(sig[s], pr, sigh[s])
+            unscented_moments(sigh, Wm, Wc, R, zp, S)
+            for a in range(n):
+                for c in range(p):
+                    acc = 0.0
+                    for s in range(ns):
+                        acc += Wc[s] * (sig[s, a] - xp[a]) * (sigh[s, c] - zp[c])
+                    Pxz[a, c] = acc
+            code = chol_jitter(S, Ls)
+            if code >= 2:
+                status[i] = 4 * _INNOVATION + code - 1
+                failed += 1
+                continue
+            counts[i, 2] += code
+            # K = P_xz S^{-1}: row a solves S K[a]' = P_xz[a]' with S = Ls Ls' (forward, then back)
+            for a in range(n):
+                for c in range(p):
+                    t = Pxz[a, c]
+                    for d in range(c):
+                        t -= Ls[c, d] * K[a, d]
+                    K[a, c] = t / Ls[c, c]
+                for c in range(p - 1, -1, -1):
+                    t = K[a, c]
+                    for d in range(c + 1, p):
+                        t -= Ls[d, c] * K[a, d]
+                    K[a, c] = t / Ls[c, c]
+            for a in range(n):
+                acc = xp[a]
+                for c in range(p):
+                    acc += K[a, c] * (Y[i, c] - zp[c])
+                xn[a] = acc
+            for a in range(n):
+                for b in range(a, n):
+                    acc = 0.0
+                    for c in range(p):
+                        acc += K[a, c] * Pxz[b, c]
+                    Pn[a, b] = Pp[a, b] - acc
+                    Pn[b, a] = Pn[a, b]
+            kind = 0
+            if not all_finite(xn, Pn):
+                kind = _NOT_FINITE
+            elif not resolved(xn, Pn, spread):
+                kind = _UNRESOLVED
+            if kind:
+                status[i] = 4 * _UPDATED + kind
+                failed += 1
+                continue
+            for a in range(n):
+                x[a] = xn[a]
+                for b in range(n):
+                    Pi[a, b] = Pn[a, b]
+        return failed
+
+    return jit_if(ukf, rows.jit)
+
+
+# ------------------------------------------------------------------------------- the filter
 class UnscentedKalmanFilter(Estimator):
-    """filterpy's UKF with Merwe scaled sigma points on the model's flow and measurement.
+    """Unscented Kalman filter (Merwe scaled sigma points) on the model's RK4 flow and measurement.
 
-    ``fx = model.flow`` (vectorised: all ``2 n + 1`` sigma points go through one
-    batched flow call unless ``vectorized=False``) and ``hx = model.h``. The
-    matrix square root is numpy's Cholesky; a covariance that lost
-    definiteness by rounding is repaired by clipping its eigenvalues
-    (``diagnostics["cov_repairs"]`` counts it).
+    One filter or a batch of independent copies, decided by the prior's shape
+    (:class:`~sdre_gym.estimators.base.Estimator`); the equations are in the
+    module docstring and run in one kernel, compiled for models with compiled
+    rows (both paper systems) and as Python for any other model (a user's
+    :class:`~sdre_gym.models.ODEModel`). Means and covariances equal filterpy's
+    ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(n, alpha, beta,
+    kappa)``, ``fx = model.flow``, ``hx = model.h``, ``Q = process_cov * dt**2``
+    and ``R = meas_cov`` up to rounding (tested). No random numbers are drawn.
 
-    **diagnostics**: ``steps``, ``missing_measurements``, ``cov_repairs``.
+    **diagnostics**: ``steps``, ``missing_measurements``, ``cov_repairs`` (factorisations,
+    up to three per step, that needed a diagonal jitter: see the module docstring).
 
-    **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
-    paper's tuning and prior, 10 s, seeds 0-19; measurement-noise variance
-    0.01): MSE of the measured state 0.00050 (pendulum) / 0.00033 (Van der
-    Pol), 0.00044 / 0.00012 after the first 2 s. Time-averaged NEES, mean
-    over seeds [range]: 0.21 [0.14, 0.28] (pendulum), 0.24 [0.10, 0.50] (Van
-    der Pol), conservative under the inflated tuning; with the matched default
-    noise it is 2.1 on the pendulum (consistent).
+    A failure (module docstring, "Failure") raises :class:`FloatingPointError`; the failed
+    copies keep their estimate from before the step.
 
     :param model: the SDC model.
     :param process_cov: ``Sigma_w`` of the filter, covariance of the noise on
-        the derivative ``(n, n)``; per-step covariance ``process_cov * dt**2``.
-        Default ``model.process_cov`` (matched). Paper tuning ``0.1 I``.
-    :param meas_cov: measurement covariance ``R`` ``(p, p)``, default ``model.meas_cov``.
-    :param alpha: sigma-point spread, in ``(0, 1]`` (default 1: with ``kappa = 3 - n``
-        the classic UKF whose points sit ``sqrt(3)`` standard deviations out).
-    :param beta: prior-knowledge weight (2 is optimal for Gaussians).
-    :param kappa: secondary scaling; default ``max(3 - n, 0)``.
-    :param vectorized: propagate all sigma points with one batched ``model.flow`` call.
-    :param nan_policy: see :class:`Estimator`.
+        the derivative ``(n, n)`` (symmetric PSD, (state units / s)^2); per-step
+        covariance ``process_cov * dt**2``. Default ``model.process_cov`` (matched);
+        paper tuning ``0.1 I``.
+    :param meas_cov: measurement covariance ``R`` ``(p, p)``, symmetric positive
+        definite, default ``model.meas_cov``.
+    :param alpha: sigma-point spread, in ``(0, 1]`` (default 1: for ``n <= 3``, with the
+        default ``kappa = 3 - n``, the classic UKF whose points sit ``sqrt(3)`` standard
+        deviations out).
+    :param beta: prior-knowledge weight, in ``[0, inf)`` (2 is optimal for Gaussians).
+    :param kappa: secondary scaling, a real number in ``(-n, inf)``; default ``max(3 - n, 0)``.
+    :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
+    :raises ValueError: naming the parameter and its range.
     """
 
     name = "ukf"
     time_model = "discrete"
+    counters: ClassVar[tuple[str, ...]] = ("steps", "missing_measurements", "cov_repairs")
 
     def __init__(
         self,
@@ -94,66 +463,59 @@ class UnscentedKalmanFilter(Estimator):
         alpha: float = 1.0,
         beta: float = 2.0,
         kappa: float | None = None,
-        vectorized: bool = True,
         nan_policy: str = "skip",
     ) -> None:
         super().__init__(model, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
         self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
         self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        alpha, beta, kappa = sigma_point_parameters(alpha, beta, kappa, n)
-        self.alpha, self.beta, self.kappa = alpha, beta, kappa
+        self.alpha, self.beta, self.kappa = sigma_point_parameters(alpha, beta, kappa, n)
+        Wm, Wc, spread = merwe_weights(n, self.alpha, self.beta, self.kappa)
+        self._W = np.stack([Wm, Wc])
+        self._spread = float(spread)
+        self._Qd = np.ascontiguousarray(self.process_cov * self.dt**2)
+        self._R = np.ascontiguousarray(self.meas_cov)
+        self._h = self.dt / model.substeps
+        self._k = int(model.substeps)
+        self._status = np.zeros(1, dtype=np.int64)
 
-        from filterpy.kalman import MerweScaledSigmaPoints
-        from filterpy.kalman import UnscentedKalmanFilter as FilterpyUKF
+    @property
+    def mean_weights(self) -> np.ndarray:
+        """Mean weights ``Wm (2n+1,)`` of the sigma points (a copy)."""
+        return self._W[0].copy()
 
-        points = MerweScaledSigmaPoints(n, alpha=alpha, beta=self.beta, kappa=kappa, sqrt_method=self._sqrt)
-        self._ukf = FilterpyUKF(dim_x=n, dim_z=p, dt=self.dt, hx=self._hx, fx=self._fx, points=points)
-        self._ukf.Q = self.process_cov * self.dt**2
-        self._ukf.R = self.meas_cov.copy()
-        if vectorized:
-            # filterpy calls self.compute_process_sigmas(dt, fx, **fx_args); an instance attribute shadows it
-            self._ukf.compute_process_sigmas = self._compute_process_sigmas
+    @property
+    def cov_weights(self) -> np.ndarray:
+        """Covariance weights ``Wc (2n+1,)`` of the sigma points (a copy)."""
+        return self._W[1].copy()
 
-    def _new_diagnostics(self) -> dict[str, Any]:
-        d = super()._new_diagnostics()
-        d.update(cov_repairs=0)
-        return d
+    def _build_kernel(self) -> Any:
+        return ukf_kernel(self.rows)
 
-    # -- filterpy callbacks
-    def _fx(self, x: np.ndarray, dt: float, u: np.ndarray) -> np.ndarray:
-        return self.model.flow(x, u, dt=dt)
+    def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
+        del seed  # the UKF draws no random numbers
+        N, n = self.num_envs, self.n_state
+        if self._P is None or self._P.shape != (N, n, n):
+            self._P = np.zeros((N, n, n))
+            self._status = np.zeros(N, dtype=np.int64)
+        self._X[idx] = mean
+        self._P[idx] = cov
 
-    def _hx(self, x: np.ndarray) -> np.ndarray:
-        return self.model.h(x)
+    def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
+        failed = self._kernel()(self._X, self._P, U, Y, miss, active, self._params, self._counts,
+                                self._W, self._spread, self._Qd, self._R,
+                                self._h, self._k, self._status)
+        if failed:
+            self._raise_failure(Y)
 
-    def _compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
-        ukf = self._ukf
-        sigmas = ukf.points_fn.sigma_points(ukf.x, ukf.P)
-        ukf.sigmas_f = self.model.flow(sigmas, fx_args["u"], dt=dt)
-
-    def _sqrt(self, M: np.ndarray) -> np.ndarray:
-        """Upper factor ``U`` with ``U' U = M`` (filterpy takes the rows of ``U`` as offsets)."""
-        try:
-            return np.linalg.cholesky(M).T
-        except np.linalg.LinAlgError:
-            self.diagnostics["cov_repairs"] += 1
-            M = 0.5 * (M + M.T)
-            w, V = np.linalg.eigh(M)
-            floor = 1e-12 * max(float(w.max()), np.finfo(float).tiny)
-            return (V * np.sqrt(np.clip(w, floor, None))).T
-
-    # -- Estimator
-    def _reset(self, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        del seed
-        self._ukf.x = mean.copy()
-        self._ukf.P = cov.copy()
-        self._x, self._P = mean, cov
-
-    def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        ukf = self._ukf
-        ukf_predict(ukf, u)
-        if y is not None:
-            ukf_correct(ukf, y)
-        ukf.P = 0.5 * (ukf.P + ukf.P.T)
-        self._x, self._P = ukf.x.copy(), ukf.P.copy()
+    def _raise_failure(self, Y: np.ndarray) -> None:
+        bad = np.flatnonzero(self._status)
+        i = int(bad[0])
+        stage, kind = divmod(int(self._status[i]), 4)
+        where = f"copies {bad[:10].tolist()} (first: copy {i})" if self.batched else "the filter"
+        raise FloatingPointError(
+            f"{type(self).__name__}: in {where} at step {int(self._counts[i, 0])}, the {_STAGES[stage]} "
+            f"{_KINDS[kind]}; estimate before the step {self._X[i].tolist()}, measurement {Y[i].tolist()}. "
+            "The failed copies keep the estimate from before the step; an outlying measurement or "
+            "noise settings that let the filter diverge cause this: reset them"
+        )
