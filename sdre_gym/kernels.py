@@ -117,24 +117,23 @@ def flow_kernel(rows: ModelRows) -> Callable[..., None]:
 
     def flow(x, u, p, h, k, out, work):  # pragma: no cover - compiled or run as is
         n = x.shape[0]
-        k1, k2, k3, k4, z = work[0], work[1], work[2], work[3], work[4]
         for j in range(n):
             out[j] = x[j]
         h2 = 0.5 * h
         h6 = h / 6.0
         for _ in range(k):
-            f(out, u, p, k1)
+            f(out, u, p, work[0])
             for j in range(n):
-                z[j] = out[j] + h2 * k1[j]
-            f(z, u, p, k2)
+                work[4, j] = out[j] + h2 * work[0, j]
+            f(work[4], u, p, work[1])
             for j in range(n):
-                z[j] = out[j] + h2 * k2[j]
-            f(z, u, p, k3)
+                work[4, j] = out[j] + h2 * work[1, j]
+            f(work[4], u, p, work[2])
             for j in range(n):
-                z[j] = out[j] + h * k3[j]
-            f(z, u, p, k4)
+                work[4, j] = out[j] + h * work[2, j]
+            f(work[4], u, p, work[3])
             for j in range(n):
-                out[j] = out[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+                out[j] = out[j] + h6 * (work[0, j] + 2.0 * work[1, j] + 2.0 * work[2, j] + work[3, j])
 
     return jit_if(flow, rows.jit)
 

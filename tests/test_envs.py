@@ -7,7 +7,9 @@ import os
 os.environ["SDL_VIDEODRIVER"] = "dummy"
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
+import copy  # noqa: E402
 import importlib  # noqa: E402
+import pickle  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import warnings  # noqa: E402
@@ -20,8 +22,9 @@ from gymnasium.utils import seeding  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import sdre_gym  # noqa: E402
-from sdre_gym.envs import SDREEnv, SDREPendulumEnv, SDREVanDerPolEnv, psd_factor  # noqa: E402
-from sdre_gym.models import PendulumModel, VanDerPolModel  # noqa: E402
+from sdre_gym import registration  # noqa: E402
+from sdre_gym.envs import SDREEnv, SDREPendulumEnv, SDREVanDerPolEnv, SimConfig, psd_factor  # noqa: E402
+from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel  # noqa: E402
 
 ENV_IDS = ["SDREPendulum-v0", "SDREVanDerPol-v0"]
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -492,58 +495,259 @@ def test_registration_is_idempotent() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         importlib.reload(sdre_gym)
+        registration.register_envs()
     assert sdre_gym.__version__ == "0.1.0"
     for env_id in ENV_IDS:
         spec = gym.spec(env_id)
         assert spec.max_episode_steps == 1000
-        assert spec.entry_point.startswith("sdre_gym.envs.")
+        assert spec.entry_point.startswith("sdre_gym.registration:")
+        assert spec.vector_entry_point.startswith("sdre_gym.registration:")
+
+
+def test_registration_metadata_is_the_envs() -> None:
+    """gymnasium.make reads the entry point's metadata before building; it must be the env's."""
+    for fn, cls in ((registration.make_pendulum, SDREPendulumEnv), (registration.make_vanderpol, SDREVanDerPolEnv)):
+        assert fn.metadata == cls.metadata
 
 
 def test_make_in_fresh_interpreter_and_cheap_import() -> None:
+    """``import sdre_gym`` imports no env (nor numba, scipy, pygame); building and stepping an env
+    imports neither the wrappers nor the estimators (scipy comes with numba's compiler)."""
     code = (
         "import sys, gymnasium as gym\n"
+        "import sdre_gym\n"
+        "first = [m for m in sys.modules if m.split('.')[0] in ('numba', 'scipy', 'pygame', 'matplotlib', 'torch')\n"
+        "         or m.startswith('sdre_gym.envs')]\n"
+        "assert not first, first\n"
         "env = gym.make('sdre_gym:SDREPendulum-v0')\n"
         "obs, info = env.reset(seed=0)\n"
         "env.step(env.action_space.sample())\n"
-        "env2 = gym.make('SDREVanDerPol-v0')\n"
-        "heavy = [m for m in sys.modules if m.split('.')[0] in ('scipy', 'pygame', 'matplotlib', 'torch')]\n"
+        "venv = gym.make_vec('SDREVanDerPol-v0', num_envs=2)\n"
+        "venv.reset(seed=0)\n"
+        "venv.step(venv.action_space.sample())\n"
+        "heavy = [m for m in sys.modules if m.split('.')[0] in ('pygame', 'matplotlib', 'torch')\n"
+        "         or m.startswith(('sdre_gym.wrappers', 'sdre_gym.vector_wrappers', 'sdre_gym.estimators'))]\n"
         "assert not heavy, heavy\n"
         "print('ok')\n"
     )
     res = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
+        [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120
     )
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "ok"
 
 
+def test_envs_package_imports_no_wrapper_nor_estimator() -> None:
+    """The layering rule, read from the source: ``sdre_gym/envs`` imports neither (not even lazily),
+    and no private name of another module."""
+    import ast
+
+    banned = ("sdre_gym.wrappers", "sdre_gym.vector_wrappers", "sdre_gym.estimators", "sdre_gym.registration")
+    for path in (REPO_ROOT / "sdre_gym" / "envs").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [(a.name, None) for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [(node.module or "", a.name) for a in node.names]
+            else:
+                continue
+            for module, name in names:
+                assert not module.startswith(banned), (path.name, module)
+                assert name is None or not name.startswith("_"), (path.name, module, name)
+
+
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_plain_float_step_equals_the_array_step(env_id: str) -> None:
-    """The plain-float step of the 2-state models gives the array step's results bit for bit, info included,
-    and a subclass overriding h without its float twin takes the array path."""
-    actions = np.stack([0.8 * np.sin(0.07 * np.arange(200))], axis=1)
-    kwargs = dict(process_cov=[[0.02, 0.01], [0.01, 0.03]])
-    fast, slow = make(env_id, **kwargs), make(env_id, **kwargs)
-    assert fast._fast2
-    slow._fast2 = False
-    for env in (fast, slow):
-        env.reset(seed=9)
-    for a in actions:
-        out_f, out_s = fast.step(a), slow.step(a)
-        np.testing.assert_array_equal(out_f[0], out_s[0])
-        assert out_f[1:4] == out_s[1:4]
-        for key in ("state", "action", "measurement"):
-            np.testing.assert_array_equal(out_f[4][key], out_s[4][key])
-        assert out_f[4]["t"] == out_s[4]["t"] and out_f[4]["termination_reason"] == out_s[4]["termination_reason"]
+def test_make_with_an_estimator_wraps_the_env(env_id: str) -> None:
+    from sdre_gym.wrappers import EstimatedObservation
 
-    model_cls = type(fast.model)
+    env = gym.make(env_id, estimator="sdre-kf")
+    assert isinstance(env.unwrapped, SDREEnv)
+    inner, found = env, False
+    while hasattr(inner, "env"):
+        found = found or isinstance(inner, EstimatedObservation)
+        inner = inner.env
+    assert found
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2,)
+    assert isinstance(gym.make(env_id).unwrapped, SDREEnv)
+    with pytest.raises(ValueError, match="need an estimator"):
+        gym.make(env_id, include_covariance=True)
+    with pytest.raises(ValueError, match="need an estimator"):
+        gym.make(env_id, estimator_kwargs={"n_particles": 5})
+    with pytest.raises(ValueError, match="include_covariance must be True or False"):
+        gym.make(env_id, estimator="ekf", include_covariance="no")
+    with pytest.raises(ValueError, match="include_covariance must be True or False"):
+        gym.make(env_id, include_covariance="no")
 
-    class Shifted(model_cls):  # h changed, h_scalar not: the float twin must not be trusted
-        def h(self, x):
-            return np.asarray(x, dtype=np.float64)[..., :1] + 1.0
 
-    env = SDREEnv(Shifted(), initial_state=fast.initial_state)
-    assert not env._fast2
-    obs, _ = env.reset(seed=0, options={"initial_state": fast.initial_state})
-    obs, *_ = env.step(np.zeros(1))
-    assert abs(obs[0] - env.state[0] - 1.0) < 0.5  # the measurement went through the overridden h (+1)
+# ------------------------------------------------------------ one step for every model
+def _pendulum_ode_model(cls: type[ODEModel] = ODEModel, **kwargs) -> ODEModel:
+    """The paper's pendulum as a user's numpy model (Python rows: the same kernel runs as Python)."""
+    gl, km, b = 9.81 / 1.5, 0.5 / 0.5, 1.0 / (0.5 * 1.5**2)
+
+    def f(x, u):
+        return np.array([x[1], -gl * np.sin(x[0]) - km * x[1] + b * u[0]])
+
+    return cls(f, lambda x: x[:1], n_state=2, n_action=1, n_obs=1, x_target=(np.pi, 0.0),
+                    process_cov=0.01 * np.eye(2), meas_cov=0.01, Q=10.0 * np.eye(2), R=0.1,
+                    state_low=(-np.pi, -50.0), state_high=(3 * np.pi, 50.0), action_low=-50.0,
+                    action_high=50.0, **kwargs)
+
+
+def test_a_numpy_model_runs_the_same_step_as_the_compiled_one() -> None:
+    """A user's numpy ODE of the same pendulum: the same noise, rewards and states as the compiled model
+    (to rounding: numpy's and libm's sine may differ in the last bit)."""
+    actions = np.stack([0.8 * np.sin(0.07 * np.arange(100))], axis=1)
+    user = SDREEnv(_pendulum_ode_model(), initial_state=(np.pi + 0.5, 0.0))
+    paper = SDREPendulumEnv()
+    assert not user.model.rows().jit and paper.model.rows().jit
+    a, b = rollout(user, actions, seed=4), rollout(paper, actions, seed=4)
+    for key in a:
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-12, err_msg=key)
+
+
+def test_a_custom_safe_region_is_honoured() -> None:
+    class Narrow(ODEModel):  # a model that narrows its safe region inside the box: |theta - pi| <= 0.6
+        def in_safe_region(self, x):
+            return np.all((x >= self.state_low) & (x <= self.state_high), axis=-1) & (
+                np.abs(np.asarray(x)[..., 0] - np.pi) <= 0.6)
+
+    env = SDREEnv(_pendulum_ode_model(Narrow), initial_state=(np.pi + 0.5, 0.0))
+    env.reset(seed=0)
+    for _ in range(100):
+        _, _, term, _, info = env.step(np.array([50.0]))
+        if term:
+            break
+    assert term and info["termination_reason"] == "left_safe_region"
+    assert 0.6 < info["state"][0] - np.pi < 2 * np.pi  # inside the box: only the narrower region was left
+    with pytest.raises(ValueError, match="initial_state must lie inside"):
+        env.reset(options={"initial_state": [np.pi + 1.0, 0.0]})
+
+
+def test_config_is_shared_and_public() -> None:
+    env = SDREVanDerPolEnv(mu=0.9, initial_state_cov=0.01)
+    cfg = SDREVanDerPolEnv.build_config(mu=0.9, initial_state_cov=0.01)
+    assert isinstance(env.config, SimConfig) and env.config.model.mu == 0.9
+    for name in ("initial_state", "initial_state_cov", "prior_mean", "prior_cov", "noise_factor", "meas_factor",
+                 "obs_low", "obs_high", "constants", "params"):
+        np.testing.assert_array_equal(getattr(env.config, name), getattr(cfg, name), err_msg=name)
+        assert not getattr(cfg, name).flags.writeable
+    np.testing.assert_array_equal(cfg.prior_mean, [0.0, 0.0])
+    g = cfg.noise_factor / cfg.dt
+    np.testing.assert_allclose(g @ g.T, cfg.model.process_cov, atol=1e-15)
+
+
+# ----------------------------------------------------------- overflow ends the episode
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_overflow_ends_the_episode_cleanly(env_id: str) -> None:
+    """An absurd dt overflows the state: termination, never an exception; finite observation and reward."""
+    env = gym.make(env_id, dt=1e103)
+    env.reset(seed=0)
+    obs, reward, term, trunc, info = env.step(np.array([1.0]))
+    assert term is True and trunc is False
+    assert info["termination_reason"] == "non_finite_state"
+    assert np.all(np.isfinite(obs)) and np.isfinite(reward) and isinstance(reward, float)
+    assert obs in env.observation_space
+    np.testing.assert_array_equal(info["measurement"], obs)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([1.0]))
+    env.reset(seed=1)
+
+
+def test_non_finite_observation_policy() -> None:
+    """The observation is the last finite state's measurement with the step's noise; the cost is capped."""
+    env = SDREVanDerPolEnv(max_state=1e300)
+    start = np.array([1e200, 1e200])
+    obs0, _ = env.reset(seed=0, options={"initial_state": start})
+    rng, _ = seeding.np_random(0)
+    rng.standard_normal(3)  # the reset's draws
+    z = rng.standard_normal(3)
+    obs, reward, term, _, info = env.step(np.array([1.0]))
+    assert term and info["termination_reason"] == "non_finite_state"
+    np.testing.assert_array_equal(obs, np.clip(start[:1] + 0.1 * z[2:], env.observation_space.low,
+                                               env.observation_space.high))
+    assert reward == -np.finfo(float).max  # e'Qe overflows: the cost is capped at the largest float
+
+
+# ------------------------------------------------------------------ validation gaps
+@pytest.mark.parametrize(("kwargs", "names"), [
+    ({"m": 1e-300, "l": 1e-300}, ("m", "l")),
+    ({"l": 1e-300}, ("l",)),
+    ({"m": 1e308}, ("m",)),
+    ({"l": 1e308}, ("l",)),
+    ({"k": 1e300, "m": 1e-10}, ("k", "m")),
+    ({"g": 1e300, "l": 1e-10}, ("g", "l")),
+    ({"max_angle_error": 1e-300}, ("max_angle_error",)),
+])
+def test_pendulum_derived_parameters_are_validated(kwargs: dict, names: tuple) -> None:
+    with pytest.raises(ValueError) as err:
+        gym.make("SDREPendulum-v0", **kwargs)
+    for name in names:
+        assert name in str(err.value)
+    assert "state_low" not in str(err.value)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("bad", ["a", float("nan"), float("inf"), None, 1.5, 0, -2, True, 1e300])
+def test_integer_parameters_are_validated(env_id: str, bad) -> None:
+    with pytest.raises(ValueError, match="substeps must be an integer"):
+        gym.make(env_id, substeps=bad)
+
+
+def test_complex_actions_are_refused() -> None:
+    env = SDREPendulumEnv()
+    env.reset(seed=0)
+    for a in (np.array([0.5 + 0.0j]), 0.5 + 1j, [1j]):
+        with pytest.raises(ValueError, match="real array"):
+            env.step(a)
+    env.step(np.array([0.5]))  # nothing was consumed by the refusals
+
+
+def test_refused_actions_change_nothing() -> None:
+    ref, env = SDREPendulumEnv(), SDREPendulumEnv()
+    ref.reset(seed=3)
+    env.reset(seed=3)
+    for bad in (np.array([np.nan]), np.array([1j]), np.zeros(2)):
+        with pytest.raises(ValueError):
+            env.step(bad)
+    out_ref, out = ref.step(np.array([0.2])), env.step(np.array([0.2]))
+    np.testing.assert_array_equal(out_ref[0], out[0])
+    np.testing.assert_array_equal(out_ref[4]["state"], out[4]["state"])
+
+
+@pytest.mark.parametrize("seed", [np.int64(7), np.uint32(7), np.int8(7)])
+def test_numpy_integer_seeds(seed) -> None:
+    env, ref = SDREPendulumEnv(initial_state_cov=0.01), SDREPendulumEnv(initial_state_cov=0.01)
+    obs, info = env.reset(seed=seed)
+    obs_ref, info_ref = ref.reset(seed=7)
+    np.testing.assert_array_equal(obs, obs_ref)
+    np.testing.assert_array_equal(info["state"], info_ref["state"])
+
+
+def test_state_attribute() -> None:
+    env = SDREPendulumEnv()
+    env.reset(seed=0)
+    x = env.state
+    x[0] = 0.0  # a copy: the env is untouched
+    assert env.state[0] == pytest.approx(np.pi + 0.5)
+    env.state = np.array([np.pi, 0.0])
+    _, reward, *_ = env.step(np.zeros(1))
+    assert reward == 0.0  # at the target at rest, no action: no cost
+    with pytest.raises(ValueError, match="state must have shape"):
+        env.state = np.zeros(3)
+
+
+# ------------------------------------------------------------ pickling and deep copies
+@pytest.mark.parametrize("clone", [copy.deepcopy, lambda e: pickle.loads(pickle.dumps(e))], ids=["deepcopy", "pickle"])
+def test_a_copy_continues_bit_for_bit(clone) -> None:
+    env = SDREVanDerPolEnv(initial_state_cov=0.01)
+    env.reset(seed=5)
+    for _ in range(10):
+        env.step(np.array([0.3]))
+    twin = clone(env)
+    for a in np.linspace(-1.0, 1.0, 30):
+        o1, r1, _, _, i1 = env.step(np.array([a]))
+        o2, r2, _, _, i2 = twin.step(np.array([a]))
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(i1["state"], i2["state"])
+        assert r1 == r2

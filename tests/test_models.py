@@ -243,3 +243,23 @@ def test_pendulum_sdc_at_the_upright_is_exactly_g_over_l():
     assert A[0, 1, 0] == A[1, 1, 0] == m.g / m.l
     assert A[2, 1, 0] == pytest.approx(m.g / m.l * np.sin(0.7) / 0.7, rel=1e-15)
     assert np.isnan(m.A(np.array([[np.nan, 0.0]]))[0, 1, 0])  # a NaN state stays NaN
+
+
+def test_a_subclass_that_redefines_a_numpy_method_runs_on_it():
+    """Compiled rows describe the class that defined them; a subclass with its own ``A`` (or ``f``, ...)
+    gets rows that call its methods, so the simulator and the filters see what the user wrote."""
+
+    class Stiffer(PendulumModel):
+        def A(self, x):
+            out = PendulumModel().A(x)
+            out[..., 1, 0] *= 2.0
+            return out
+
+    s, m = Stiffer(), PendulumModel()
+    assert not s.rows().jit and m.rows().jit
+    x = np.array([np.pi + 0.3, 0.2])
+    assert s.A(x)[1, 0] == pytest.approx(2.0 * m.A(x)[1, 0])
+    A = np.empty((2, 2))
+    s.rows().sdc(x, s.rows().params, A, np.empty((2, 1)), np.empty((1, 2)))
+    assert A[1, 0] == pytest.approx(2.0 * m.A(x)[1, 0])
+    np.testing.assert_allclose(s.flow(x, np.zeros(1)), m.flow(x, np.zeros(1)), rtol=1e-15)

@@ -20,7 +20,7 @@ class SDREPendulumEnv(SDREEnv):
     A simple pendulum with viscous friction, to be held in its upright position
     while only its angle is measured, with noise (the paper's first example):
 
-    *m l theta'' = -m g sin(theta) - k l theta' + T / l*
+    *m l theta'' = -m g sin(theta) - k l theta' + T / l*  (paper eq. 17)
 
     with mass `m = 0.5` kg, length `l = 1.5` m, friction `k = 0.5` kg/s,
     `g = 9.81` m/s<sup>2</sup>. `theta` is the *unwrapped* angle in rad measured
@@ -91,7 +91,9 @@ class SDREPendulumEnv(SDREEnv):
 
     * Termination: the state leaves the safe region `|theta - pi| <= 2 pi`,
       `|theta'| <= 50` rad/s (`info["termination_reason"] == "left_safe_region"`),
-      or becomes non-finite (`"non_finite_state"`).
+      or becomes non-finite (`"non_finite_state"`, e.g. with an absurd `dt`; then the
+      observation is the last finite state's measurement, the reward stays finite and
+      `reset()` must be called; `step()` never raises for it).
     * Truncation: 1000 steps through `gymnasium.make` (10 s at `dt = 0.01`). With
       another `dt`, pass `max_episode_steps` to `gymnasium.make` as well.
 
@@ -129,9 +131,12 @@ class SDREPendulumEnv(SDREEnv):
 
     ## Version History
 
-    * v0: Initial release.
+    * v0: Initial release (sdre-gym 0.1). sdre-gym 0.2: the step is the shared simulator
+      kernel of the single and the vector env; a state that overflows ends the episode
+      (`"non_finite_state"`) instead of raising.
     """
 
+    model_cls = PendulumModel
     default_initial_state = (np.pi + 0.5, 0.0)
 
     def __init__(
@@ -149,17 +154,18 @@ class SDREPendulumEnv(SDREEnv):
     ) -> None:
         """:param model_kwargs: keywords of :class:`PendulumModel` (``m``, ``l``, ``k``,
         ``g``, ``dt``, ``process_cov``, ``meas_cov``, ``Q``, ``R``, ``max_torque``,
-        ...); not allowed together with ``model``. Other parameters: :class:`SDREEnv`."""
-        model = self._model_from(model, PendulumModel, model_kwargs)
+        ...); not allowed together with ``model``. Other parameters: :class:`SDREEnv`
+        and :func:`~sdre_gym.envs.base.sim_config`."""
         super().__init__(
             model,
+            render_mode=render_mode,
             initial_state=initial_state,
             initial_state_cov=initial_state_cov,
             prior_mean=prior_mean,
             prior_cov=prior_cov,
             integrator=integrator,
             process_intensity=process_intensity,
-            render_mode=render_mode,
+            **model_kwargs,
         )
         self._torque_img: Any = None
 

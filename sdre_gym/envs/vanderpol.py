@@ -17,7 +17,7 @@ class SDREVanDerPolEnv(SDREEnv):
     The paper's Van der Pol oscillator, regulated to the origin while only `x1`
     is measured, with noise:
 
-    *x1' = x2*, *x2' = -x1 - mu (1 - x1<sup>2</sup>) x2 + x1 u*, `mu = 0.7`.
+    *x1' = x2*, *x2' = -x1 - mu (1 - x1<sup>2</sup>) x2 + x1 u*, `mu = 0.7` (paper eq. 19).
 
     Note the paper's sign: the origin is stable without control for `|x1| < 1`
     (negative damping, hence escape, for large `|x1|`). The control enters
@@ -82,7 +82,9 @@ class SDREVanDerPolEnv(SDREEnv):
 
     * Termination: the state leaves the safe region `|x1|, |x2| <= 10`
       (`info["termination_reason"] == "left_safe_region"`) or becomes
-      non-finite (`"non_finite_state"`).
+      non-finite (`"non_finite_state"`; then the observation is the last finite
+      state's measurement, the reward stays finite and `reset()` must be called;
+      `step()` never raises for it).
     * Truncation: 1000 steps through `gymnasium.make` (10 s at `dt = 0.01`). With
       another `dt`, pass `max_episode_steps` to `gymnasium.make` as well.
 
@@ -120,10 +122,14 @@ class SDREVanDerPolEnv(SDREEnv):
 
     ## Version History
 
-    * v0: Initial release.
+    * v0: Initial release (sdre-gym 0.1). sdre-gym 0.2: the step is the shared simulator
+      kernel of the single and the vector env; a state that overflows ends the episode
+      (`"non_finite_state"`) instead of raising.
     """
 
+    model_cls = VanDerPolModel
     default_initial_state = (1.0, 1.0)
+    prior_at_target = True
     phase_extent = ((-2.5, 2.5), (-2.5, 2.5))
 
     def __init__(
@@ -142,15 +148,16 @@ class SDREVanDerPolEnv(SDREEnv):
         """:param model_kwargs: keywords of :class:`VanDerPolModel` (``mu``, ``dt``,
         ``process_cov``, ``meas_cov``, ``Q``, ``R``, ``max_action``, ...); not
         allowed together with ``model``. ``prior_mean`` defaults to the target
-        ``model.x_target``. Other parameters: :class:`SDREEnv`."""
-        model = self._model_from(model, VanDerPolModel, model_kwargs)
+        ``model.x_target``. Other parameters: :class:`SDREEnv` and
+        :func:`~sdre_gym.envs.base.sim_config`."""
         super().__init__(
             model,
+            render_mode=render_mode,
             initial_state=initial_state,
             initial_state_cov=initial_state_cov,
-            prior_mean=model.x_target.copy() if prior_mean is None else prior_mean,
+            prior_mean=prior_mean,
             prior_cov=prior_cov,
             integrator=integrator,
             process_intensity=process_intensity,
-            render_mode=render_mode,
+            **model_kwargs,
         )

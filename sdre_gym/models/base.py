@@ -123,14 +123,22 @@ class SDCModel:
         cached = self.__dict__.get("_rows")
         if cached is not None:
             return cached
-        if self._jit_rows is not None:
-            f, h, sdc, jac = self._jit_rows
-            rows = ModelRows(f, h, sdc, jac, model_params(*self._row_params()), jit=True,
-                             companion=self._companion, key=type(self))
+        if self._jit_rows is not None and not _overrides_numpy_methods(type(self)):
+            rows = self._compiled_rows()
         else:
             rows = _python_rows(self)
         self.__dict__["_rows"] = rows
         return rows
+
+    def _compiled_rows(self) -> ModelRows:
+        """The compiled rows of :attr:`_jit_rows` with this model's parameters (what the numpy methods run)."""
+        cached = self.__dict__.get("_jit_rows_obj")
+        if cached is None:
+            f, h, sdc, jac = self._jit_rows
+            cached = ModelRows(f, h, sdc, jac, model_params(*self._row_params()), jit=True,
+                               companion=self._companion, key=type(self))
+            self.__dict__["_jit_rows_obj"] = cached
+        return cached
 
     def _batch(self, x: Any, u: Any | None = None) -> tuple[tuple[int, ...], np.ndarray, np.ndarray | None]:
         x = np.asarray(x, dtype=np.float64)
@@ -150,10 +158,10 @@ class SDCModel:
     def _compiled(self) -> tuple[Any, ...]:
         if self._jit_rows is None:
             raise NotImplementedError(f"{type(self).__name__} must implement f, h, A, B, C and the Jacobians")
-        return rows_kernels(self.rows())
+        return rows_kernels(self._compiled_rows())
 
     def _params2(self) -> np.ndarray:
-        return self.rows().params.reshape(1, -1)
+        return self._compiled_rows().params.reshape(1, -1)
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Drift ``dx/dt = f(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``."""
@@ -216,6 +224,7 @@ class SDCModel:
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state.pop("_rows", None)  # rebuilt on demand (Python rows close over the model)
+        state.pop("_jit_rows_obj", None)
         return state
 
     # ------------------------------------------------------------ derived tools
@@ -274,6 +283,20 @@ class SDCModel:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dt={self.dt}, n_state={self.n_state})"
+
+
+_NUMPY_METHODS = ("f", "h", "A", "B", "C", "jac_x", "jac_u", "jac_h")
+
+
+def _overrides_numpy_methods(cls: type) -> bool:
+    """A subclass below the class that set ``_jit_rows`` redefines a numpy method: its compiled rows
+    would be stale, so the model runs on Python rows that call the redefined methods."""
+    for klass in cls.__mro__:
+        if "_jit_rows" in vars(klass):
+            return False
+        if any(name in vars(klass) for name in _NUMPY_METHODS):
+            return True
+    return False
 
 
 def _python_rows(model: SDCModel) -> ModelRows:

@@ -116,6 +116,22 @@ class PendulumModel(SDCModel):
         max_torque = check_positive(max_torque, "max_torque")
         max_angle_error = check_positive(max_angle_error, "max_angle_error")
         max_speed = check_positive(max_speed, "max_speed")
+        # the derived coefficients of the dynamics must be finite (and 1/(m l^2) positive)
+        l2 = self.l * self.l
+        ml2 = self.m * l2
+        if not (0.0 < l2 < math.inf and 0.0 < ml2 < math.inf and 0.0 < 1.0 / ml2 < math.inf):
+            raise ValueError(
+                f"m and l must give a finite, positive 1/(m l^2) (and a finite l^2), got m={m!r}, l={l!r}"
+            )
+        if not math.isfinite(self.g / self.l):
+            raise ValueError(f"g and l must give a finite g/l, got g={g!r}, l={l!r}")
+        if not math.isfinite(self.k / self.m):
+            raise ValueError(f"k and m must give a finite k/m, got k={k!r}, m={m!r}")
+        if not np.pi - max_angle_error < np.pi < np.pi + max_angle_error:
+            raise ValueError(
+                f"max_angle_error must be large enough that pi -/+ max_angle_error differ from pi "
+                f"(at least {float(np.spacing(np.pi)):.3g} rad), got {max_angle_error!r}"
+            )
         super().__init__(
             dt=dt,
             process_cov=process_cov,
