@@ -4,24 +4,226 @@ Both act on a *state estimate* (or the true state): the observation's first
 ``n`` components are read as the state, so an :class:`~sdre_gym.wrappers.EstimatedObservation`
 observation with variances appended works too. SDRE control fed by the SDRE-KF
 is the paper's nonlinear LQG.
+
+The policy is computed once, by one kernel over a batch of states ``(N, n)`` (one
+observation is a batch of one): :func:`sdre_policy_kernel` for SDRE control,
+:func:`linear_policy` for LQR. For the paper systems (compiled companion-form rows)
+the SDRE kernel is compiled and solves each state's Riccati equation in closed form
+(:func:`sdre_gym.riccati.companion_care_row`); for any other model the same kernel
+runs as Python and solves it with :func:`sdre_gym.riccati.lqr_gain`.
+
+Numerical trouble is handled on purpose and counted in ``diagnostics``:
+
+``fallback_steps`` (SDRE)
+    states where the Riccati equation has no stabilising solution (or its solution
+    overflows): the policy applies the *fallback gain* there, the LQR gain of the
+    linearisation at the target, or zero where that linearisation is not
+    stabilisable either (Van der Pol with ``mu = 0``: ``B(x*) = 0`` and ``A(x*)`` has
+    poles on the imaginary axis).
+``overflow_steps``
+    states so far from the target that ``-K (x - x*)`` overflows: the action is the
+    bound on the side of the feedback's sign (computed in scaled arithmetic),
+    whether or not ``clip`` is set.
+
+No finite observation gives a non-finite action; a non-finite observation raises
+``ValueError``.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
 from sdre_gym._validation import check_covariance
+from sdre_gym.kernels import ModelRows, jit_if, kernel_factory, njit
 from sdre_gym.models import SDCModel
-from sdre_gym.models.base import batch_companion_functions, companion_functions
-from sdre_gym.riccati import RiccatiError, _companion_care_batch, companion_care_scalar, lqr_gain
+from sdre_gym.riccati import RiccatiError, companion_care_row, lqr_gain
 
-__all__ = ["SDREAgent", "LQRAgent"]
+__all__ = ["SDREAgent", "LQRAgent", "sdre_policy_kernel", "linear_policy", "feedback_row"]
+
+#: the largest finite float: the saturated action where an action bound is infinite
+_BIG = 1.7976931348623157e308
 
 
+#: helpers called inside kernels' loops are inlined there (a call with array arguments
+#: costs more than their arithmetic); they stay callable from Python
+_inline = njit(inline="always")
+
+
+# ------------------------------------------------------------------ model-independent helpers
+@_inline
+def _saturated(K, j, x, xt, lo, hi):  # pragma: no cover - compiled
+    """The bound on the side of ``-K[j] (x - xt)`` where that product overflows.
+
+    The sign is taken in scaled arithmetic: ``K[j] / max|K[j]|`` times
+    ``(x/2 - xt/2) / max|x/2 - xt/2|`` cannot overflow. Exact cancellation gives ``0``
+    (clipped to the bounds); an infinite bound gives the largest finite float.
+    """
+    n = xt.shape[0]
+    sk = 0.0
+    se = 0.0
+    for k in range(n):
+        sk = max(sk, abs(K[j, k]))
+        se = max(se, abs(0.5 * x[k] - 0.5 * xt[k]))
+    t = 0.0
+    if sk > 0.0 and se > 0.0:
+        for k in range(n):
+            t -= (K[j, k] / sk) * ((0.5 * x[k] - 0.5 * xt[k]) / se)
+    if t > 0.0:
+        v = hi
+    elif t < 0.0:
+        v = lo
+    else:
+        v = min(max(0.0, lo), hi)
+    if not math.isfinite(v):
+        v = _BIG if v > 0.0 else -_BIG
+    return v
+
+
+@_inline
+def feedback_row(K, x, xt, lo, hi, clip, u):  # pragma: no cover - compiled
+    """State feedback ``u = -K (x - xt)`` of one state (paper eq. 3), clipped to ``[lo, hi]``.
+
+    :param K: gain ``(m, n)``. :param x: state ``(n,)`` (finite). :param xt: target ``(n,)``.
+    :param lo, hi: action bounds ``(m,)``. :param clip: clip to the bounds.
+    :param u: output ``(m,)``.
+    :returns: ``True`` where the product overflowed (then ``u`` is the bound on the side of
+        its sign, see :func:`_saturated`).
+    """
+    n = xt.shape[0]
+    over = False
+    for j in range(K.shape[0]):
+        v = 0.0
+        for k in range(n):
+            v -= K[j, k] * (x[k] - xt[k])
+        if not math.isfinite(v):
+            v = _saturated(K, j, x, xt, lo[j], hi[j])
+            over = True
+        elif clip:
+            v = min(max(v, lo[j]), hi[j])
+        u[j] = v
+    return over
+
+
+@njit
+def _first_nonfinite(X, n):  # pragma: no cover - compiled
+    """``1 + `` the first row of ``X[:, :n]`` with a NaN or inf, or 0."""
+    for i in range(X.shape[0]):
+        for k in range(n):
+            if not math.isfinite(X[i, k]):
+                return i + 1
+    return 0
+
+
+@njit
+def linear_policy(X, K, xt, lo, hi, clip, U, counts):  # pragma: no cover - compiled
+    """Fixed-gain feedback ``U[i] = -K (X[i, :n] - xt)`` over a batch ``X (N, >= n)``.
+
+    :param counts: int64 ``(1,)``; ``counts[0]`` counts overflowed rows (see :func:`feedback_row`).
+    :returns: ``1 +`` the first non-finite row (nothing written), or 0.
+    """
+    n = xt.shape[0]
+    bad = _first_nonfinite(X, n)
+    if bad:
+        return bad
+    for i in range(X.shape[0]):
+        if feedback_row(K, X[i, :n], xt, lo, hi, clip, U[i]):
+            counts[0] += 1
+    return 0
+
+
+@_inline
+def _companion_gain(A, B, Q, R, K):  # pragma: no cover - compiled
+    """SDRE gain ``K = r^{-1} b [p2, p3]`` of a companion-form state by the closed form.
+
+    :returns: ``False`` where the Riccati equation has no stabilising solution or the gain
+        is not finite (``K`` then untouched).
+    """
+    b = B[1, 0]
+    r = R[0, 0]
+    ok, _, _, p2, p3 = companion_care_row(A[1, 0], A[1, 1], b * b / r, Q[0, 0], Q[0, 1], Q[1, 1])
+    if not ok:
+        return False
+    g = b / r
+    k0 = g * p2
+    k1 = g * p3
+    if not (math.isfinite(k0) and math.isfinite(k1)):
+        return False
+    K[0, 0] = k0
+    K[0, 1] = k1
+    return True
+
+
+def _general_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, K: np.ndarray) -> bool:
+    """SDRE gain ``K = R^{-1} B' P`` of any model by :func:`~sdre_gym.riccati.lqr_gain` (Python).
+
+    :returns: ``False`` where the SDC matrices are not finite or the Riccati equation has
+        no stabilising solution (``K`` then untouched).
+    """
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        return False
+    try:
+        gain, _ = lqr_gain(A, B, Q, R, validate=False)
+    except RiccatiError:
+        return False
+    if not np.all(np.isfinite(gain)):
+        return False
+    K[:, :] = gain
+    return True
+
+
+@kernel_factory
+def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[..., int]:
+    """The SDRE policy over a batch, for a model's rows.
+
+    ``policy(X (N, >= n), P (Np, k), Q (n, n), R (m, m), xt (n,), Kfb (m, n), lo (m,), hi (m,),
+    clip, U (N, m), Kout (N or 0, m, n), counts int64 (2,)) -> int``: for each state
+    ``x = X[i, :n]`` the SDC matrices ``A(x), B(x)`` (paper eq. 1), the stabilising solution
+    of ``A'P + PA - P B R^{-1} B' P + Q = 0`` (paper eq. 4) and
+    ``U[i] = -R^{-1} B' P (x - xt)`` (paper eq. 3); the gain goes to ``Kout[i]`` when
+    ``Kout`` has ``N`` rows. Where the equation has no stabilising solution the fallback gain
+    ``Kfb`` is used (``counts[0] += 1``); an overflowed product counts in ``counts[1]``
+    (see :func:`feedback_row`). Returns ``1 +`` the first row with a non-finite state
+    (nothing written, nothing counted), else 0.
+
+    Compiled for compiled companion-form rows (closed form :func:`_companion_gain`); plain
+    Python otherwise (:func:`_general_gain`, which can call scipy). The model's dimensions
+    ``n``, ``m``, ``n_obs`` are options of the factory: compile-time constants of the kernel.
+    """
+    sdc = rows.sdc
+    gain = _companion_gain if rows.companion else _general_gain
+
+    def policy(X, P, Q, R, xt, Kfb, lo, hi, clip, U, Kout, counts):  # pragma: no cover - compiled or run as is
+        N = X.shape[0]
+        bad = _first_nonfinite(X, n)
+        if bad:
+            return bad
+        A = np.zeros((n, n))
+        B = np.zeros((n, m))
+        C = np.zeros((n_obs, n))
+        K = np.zeros((m, n))
+        keep = Kout.shape[0] == N
+        last = P.shape[0] - 1
+        for i in range(N):
+            x = X[i, :n]
+            sdc(x, P[min(i, last)], A, B, C)
+            if not gain(A, B, Q, R, K):
+                K[:, :] = Kfb
+                counts[0] += 1
+            if keep:
+                Kout[i, :, :] = K
+            if feedback_row(K, x, xt, lo, hi, clip, U[i]):
+                counts[1] += 1
+        return 0
+
+    return jit_if(policy, rows.jit and rows.companion)
+
+
+# ------------------------------------------------------------------------------ the policies
 def _model_of(env: gym.Env) -> SDCModel:
     model = getattr(env.unwrapped, "model", None)
     if not isinstance(model, SDCModel):
@@ -29,8 +231,29 @@ def _model_of(env: gym.Env) -> SDCModel:
     return model
 
 
+def _target_lqr(model: SDCModel, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LQR gain and Riccati solution of the linearisation ``(df/dx, df/du)`` at ``(x*, 0)``.
+
+    :raises RiccatiError: when that linearisation is not stabilisable.
+    """
+    u0 = np.zeros(model.n_action)
+    x0 = model.x_target
+    return lqr_gain(model.jac_x(x0, u0), model.jac_u(x0, u0), Q, R)
+
+
 class _ModelPolicy:
-    """Shared plumbing: observation parsing, clipping, the predict() protocol."""
+    """Shared plumbing: weights, bounds, observation parsing, the predict() protocol, counters.
+
+    :param model: the SDC model to control with.
+    :param Q: state weight ``(n, n)`` (default: the model's, the paper's).
+    :param R: action weight ``(m, m)`` (default: the model's).
+    :param clip: clip actions to ``[action_low, action_high]``.
+    :param action_low, action_high: bounds ``(m,)`` (default: the model's; ``for_env`` uses
+        the env's action space).
+    """
+
+    #: names of ``diagnostics``' counters, in the order of the kernel's ``counts``
+    counters: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
         self,
@@ -42,48 +265,67 @@ class _ModelPolicy:
         action_low: Any = None,
         action_high: Any = None,
     ) -> None:
+        if not isinstance(model, SDCModel):
+            raise ValueError(f"model must be an SDCModel, got {type(model).__name__}")
         self.model = model
         n, m = model.n_state, model.n_action
-        self.Q = model.Q if Q is None else check_covariance(Q, "Q", n)
-        self.R = model.R if R is None else check_covariance(R, "R", m, definite=True)
+        self.Q = model.Q.copy() if Q is None else check_covariance(Q, "Q", n)
+        self.R = model.R.copy() if R is None else check_covariance(R, "R", m, definite=True)
         self.clip = bool(clip)
-        self.action_low = np.asarray(model.action_low if action_low is None else action_low, dtype=np.float64)
-        self.action_high = np.asarray(model.action_high if action_high is None else action_high, dtype=np.float64)
-        self.diagnostics: dict[str, int] = {"fallback_steps": 0}
-        self._scalar_ok = False  # subclasses with a plain-float _action_scalar set it
+        self.action_low = self._bound(model.action_low if action_low is None else action_low, "action_low")
+        self.action_high = self._bound(model.action_high if action_high is None else action_high, "action_high")
+        if np.any(self.action_low > self.action_high):
+            raise ValueError("action_low must not exceed action_high in any component")
+        self._xt = np.array(model.x_target, dtype=np.float64)
+        self._n, self._m = n, m
+        self._counts = np.zeros(len(self.counters), dtype=np.int64)
 
-    def _action_scalar(self, x0: float, x1: float) -> np.ndarray:  # pragma: no cover - see _scalar_ok
-        raise NotImplementedError
+    def _bound(self, value: Any, name: str) -> np.ndarray:
+        arr = np.array(np.broadcast_to(np.asarray(value, dtype=np.float64), (self.model.n_action,)))
+        if np.any(np.isnan(arr)):
+            raise ValueError(f"{name} must not contain NaN, got {arr!r}")
+        return arr
 
     @classmethod
-    def for_env(cls, env: gym.Env, **kwargs: Any) -> _ModelPolicy:
-        """Build the policy from ``env.unwrapped.model`` and ``env.action_space``.
+    def for_env(cls, env: gym.Env, **kwargs: Any) -> Any:
+        """Build the policy from ``env.unwrapped.model`` and the env's action space.
 
-        :param env: any env whose ``unwrapped`` carries an :class:`SDCModel` (wrappers allowed).
-        :param kwargs: forwarded to the constructor (``Q``, ``R``, ``clip``, ...).
+        :param env: any env whose ``unwrapped`` carries an :class:`SDCModel` (wrappers
+            allowed), or a vector env (its ``single_action_space`` gives one copy's bounds).
+        :param kwargs: forwarded to the constructor (``Q``, ``R``, ``clip``, ``model``, ...).
         """
         model = kwargs.pop("model", None) or _model_of(env)
-        space = getattr(env, "single_action_space", env.action_space)  # a vector env: one copy's bounds
+        space = getattr(env, "single_action_space", None)  # a vector env: one copy's bounds
+        if space is None:
+            space = env.action_space
         if isinstance(space, gym.spaces.Box):
             kwargs.setdefault("action_low", space.low)
             kwargs.setdefault("action_high", space.high)
         return cls(model, **kwargs)
 
+    @property
+    def diagnostics(self) -> dict[str, int]:
+        """Counts of the numerical fallbacks since construction (see the module docstring)."""
+        return {name: int(v) for name, v in zip(self.counters, self._counts, strict=True)}
+
     def _states(self, observation: Any) -> tuple[np.ndarray, bool]:
-        obs = np.asarray(observation, dtype=np.float64)
-        n = self.model.n_state
-        if obs.ndim not in (1, 2) or obs.shape[-1] < n:
-            raise ValueError(f"observation must have shape ({n},) or (N, {n}) (extra columns ignored), got {obs.shape}")
-        if not np.all(np.isfinite(obs[..., :n])):
-            raise ValueError("observation must be finite (no NaN or inf)")
-        return obs[..., :n], obs.ndim == 1
+        """``observation`` as a C-contiguous writeable float64 batch ``(N, >= n)`` (the array itself or
+        a view where it is one already: one compiled signature), and whether it was one state."""
+        obs = observation
+        if type(obs) is not np.ndarray or obs.dtype != np.float64:
+            obs = np.asarray(obs, dtype=np.float64)
+        flags = obs.flags
+        if not (flags.c_contiguous and flags.writeable):
+            obs = np.array(obs)
+        ndim = obs.ndim
+        if ndim == 1 and obs.shape[0] >= self._n:
+            return obs.reshape(1, -1), True
+        if ndim == 2 and obs.shape[1] >= self._n:
+            return obs, False
+        n = self._n
+        raise ValueError(f"observation must have shape ({n},) or (N, {n}) (extra columns ignored), got {obs.shape}")
 
-    def _finish(self, u: np.ndarray) -> np.ndarray:
-        if self.clip:
-            u = np.clip(u, self.action_low, self.action_high)
-        return u
-
-    def action(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+    def _act(self, X: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def predict(
@@ -100,41 +342,30 @@ class _ModelPolicy:
         :param episode_start: ignored.
         :param deterministic: ignored (the policy is deterministic).
         :returns: ``(action (m,) or (N, m), state)``.
+        :raises ValueError: on a wrong shape or a non-finite state.
         """
-        obs = observation
-        if (
-            self._scalar_ok and type(obs) is np.ndarray and obs.dtype == np.float64 and obs.ndim == 1
-            and obs.shape[0] >= 2
-        ):
-            # one state of a 2-state, 1-input companion model: plain floats end to end
-            x0, x1 = obs[:2].tolist()
-            if x0 - x0 == 0.0 and x1 - x1 == 0.0:  # finite (NaN and inf fail)
-                return self._action_scalar(x0, x1), state
-        if self._scalar_ok and type(obs) is np.ndarray and obs.dtype == np.float64 and obs.ndim == 2 \
-                and obs.shape[1] >= 2:
-            # a batch of states of a 2-state companion model: one pass over contiguous columns
-            X = obs[:, :2].T.copy()
-            if math.isfinite(X.sum()):  # finite (NaN and inf propagate; an overflow takes the checks below)
-                return self._action_columns(X), state
-        x, single = self._states(observation)
-        return self.action(x), state
+        X, single = self._states(observation)
+        U = self._act(X)
+        return (U[0] if single else U), state
 
 
 class SDREAgent(_ModelPolicy):
-    """SDRE state feedback ``u = -K(x_hat)(x_hat - x*)``, ``K = R^{-1} B(x_hat)' P(x_hat)``.
+    """SDRE state feedback ``u = -K(x_hat)(x_hat - x*)``, ``K = R^{-1} B(x_hat)' P(x_hat)`` (paper eq. 3).
 
-    ``P(x_hat)`` is the stabilising solution of the state-dependent Riccati
-    equation ``A'P + PA - P B R^{-1} B' P + Q = 0`` (paper eqs. 3-4) with the
-    model's SDC matrices at the estimate, through :mod:`sdre_gym.riccati`
-    (closed form for the companion-form paper systems, about a microsecond).
+    ``P(x_hat)`` is the stabilising solution of the state-dependent Riccati equation
+    ``A'P + PA - P B R^{-1} B' P + Q = 0`` (paper eq. 4) with the model's SDC matrices at
+    the estimate: in closed form for the companion-form paper systems (compiled), by
+    :func:`sdre_gym.riccati.lqr_gain` for any other model.
 
-    **Uncontrollable states.** Where ``(A(x), B(x))`` loses controllability but
-    stays stabilisable (Van der Pol at ``x1 = 0``: ``B = 0``, ``A`` Hurwitz) the
-    Riccati solution is the Lyapunov limit and the gain goes continuously to 0:
-    the policy applies no control there, which is the correct SDRE answer. Where
-    the equation has no stabilising solution at all (:class:`RiccatiError`), the
-    policy falls back on the LQR gain of the linearisation at the target and
-    counts the step in ``diagnostics["fallback_steps"]``.
+    **Uncontrollable states.** Where ``(A(x), B(x))`` loses controllability but stays
+    stabilisable (Van der Pol at ``x1 = 0`` with ``mu > 0``: ``B = 0``, ``A`` Hurwitz) the
+    Riccati solution is the Lyapunov limit and the gain goes continuously to 0: the
+    policy applies no control there, which is the correct SDRE answer. Where the
+    equation has no stabilising solution at all, the policy applies the fallback gain:
+    the LQR gain of the linearisation at the target, or zero where that is not
+    stabilisable either (Van der Pol with ``mu = 0`` at ``x1 = 0``); each such state counts
+    in ``diagnostics["fallback_steps"]``. Overflowed feedback counts in
+    ``diagnostics["overflow_steps"]`` (see the module docstring).
 
     :param model: the SDC model to control with.
     :param Q: state weight ``(n, n)`` (default: the model's, the paper's).
@@ -143,136 +374,81 @@ class SDREAgent(_ModelPolicy):
     :param action_low, action_high: bounds (default: the model's; ``for_env`` uses the env's action space).
     """
 
+    counters: ClassVar[tuple[str, ...]] = ("fallback_steps", "overflow_steps")
+
     def __init__(self, model: SDCModel, Q: Any = None, R: Any = None, **kwargs: Any) -> None:
         super().__init__(model, Q, R, **kwargs)
-        self._fast = bool(model.companion_form) and model.n_action == 1
-        u0 = np.zeros(model.n_action)
-        self._K_target, _ = lqr_gain(model.jac_x(model.x_target, u0), model.jac_u(model.x_target, u0), self.Q, self.R)
-        if self._fast:
-            _, self._coeffs_scalar, _, _ = companion_functions(model)
-            # the batched paths' coefficients: state-independent ones as scalars (the same values)
-            self._coeffs, _ = batch_companion_functions(model)
-            self._kt0, self._kt1 = (float(v) for v in self._K_target[0])
-            self._scalar_ok = model.n_state == 2
-            self._q = (float(self.Q[0, 0]), float(self.Q[0, 1]), float(self.Q[1, 1]))
-            self._r = float(self.R[0, 0])
-            self._x0 = float(model.x_target[0])
-            self._x1 = float(model.x_target[1])
-            self._lo = float(self.action_low[0])
-            self._hi = float(self.action_high[0])
-            self._lo0, self._hi0 = np.array(self._lo), np.array(self._hi)  # 0-d: no per-call conversion
-
-    def gain(self, x: np.ndarray) -> np.ndarray:
-        """SDRE gain ``K(x)``: ``(m, n)`` for one state, ``(N, m, n)`` for a batch."""
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim == 1:
-            return self._gain_single(x)
-        return np.stack([self._gain_single(xi) for xi in x]) if not self._fast else self._gain_batch_fast(x)
-
-    def _gain_single(self, x: np.ndarray) -> np.ndarray:
-        m = self.model
+        n, m = model.n_state, model.n_action
         try:
-            if self._fast:
-                a, c, b = self._coeffs_scalar(float(x[0]), float(x[1]))
-                s = b * b / self._r
-                _, p2, p3 = companion_care_scalar(a, c, s, *self._q)
-                return np.array([[b / self._r * p2, b / self._r * p3]])
-            K, _ = lqr_gain(m.A(x), m.B(x), self.Q, self.R, validate=False)
-            return K
+            K_target, _ = _target_lqr(model, self.Q, self.R)
         except RiccatiError:
-            self.diagnostics["fallback_steps"] += 1
-            return self._K_target.copy()
+            K_target = np.zeros((m, n))
+        #: the gain applied where the state's Riccati equation has no stabilising solution
+        self.fallback_gain = np.ascontiguousarray(K_target, dtype=np.float64)
+        self._no_gain = np.empty((0, m, n))
+        self._params = np.array(model.rows().params, dtype=np.float64).reshape(1, -1)
+        self._kern: Callable[..., int] | None = None
 
-    def _gain_batch_fast(self, x: np.ndarray) -> np.ndarray:
-        """:meth:`_gain_single` over a batch ``x (N, 2)``: the same operations and the same fallbacks."""
-        a, c, b = self._coeffs(x)
-        r = self._r
-        _, p2, p3, ok, _ = _companion_care_batch(a, c, b * b / r, *self._q, need_p1=False)
-        K = np.empty((x.shape[0], 1, 2))
-        with np.errstate(invalid="ignore", over="ignore"):  # entries where ok is False are replaced below
-            K[:, 0, 0] = b / r * p2
-            K[:, 0, 1] = b / r * p3
-        if ok is not None and not ok.all():
-            bad = ~ok
-            self.diagnostics["fallback_steps"] += int(bad.sum())
-            K[bad] = self._K_target
-        return K
+    def _kernel(self) -> Callable[..., int]:
+        kern = self._kern
+        if kern is None:
+            kern = self._kern = sdre_policy_kernel(self.model.rows(), self._n, self._m, self.model.n_obs)
+        return kern
 
-    def _action_scalar(self, x0: float, x1: float) -> np.ndarray:
-        """:meth:`action` of one state of a 2-state companion model in plain floats, ``(1,)``."""
-        e0, e1 = x0 - self._x0, x1 - self._x1
-        try:
-            a, c, b = self._coeffs_scalar(x0, x1)
-            _, p2, p3 = companion_care_scalar(a, c, b * b / self._r, *self._q)
-            u = -(b / self._r) * (p2 * e0 + p3 * e1)
-        except RiccatiError:
-            self.diagnostics["fallback_steps"] += 1
-            u = -(self._kt0 * e0 + self._kt1 * e1)
-        if self.clip:
-            u = min(max(u, self._lo), self._hi)
-        return np.array((u,))
+    def _run(self, X: np.ndarray, Kout: np.ndarray) -> np.ndarray:
+        U = np.empty((X.shape[0], self._m))
+        kern = self._kern if self._kern is not None else self._kernel()
+        bad = kern(X, self._params, self.Q, self.R, self._xt, self.fallback_gain, self.action_low,
+                             self.action_high, self.clip, U, Kout, self._counts)
+        if bad:
+            raise ValueError(f"observation must be finite (no NaN or inf), row {bad - 1} is not")
+        return U
 
-    def _action_batch(self, x: np.ndarray) -> np.ndarray:
-        """:meth:`_action_scalar` elementwise over a batch ``x (N, 2)``: ``(N, 1)``, the same operations."""
-        return self._action_columns(np.ascontiguousarray(x.T))
+    def _act(self, X: np.ndarray) -> np.ndarray:
+        return self._run(X, self._no_gain)
 
-    def _action_columns(self, X: np.ndarray) -> np.ndarray:
-        """:meth:`_action_scalar` elementwise over states as columns ``X (2, N)``: ``(N, 1)``, the same operations.
+    def gain(self, x: Any) -> np.ndarray:
+        """SDRE gain ``K(x)`` (the fallback gain where there is no stabilising solution, counted).
 
-        The batched Riccati solve :func:`~sdre_gym.riccati.companion_care_batch` flags
-        exactly the states where the scalar solve raises; those fall back on the
-        target's LQR gain (counted in ``diagnostics["fallback_steps"]``).
+        :param x: one state ``(n,)`` or a batch ``(N, n)`` (extra columns ignored).
+        :returns: ``(m, n)`` or ``(N, m, n)``.
         """
-        a, c, b = self._coeffs(X.T)  # X.T[..., 0] is the contiguous row X[0]
-        r = self._r
-        q11, q12, q22 = self._q
-        _, p2, p3, ok, _ = _companion_care_batch(a, c, b * b / r, q11, q12, q22, need_p1=False)
-        e0 = X[0] - self._x0
-        e1 = X[1] - self._x1 if self._x1 != 0.0 else X[1]  # x - 0.0 is x
-        if ok is None:
-            u = -(b / r) * (p2 * e0 + p3 * e1)
-        else:  # some solves failed: their entries are replaced below
-            with np.errstate(invalid="ignore", over="ignore"):
-                u = -(b / r) * (p2 * e0 + p3 * e1)
-        if ok is not None and not ok.all():
-            bad = ~ok
-            self.diagnostics["fallback_steps"] += int(bad.sum())
-            u[bad] = -(self._kt0 * e0[bad] + self._kt1 * e1[bad])
-        if self.clip:  # in place: u is a fresh array
-            np.maximum(u, self._lo0, out=u)
-            np.minimum(u, self._hi0, out=u)
-        return u.reshape(-1, 1)
+        X, single = self._states(x)
+        K = np.empty((X.shape[0], self._m, self._n))
+        self._run(X, K)
+        return K[0] if single else K
 
-    def action(self, x: np.ndarray) -> np.ndarray:
-        """Control ``u = -K(x)(x - x*)`` (clipped when ``clip``), ``(m,)`` or ``(N, m)``."""
-        if self._fast and self._scalar_ok:
-            if x.ndim == 1:
-                return self._action_scalar(float(x[0]), float(x[1]))
-            return self._action_batch(x)
-        K = self.gain(x)
-        e = x - self.model.x_target
-        u = -np.einsum("...ij,...j->...i", K, e)
-        return self._finish(u)
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_kern"] = None  # rebuilt on demand
+        return state
 
 
 class LQRAgent(_ModelPolicy):
     """Fixed-gain LQR ``u = -K0 (x_hat - x*)`` from the linearisation at the target: the linear baseline.
 
     ``K0`` solves the Riccati equation with the Jacobians ``df/dx``, ``df/du`` at
-    ``(x*, 0)``. Parameters as :class:`SDREAgent`.
+    ``(x*, 0)``. Parameters as :class:`SDREAgent`; overflowed feedback counts in
+    ``diagnostics["overflow_steps"]``.
 
     :raises RiccatiError: when the linearisation at the target is not stabilisable.
     """
 
+    counters: ClassVar[tuple[str, ...]] = ("overflow_steps",)
+
     def __init__(self, model: SDCModel, Q: Any = None, R: Any = None, **kwargs: Any) -> None:
         super().__init__(model, Q, R, **kwargs)
-        u0 = np.zeros(model.n_action)
-        self.K, self.P = lqr_gain(model.jac_x(model.x_target, u0), model.jac_u(model.x_target, u0), self.Q, self.R)
+        K, P = _target_lqr(model, self.Q, self.R)
+        self.K = np.ascontiguousarray(K, dtype=np.float64)
+        self.P = P
 
-    def gain(self, x: np.ndarray | None = None) -> np.ndarray:
+    def gain(self, x: Any = None) -> np.ndarray:
         """The constant gain ``K0 (m, n)``."""
         return self.K
 
-    def action(self, x: np.ndarray) -> np.ndarray:
-        """Control ``u = -K0 (x - x*)``, ``(m,)`` or ``(N, m)``."""
-        return self._finish(-(x - self.model.x_target) @ self.K.T)
+    def _act(self, X: np.ndarray) -> np.ndarray:
+        U = np.empty((X.shape[0], self._m))
+        bad = linear_policy(X, self.K, self._xt, self.action_low, self.action_high, self.clip, U, self._counts)
+        if bad:
+            raise ValueError(f"observation must be finite (no NaN or inf), row {bad - 1} is not")
+        return U
