@@ -1,22 +1,50 @@
 """The SDRE Kalman filter: paper Sec. III-C, eqs. (14)-(16).
 
-The filter is the steady-state Kalman-Bucy filter of the frozen SDC model,
-re-solved at every Euler sub-step::
+The filter is the steady-state Kalman-Bucy filter of the frozen SDC model, its
+gain re-solved at the current estimate (eq. 15)::
 
     x_hat' = A(x_hat)(x_hat - x*) + B(x_hat) u + L(x_hat) (y - h(x_hat))      eq. (15), line 1
     L      = S C(x_hat)' R_c^{-1}                                            eq. (15), line 2
     0      = A S + S A' - S C' R_c^{-1} C S + W      (A, C at x_hat)          eq. (15), line 3
 
 The paper writes ``A(x)``, ``C(x)``, ``K_f(x)`` at the *true* state ``x``,
-which a filter does not know; here every matrix is evaluated at the current
-estimate ``x_hat``. The paper also writes ``A(x) x_hat`` around the origin;
-with the target ``x*`` the SDC form is ``A(x_hat)(x_hat - x*)``, and
-``C(x_hat)(x_hat - x*) + h(x*) = h(x_hat)`` for a valid factorisation.
+which a filter does not know; here every matrix is evaluated at the estimate
+``x_hat``. The paper also writes ``A(x) x_hat`` around the origin; with the
+target ``x*`` the SDC form is ``A(x_hat)(x_hat - x*) + B(x_hat) u = f(x_hat, u)``
+and ``h(x*) + C(x_hat)(x_hat - x*) = h(x_hat)`` (eq. 14, a valid factorisation).
+
+**Discretisation.** The measurement ``y_{k+1}`` is held over the sample
+interval, which is split into ``substeps`` equal sub-steps of ``h = dt /
+substeps`` seconds. Line 1 of eq. (15) is the sum of a model part ``f(x_hat,
+u)`` and a correction part ``L (y - h(x_hat))``; each sub-step solves the two
+in turn (a Lie splitting), each *exactly* rather than with an Euler step:
+
+1. *predict*: ``x^- = Phi_h(x_hat, u)``, the model's own RK4 flow over ``h``
+   with ``u`` held (:func:`sdre_gym.kernels.flow_kernel`, with the model's
+   ``substeps``): the same flow the simulator integrates, so a driven model
+   is followed as the env moves it;
+2. *gain*: ``S`` from the filter ARE (line 3) at ``x^-``, ``L = S C' R_c^{-1}``;
+3. *correct*: the frozen correction ODE ``x' = L (y - h(x^-) - C (x - x^-))``
+   has the closed-form solution over ``h``::
+
+       x^+ = x^- + L h phi(C L h) (y - h(x^-)),      phi(Z) = Z^{-1} (I - e^{-Z})
+
+   (:func:`phi_correction`). ``C L = C S C' R_c^{-1}`` has real eigenvalues
+   ``>= 0``, so ``h phi(C L h)`` is bounded by ``h`` and by ``(C L)^{-1}``:
+   the step is stable for any ``h``, however large the gain, and reduces to an
+   Euler step only as ``h -> 0``.
+
+With an explicit Euler step of line 1 instead, a large gain (a small
+``R_c``) makes the correction overshoot and the filter diverge unless the
+step is cut into many sub-steps, and Euler's truncation error of a driven
+mean accumulates into a bias of the order of the filter's own error at the
+paper's ``dt``. Both are gone with this splitting: on a linear model it is
+as accurate as the exact discrete Kalman filter, and no adaptive sub-steps
+are needed.
 
 Noise: ``W = process_cov`` is the continuous-time process-noise *intensity*,
 used directly; ``meas_cov = R`` is the covariance of the sampled measurement,
-which stands for continuous-time noise of intensity ``R_c = R * dt``. Only the
-ratio of ``W`` to ``R_c`` shapes the gain.
+which stands for continuous-time noise of intensity ``R_c = R dt``.
 """
 
 from __future__ import annotations
@@ -26,164 +54,307 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import check_positive
-from sdre_gym.estimators._substeps import check_substep_options, continuous_noise, next_step
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.models.base import SDCModel, companion_functions, scalar_twin
-from sdre_gym.riccati import RiccatiError, _companion_care_scalar, is_observable, kalman_gain
+from sdre_gym.estimators.continuous import check_substeps, continuous_noise
+from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, njit
+from sdre_gym.models.base import SDCModel
+from sdre_gym.riccati import RiccatiError, kalman_gain, observer_companion_care_row
 
 __all__ = [
     "SDREKalmanFilter",
     "filter_gain",
-    "companion_filter_gain",
-    "companion_observable",
-    "predict_rate",
-    "correct_rate",
+    "companion_filter_are",
+    "general_filter_are",
+    "phi_correction_scalar",
+    "phi_correction",
+    "pack_constants",
+    "unpack_constants",
+    "sdre_kf_kernels",
 ]
 
+# counter columns (after the base class's "steps", "missing_measurements")
+_SUBSTEPS, _HELD, _FAILURES, _AT_TARGET = 2, 3, 4, 5
+_ARE_ERRORS = (np.linalg.LinAlgError, ValueError, ZeroDivisionError, FloatingPointError, OverflowError)
 
-# ------------------------------------------------------------------------------- pure steps
-def filter_gain(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Filter gain from the state-dependent filter ARE, paper eq. (15), lines 2-3.
 
-    ``S`` solves ``A S + S A' - S C' Rc^{-1} C S + W = 0``; ``L = S C' Rc^{-1}``.
-    Goes through :func:`sdre_gym.riccati.kalman_gain` (its closed form for a
-    companion ``A`` and ``C = [g, 0]``, else the Hamiltonian/scipy solver).
+# ------------------------------------------------------------------------------- the steps
+@njit
+def filter_gain(S: np.ndarray, C: np.ndarray, Rc_inv: np.ndarray, L: np.ndarray) -> None:  # pragma: no cover
+    """Filter gain, paper eq. (15), line 2: ``L = S C' R_c^{-1}``, written into ``L``.
 
-    :param A: SDC state matrix at the estimate, ``(n, n)``.
-    :param C: SDC output matrix at the estimate, ``(p, n)``.
-    :param W: process-noise intensity, ``(n, n)``.
-    :param Rc: measurement-noise intensity ``R * dt``, ``(p, p)``.
-    :returns: ``L (n, p)``, ``S (n, n)``.
-    :raises RiccatiError: when the ARE has no stabilising solution.
+    :param S: ARE solution ``(n, n)``. :param C: SDC output matrix ``(p, n)``.
+    :param Rc_inv: inverse measurement intensity ``(p, p)``, s / (measurement units)^2.
+    :param L: output, the gain ``(n, p)`` in 1/s per measurement unit.
     """
-    return kalman_gain(A, C, W, Rc, validate=False)
+    n, p = S.shape[0], C.shape[0]
+    for a in range(n):
+        for j in range(p):
+            s = 0.0
+            for q in range(p):
+                v = 0.0
+                for b in range(n):
+                    v += S[a, b] * C[q, b]
+                s += v * Rc_inv[q, j]
+            L[a, j] = s
 
 
-def companion_observable(a: float, c: float, g: float, rtol: float = 1e-9) -> bool:
-    """Observability of ``A = [[0, 1], [a, c]]``, ``C = [g, 0]`` in plain floats, paper eq. (16).
+@njit
+def companion_filter_are(  # pragma: no cover - compiled
+    A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray, S: np.ndarray
+) -> bool:
+    """Filter ARE, paper eq. (15), line 3, in closed form for ``A = [[0, 1], [a, c]]``, ``C = [g, 0]``.
 
-    The same scaled rank test as :func:`sdre_gym.riccati.is_observable`: with
-    ``s = max(||A||_2, |g|)`` the scaled observability matrix has singular
-    values ``|g| / s`` and ``|g| / s^2``; both must exceed ``rtol``.
+    ``A S + S A' - S C' R_c^{-1} C S + W = 0`` through
+    :func:`sdre_gym.riccati.observer_companion_care_row`.
+
+    :param A: ``(2, 2)``. :param C: ``(1, 2)``. :param W: intensity ``(2, 2)``. :param Rc: ``(1, 1)``.
+    :param S: output ``(2, 2)``, written only on success.
+    :returns: ``True`` when the stabilising solution exists (``(A, C)`` detectable) and is finite.
     """
-    f2 = 1.0 + a * a + c * c  # ||A||_F^2; ||A||_2^2 = (f2 + sqrt(f2^2 - 4 det^2)) / 2, det = -a
-    norm_a = math.sqrt(0.5 * (f2 + math.sqrt(max(f2 * f2 - 4.0 * a * a, 0.0))))
-    s = max(norm_a, abs(g))
-    return abs(g) / s > rtol and abs(g) / (s * s) > rtol
+    ok, s11, s12, s22 = observer_companion_care_row(A[1, 0], A[1, 1], C[0, 0], W[0, 0], W[0, 1], W[1, 1], Rc[0, 0])
+    if not (ok and math.isfinite(s11) and math.isfinite(s12) and math.isfinite(s22)):
+        return False
+    S[0, 0] = s11
+    S[0, 1] = s12
+    S[1, 0] = s12
+    S[1, 1] = s22
+    return True
 
 
-def companion_filter_gain(
-    a: float, c: float, g: float, w11: float, w12: float, w22: float, r: float
-) -> tuple[float, float, float, float, float]:
-    """Closed-form filter ARE for ``A = [[0, 1], [a, c]]``, ``C = [g, 0]``, scalar ``Rc = r`` (eq. 15).
+def general_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray, S: np.ndarray) -> bool:
+    """Filter ARE, paper eq. (15), line 3, for any ``(A, C)``: :func:`sdre_gym.riccati.kalman_gain`.
 
-    The constant similarity ``T = [[0, 1], [1, c]]`` maps the filter equation
-    onto the companion control ARE (as in ``riccati.kalman_gain``'s fast path),
-    solved by :func:`sdre_gym.riccati.companion_care_scalar`; all in Python
-    floats (about a microsecond, no numpy overhead).
+    Detectability of ``(A, C)`` is enough (no observability rank test): any pair
+    whose ARE has a stabilising solution is accepted.
 
-    :returns: ``(l1, l2, s11, s12, s22)``: the gain ``L = [l1, l2]'`` and ``S``.
-    :raises RiccatiError: when the ARE has no stabilising solution.
+    :param A: ``(n, n)``. :param C: ``(p, n)``. :param W: intensity ``(n, n)``. :param Rc: ``(p, p)``.
+    :param S: output ``(n, n)``, written only on success.
+    :returns: ``True`` on success; ``False`` (never an exception) when there is no stabilising
+        solution or the inputs are not finite.
     """
-    h11 = c * c * w11 - 2.0 * c * w12 + w22
-    h12 = w12 - c * w11
-    d, _, p2, p3 = _companion_care_scalar(a, c, g * g / r, h11, h12, w11)
-    s11 = p3
-    s12 = p2 + c * p3
-    # S = T' P T: s22 = p1 + 2 c p2 + c^2 p3 with p1 = d p3 - c p2 - h12, i.e. (d + c^2) p3 + c p2 - h12
-    s22 = (d + c * c) * p3 + c * p2 - h12
-    gr = g * (1.0 / r)
-    return s11 * gr, s12 * gr, s11, s12, s22
+    if not (np.isfinite(A).all() and np.isfinite(C).all()):
+        return False
+    try:
+        _, sol = kalman_gain(A, C, W, Rc, validate=False)
+    except _ARE_ERRORS:
+        return False
+    if not np.isfinite(sol).all():
+        return False
+    S[...] = sol
+    return True
 
 
-def predict_rate(A: np.ndarray, e: np.ndarray, Bu: np.ndarray) -> np.ndarray:
-    """Model part of paper eq. (15), line 1: ``A(x_hat)(x_hat - x*) + B(x_hat) u``.
+@njit
+def phi_correction_scalar(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarray, G: np.ndarray,
+                          Gi: np.ndarray, e: np.ndarray, h: float) -> None:  # pragma: no cover
+    """Exact correction over ``h`` s for one measurement (``p = 1``): see :func:`phi_correction`.
 
-    :param A: ``(n, n)``. :param e: ``x_hat - x*``, ``(n,)``. :param Bu: ``B(x_hat) u``, ``(n,)``.
-    :returns: ``(n,)`` in state units per second.
+    ``x += L h phi(z) e`` with ``z = C L h`` and ``h phi(z) = (1 - e^{-z}) / (C L)``
+    (``= h`` where ``C L = 0``), evaluated with ``expm1``; ``S``, ``G``, ``Gi`` are unused.
     """
-    return A @ e + Bu
+    n = x.shape[0]
+    cl = 0.0
+    for a in range(n):
+        cl += C[0, a] * L[a, 0]
+    z = h * cl
+    coef = h if z == 0.0 else -math.expm1(-z) / cl
+    step = coef * e[0]
+    for a in range(n):
+        x[a] += L[a, 0] * step
 
 
-def correct_rate(L: np.ndarray, innovation: np.ndarray) -> np.ndarray:
-    """Correction part of paper eq. (15), line 1: ``L (y - h(x_hat))``.
+def phi_correction(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarray, G: np.ndarray,
+                   Gi: np.ndarray, e: np.ndarray, h: float) -> None:
+    """Exact solution over ``h`` of the frozen correction ODE ``x' = L (e - C (x - x^-))``.
 
-    :param L: gain ``(n, p)``. :param innovation: ``y - h(x_hat)``, ``(p,)``.
-    :returns: ``(n,)`` in state units per second.
+    The correction part of paper eq. (15), line 1, with ``C`` frozen at ``x^-``::
+
+        x^+ = x^- + L h phi(C L h) e,     phi(Z) = Z^{-1} (I - e^{-Z}) = int_0^1 e^{-Z s} ds
+
+    ``C L = C S C' R_c^{-1} = G M G^{-1}`` with ``R_c = G G'`` (Cholesky) and the
+    symmetric PSD ``M = G^{-1} C S C' G^{-T} = V diag(mu) V'``, so
+    ``h phi(C L h) = G V diag((1 - e^{-h mu}) / mu) V' G^{-1}`` (``h`` where ``mu = 0``).
+    ``p = 1`` goes to :func:`phi_correction_scalar`.
+
+    :param x: the predicted estimate ``x^- (n,)``, updated in place to ``x^+``.
+    :param S: ARE solution ``(n, n)``. :param C: SDC output matrix at ``x^-``, ``(p, n)``.
+    :param L: gain ``S C' R_c^{-1}``, ``(n, p)``.
+    :param G: lower Cholesky factor of ``R_c``, ``(p, p)``. :param Gi: its inverse.
+    :param e: innovation ``y - h(x^-)``, ``(p,)``. :param h: sub-step in s.
     """
-    return L @ innovation
+    if C.shape[0] == 1:
+        phi_correction_scalar(x, S, C, L, G, Gi, e, h)
+        return
+    GiC = Gi @ C
+    M = GiC @ S @ GiC.T
+    M = 0.5 * (M + M.T)
+    if not np.isfinite(M).all():
+        x[:] = np.nan
+        return
+    try:
+        mu, V = np.linalg.eigh(M)
+    except np.linalg.LinAlgError:
+        x[:] = np.nan
+        return
+    z = h * mu
+    coef = np.full_like(mu, h)
+    nz = z != 0.0
+    coef[nz] = -np.expm1(-z[nz]) / mu[nz]
+    x += L @ (G @ (V @ (coef * (V.T @ (Gi @ e)))))
+
+
+# ------------------------------------------------------------------------------- the kernel
+def pack_constants(W: np.ndarray, Rc: np.ndarray) -> np.ndarray:
+    """The filter's constant matrices in one flat array: ``W``, ``R_c``, ``R_c^{-1}``, ``G``, ``G^{-1}``.
+
+    :param W: process-noise intensity ``(n, n)``. :param Rc: measurement intensity ``(p, p)``, PD.
+    :returns: ``(n^2 + 4 p^2,)``; ``G`` is the lower Cholesky factor of ``R_c``.
+    """
+    G = np.linalg.cholesky(Rc)
+    return np.ascontiguousarray(np.concatenate([M.ravel() for M in (W, Rc, np.linalg.inv(Rc), G, np.linalg.inv(G))]))
+
+
+@njit
+def unpack_constants(c: np.ndarray, n: int, p: int) -> tuple[np.ndarray, ...]:  # pragma: no cover
+    """Views ``(W, R_c, R_c^{-1}, G, G^{-1})`` into an array from :func:`pack_constants`."""
+    nn, pp = n * n, p * p
+    W = c[0:nn].reshape((n, n))
+    Rc = c[nn:nn + pp].reshape((p, p))
+    Rc_inv = c[nn + pp:nn + 2 * pp].reshape((p, p))
+    G = c[nn + 2 * pp:nn + 3 * pp].reshape((p, p))
+    Gi = c[nn + 3 * pp:nn + 4 * pp].reshape((p, p))
+    return W, Rc, Rc_inv, G, Gi
+
+
+@kernel_factory
+def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
+    """The SDRE-KF's update and gain kernels for a model's rows.
+
+    Compiled where the rows are compiled and the model declares the companion form
+    (the ARE in closed form, :func:`companion_filter_are`); otherwise plain Python
+    (the ARE through :func:`general_filter_are`, i.e. scipy/numpy).
+
+    ``update(X (N, n), S (N, n, n), L (N, n, p), U (N, m), Y (N, p), miss (N,), active (N,),
+    P (Np, k), consts, h, k, ms, counts (N, C))``: ``k`` sub-steps of ``h`` s, each predicting
+    with ``ms`` RK4 steps; ``S``, ``L`` hold each copy's last valid ARE solution and gain.
+    ``consts`` is :func:`pack_constants` ``(W, R_c, R_c^{-1}, G, G^{-1})`` (one argument
+    instead of five: each array argument costs dispatch time).
+
+    ``gains(X (k, n), idx (k,), P, consts, S (k, n, n), L (k, n, p), ok (k,), m)``: the ARE
+    and gain at states ``X`` (copy ``idx[i]``'s parameters); ``ok[i]`` false where it fails.
+    """
+    sdc, hrow = rows.sdc, rows.h
+    flow = flow_kernel(rows)
+    compiled = rows.jit and rows.companion
+    are = companion_filter_are if compiled else general_filter_are
+    correct = phi_correction_scalar if compiled else phi_correction
+
+    def update(X, S, L, U, Y, miss, active, P, consts, h, k, ms, counts):  # pragma: no cover
+        N, n = X.shape
+        m, p = U.shape[1], Y.shape[1]
+        W, Rc, Rc_inv, G, Gi = unpack_constants(consts, n, p)
+        A = np.zeros((n, n))
+        B = np.zeros((n, m))
+        C = np.zeros((p, n))
+        work = np.empty((5, n))
+        hx = np.empty(p)
+        e = np.empty(p)
+        hm = h / ms
+        last = P.shape[0] - 1
+        for i in range(N):
+            if not active[i]:
+                continue
+            pi = P[min(i, last)]
+            x, u, Si, Li = X[i], U[i], S[i], L[i]
+            held = 0
+            for _ in range(k):
+                flow(x, u, pi, hm, ms, x, work)  # predict: the model part of eq. (15), line 1
+                sdc(x, pi, A, B, C)
+                if not are(A, C, W, Rc, Si):  # eq. (15), line 3 at the predicted estimate
+                    held += 1  # Si keeps the last valid solution
+                filter_gain(Si, C, Rc_inv, Li)  # eq. (15), line 2
+                if not miss[i]:
+                    hrow(x, pi, hx)
+                    for j in range(p):
+                        e[j] = Y[i, j] - hx[j]
+                    correct(x, Si, C, Li, G, Gi, e, h)  # the correction part, solved exactly
+            counts[i, _SUBSTEPS] += k
+            if held:
+                counts[i, _HELD] += 1
+                counts[i, _FAILURES] += held
+
+    def gains(X, idx, P, consts, S, L, ok, m):  # pragma: no cover
+        K, n = X.shape
+        p = L.shape[2]
+        W, Rc, Rc_inv, _, _ = unpack_constants(consts, n, p)
+        A = np.zeros((n, n))
+        B = np.zeros((n, m))
+        C = np.zeros((p, n))
+        last = P.shape[0] - 1
+        for i in range(K):
+            pi = P[min(idx[i], last)]
+            sdc(X[i], pi, A, B, C)
+            ok[i] = are(A, C, W, Rc, S[i])
+            if ok[i]:
+                filter_gain(S[i], C, Rc_inv, L[i])
+
+    return jit_if(update, compiled), jit_if(gains, compiled)
 
 
 # ----------------------------------------------------------------------------------- filter
 class SDREKalmanFilter(Estimator):
-    """SDRE Kalman filter (paper eqs. 14-16), explicit Euler with sub-steps.
+    """SDRE Kalman filter (paper eqs. 14-16) for one env or a batch.
 
-    Over each sample interval the ODE of eq. (15) is integrated with explicit
-    Euler. Adaptive sub-steps (the default) keep ``h * ||A - L C||_inf <=
-    max_step``, where ``A - L C`` is the error dynamics at the current estimate;
-    with the paper's tuning that is one sub-step per interval. ``A``, ``B``,
-    ``C`` and the gain are re-evaluated at every sub-step.
+    Each sample interval runs ``substeps`` sub-steps of ``h = dt / substeps``:
+    predict with the model's RK4 flow, solve the filter ARE at the predicted
+    estimate, and apply the exact solution of the frozen correction ODE
+    (see the module docstring for the equations and why this discretisation).
 
-    **Covariance.** ``cov`` is the ARE solution ``S`` at the estimate (the
-    steady-state Riccati solution of the frozen model), *not* a propagated
-    covariance: the filter has no covariance memory, which is why it recovers
-    slowest from a large initial error. The ``cov`` given to :meth:`reset` is
-    validated and otherwise ignored.
+    **Covariance.** ``cov`` is the ARE solution ``S`` at the estimate (at the
+    predicted estimate of the last sub-step), *not* a propagated covariance:
+    the filter has no covariance memory, which is why it recovers slowest from
+    a large initial error. The ``cov`` given to :meth:`reset` is validated and
+    otherwise ignored.
 
-    **Fallback.** Where the filter ARE has no stabilising solution
-    (:class:`~sdre_gym.riccati.RiccatiError`) or ``(A(x_hat), C(x_hat))`` fails
-    the observability rank test (paper eq. 16), the filter *holds* the last
-    valid gain ``L`` (and ``S``) while still evaluating ``A``, ``B`` and ``h`` at
-    the current estimate. ``diagnostics["held_gain_steps"]`` counts the updates
-    with at least one held sub-step. At :meth:`reset` the gain is solved at the
-    prior mean; if that fails, at the target ``x*`` (the linearisation the
-    filter would settle at); if both fail, :class:`RiccatiError` is raised, so
-    a valid gain always exists after a reset.
+    **Detectability.** Any ``(A(x_hat), C(x_hat))`` whose filter ARE has a
+    stabilising solution is accepted; the paper's observability condition
+    (eq. 16) is sufficient but not needed (a Lorenz system measured in its
+    first state is detectable, not observable, at the origin).
 
-    **Estimate, not truth.** The paper's eq. (15) evaluates ``A``, ``C`` and
-    ``K_f`` at the true state ``x``; a filter cannot, so here they are
-    evaluated at the estimate ``x_hat``.
+    **Fallback.** Where the ARE has no stabilising solution (or its solver
+    fails) during an update, the filter *holds* the last valid solution ``S``
+    and keeps evaluating the model, ``C`` and the gain ``L = S C' R_c^{-1}`` at
+    the current estimate; ``riccati_failures`` counts such sub-steps and
+    ``held_gain_steps`` the updates with at least one. At :meth:`reset` the
+    ARE is solved at the prior mean; if that fails, at the target ``x*``
+    (``reset_gain_at_target`` is then 1); if both fail,
+    :class:`~sdre_gym.riccati.RiccatiError` is raised, so a valid gain always
+    exists after a reset.
+
+    **Speed.** For models with compiled rows in companion form (both paper
+    systems) the update is one compiled kernel over the batch with the ARE in
+    closed form; other models run the same kernel as Python, with the ARE
+    through :func:`sdre_gym.riccati.kalman_gain`.
 
     **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``,
-    ``held_gain_steps``, ``held_gain_substeps``, ``riccati_failures`` and
-    ``unobservable_substeps`` (sub-steps), ``reset_gain_at_target`` (bool).
-
-    **Speed.** For models with ``companion_form`` (both paper systems) the whole
-    update runs in Python floats: the model's ``companion_coeffs_scalar``,
-    ``companion_output_scalar`` and ``h_scalar`` twins (see
-    :func:`~sdre_gym.models.base.companion_functions`) and the closed form
-    :func:`companion_filter_gain`, the same formula ``riccati.kalman_gain`` uses
-    (about 4-6 us per update here, against ~1 us per numpy call on 2-vectors).
-    ``cov`` is built from the gain only when read. Other models go through
-    :func:`filter_gain` (``riccati.kalman_gain(..., validate=False)``) and
-    :func:`sdre_gym.riccati.is_observable`.
-
-    **Measured** (tests/test_estimators.py: SDRE control on the estimate, the
-    paper's tuning and prior, 10 s, seeds 0-19; measurement-noise variance
-    0.01): MSE of the measured state 0.00069 (pendulum) and 0.0053 (Van der
-    Pol: the unit initial error of the prior decays slowly under the frozen
-    gain), 0.00068 / 0.00059 after the first 2 s. Using ``S`` as the
-    covariance, the time-averaged NEES is 0.078 / 0.57 (conservative, as the
-    tuning is inflated); with the matched default noise it is 2.1 on the
-    pendulum, the consistent value ``n = 2``.
+    ``held_gain_steps``, ``riccati_failures``, ``reset_gain_at_target``.
 
     :param model: the SDC model.
     :param process_cov: process-noise intensity ``W`` ``(n, n)`` used directly
-        in the ARE; default ``model.process_cov * dt`` (matched to the env,
-        whose per-step noise ``dt * w`` has increment covariance
-        ``Sigma_w dt^2``). Paper tuning: ``0.1 I`` (see ``paper_tuning``).
+        in the ARE; default ``model.process_cov * dt`` (matched to the env).
+        Paper tuning: ``0.1 I`` (see :func:`~sdre_gym.estimators.paper_tuning`).
     :param meas_cov: sampled-measurement covariance ``R`` ``(p, p)``; the filter
         uses ``R_c = R * dt``. Default ``model.meas_cov``. Paper tuning: ``0.1``.
-    :param substeps: ``None`` for adaptive sub-steps, or a fixed count >= 1.
-    :param max_step: adaptive bound on ``h * ||A - L C||_inf``, in ``(0, 2)``.
-    :param max_substeps: at most this many adaptive sub-steps per interval.
-    :param observability_rtol: ``rtol`` of the observability rank test.
-    :param nan_policy: see :class:`Estimator`.
+    :param substeps: sub-steps per sample interval, an integer in
+        ``[1, MAX_SUBSTEPS]`` (default 1: each part of the splitting is exact,
+        so more sub-steps only refine the coupling of the two parts).
+    :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
+    :raises ValueError: on a bad option (naming it and its range).
     """
 
     name = "sdre-kf"
     time_model = "continuous"
+    counters = Estimator.counters + ("substeps", "held_gain_steps", "riccati_failures", "reset_gain_at_target")
 
     def __init__(
         self,
@@ -191,212 +362,74 @@ class SDREKalmanFilter(Estimator):
         process_cov: Any = None,
         meas_cov: Any = None,
         *,
-        substeps: int | None = None,
-        max_step: float = 0.25,
-        max_substeps: int = 1000,
-        observability_rtol: float = 1e-9,
+        substeps: int = 1,
         nan_policy: str = "skip",
     ) -> None:
         super().__init__(model, nan_policy=nan_policy)
-        n, p = self.n_state, self.n_obs
         self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
-        self.substeps, self.max_step, self.max_substeps = check_substep_options(substeps, max_step, max_substeps)
-        self.observability_rtol = check_positive(observability_rtol, "observability_rtol")
-        self._fast = bool(model.companion_form) and n == 2 and p == 1 and self.n_action == 1
-        if self._fast:
-            _, self._coeffs_scalar, _, self._output_scalar = companion_functions(model)
-            h2 = scalar_twin(model, "h_scalar", "h")
-            self._h_scalar = h2 if h2 is not None else self._h_generic
-        W = self.process_cov
-        self._w = (float(W[0, 0]), float(W[0, 1]), float(W[1, 1])) if self._fast else None
-        self._r = float(self.meas_intensity[0, 0])
-        self._xt = model.x_target.copy()
-        self._xt0, self._xt1 = (float(v) for v in self._xt[:2]) if n >= 2 else (0.0, 0.0)
-        self._L: np.ndarray | None = None  # last valid gain (n, p)
-        self._S: np.ndarray | None = None
-        self._gain_f: tuple[float, float, float, float, float] | None = None
+        self.substeps = check_substeps(substeps)
+        self._consts = pack_constants(self.process_cov, self.meas_intensity)
+        self._h = self.dt / self.substeps
+        self._ms = model.substeps
+        rows = self.rows
+        self._python = not (rows.jit and rows.companion)
+        self._L: np.ndarray | None = None
 
-    def _new_diagnostics(self) -> dict[str, Any]:
-        d = super()._new_diagnostics()
-        d.update(substeps=0, held_gain_steps=0, held_gain_substeps=0, riccati_failures=0,
-                 unobservable_substeps=0, reset_gain_at_target=False)
-        return d
+    def _build_kernel(self) -> Any:
+        return sdre_kf_kernels(self.rows)
 
     @property
     def gain(self) -> np.ndarray:
-        """The filter gain ``L (n, p)`` in use (the last valid one), a copy."""
-        if self._fast:
-            if self._gain_f is None:
-                raise RuntimeError("call reset(mean, cov) first")
-            return np.array([[self._gain_f[0]], [self._gain_f[1]]])
-        if self._L is None:
-            raise RuntimeError("call reset(mean, cov) first")
-        return self._L.copy()
-
-    # ------------------------------------------------------------------ gains
-    def _h_generic(self, x0: float, x1: float) -> float:
-        return self.model.h(np.array((x0, x1))).item(0)
-
-    def _try_gain_fast(
-        self, x0: float, x1: float
-    ) -> tuple[float, float, float, float, tuple[float, float, float, float, float] | None]:
-        """``(a, c, b, g, gain or None)`` at ``(x0, x1)`` for the companion fast path (plain floats).
-
-        ``A = [[0, 1], [a, c]]``, ``B = [0, b]'``, ``C = [g, 0]`` from the model's
-        companion coefficients (:func:`~sdre_gym.models.base.companion_functions`).
-        """
-        a, c, b = self._coeffs_scalar(x0, x1)
-        g = self._output_scalar(x0, x1)
-        diag = self.diagnostics
-        if not companion_observable(a, c, g, self.observability_rtol):
-            diag["unobservable_substeps"] += 1
-            return a, c, b, g, None
-        w11, w12, w22 = self._w
-        try:
-            return a, c, b, g, companion_filter_gain(a, c, g, w11, w12, w22, self._r)
-        except RiccatiError:
-            diag["riccati_failures"] += 1
-            return a, c, b, g, None
-
-    def _try_gain(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """``(A, C, L or None, S or None)`` at ``x`` (general path)."""
-        model = self.model
-        A = model.A(x)
-        C = model.C(x)
-        diag = self.diagnostics
-        if not is_observable(A, C, rtol=self.observability_rtol):
-            diag["unobservable_substeps"] += 1
-            return A, C, None, None
-        try:
-            L, S = filter_gain(A, C, self.process_cov, self.meas_intensity)
-        except RiccatiError:
-            diag["riccati_failures"] += 1
-            return A, C, None, None
-        return A, C, L, S
-
-    def _reset(self, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        del cov, seed  # no propagated covariance, no randomness
-        at_target = None
-        for point in (mean, self._xt):
-            if self._fast:
-                gf = self._try_gain_fast(float(point[0]), float(point[1]))[4]
-                found = gf is not None
-                if found:
-                    self._gain_f = gf
-            else:
-                L, S = self._try_gain(point)[2:]
-                found = L is not None
-                if found:
-                    self._L, self._S = L, S
-            if found:
-                at_target = point is self._xt
-                break
-        if at_target is None:
-            raise RiccatiError(
-                "SDREKalmanFilter: the filter ARE has no stabilising solution, or (A, C) is not observable, "
-                f"both at the prior mean {mean} and at the target {self._xt}; the filter has no gain to start from"
-            )
-        self.diagnostics = self._new_diagnostics()  # the failures above belong to no update
-        self.diagnostics["reset_gain_at_target"] = at_target
-        self._x = mean
-        self._P = None  # the covariance is the ARE solution at the estimate, built on demand by ``cov``
-
-    def _cov_from_gain(self) -> np.ndarray:
-        if self._fast:
-            _, _, s11, s12, s22 = self._gain_f
-            S = np.empty((2, 2))
-            S[0, 0], S[0, 1], S[1, 0], S[1, 1] = s11, s12, s12, s22
-            return S
-        return self._S.copy()
-
-    @property
-    def cov(self) -> np.ndarray:
-        """The ARE solution ``S (n, n)`` at the estimate (a copy); see the class docstring."""
-        if self._x is None:
+        """The filter gain ``L = S C' R_c^{-1}`` in use, ``(n, p)`` or ``(N, n, p)`` (a copy)."""
+        if self._X is None or self._L is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._cov_from_gain()
+        return self._L.copy() if self.batched else self._L[0].copy()
 
-    # ----------------------------------------------------------------- update
-    def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        # the covariance is built from the gain on demand (the ``cov`` property), not every step
-        if self._fast:
-            self._update_fast(u, y)
+    def _gains_at(self, X: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k, n, p = X.shape[0], self.n_state, self.n_obs
+        S, L, ok = np.zeros((k, n, n)), np.zeros((k, n, p)), np.zeros(k, dtype=bool)
+        kern = self._kernel()[1]
+        args = (np.ascontiguousarray(X), np.ascontiguousarray(idx, dtype=np.int64), self._params, self._consts,
+                S, L, ok, self.n_action)
+        if self._python:
+            with np.errstate(all="ignore"):
+                kern(*args)
         else:
-            self._update_general(u, y)
+            kern(*args)
+        return S, L, ok
 
-    def _update_general(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        model, dt, diag = self.model, self.dt, self.diagnostics
-        x = self._x
-        t_left = dt
-        held = 0
-        while t_left > 0.0:
-            A, C, L, S = self._try_gain(x)
-            if L is None:
-                held += 1
-                L = self._L
-            else:
-                self._L, self._S = L, S
-            rate = predict_rate(A, x - self._xt, model.B(x) @ u)
-            if y is not None:
-                rate = rate + correct_rate(L, y - model.h(x))
-                rho = float(np.abs(A - L @ C).sum(axis=1).max())
-            else:
-                rho = float(np.abs(A).sum(axis=1).max())
-            h = dt / self.substeps if self.substeps else next_step(t_left, dt, rho, self.max_step, self.max_substeps)
-            x = x + h * rate
-            t_left = t_left - h if h < t_left else 0.0
-            diag["substeps"] += 1
-        self._x = x
-        if held:
-            diag["held_gain_steps"] += 1
-            diag["held_gain_substeps"] += held
+    def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
+        del cov, seed  # no propagated covariance, no randomness
+        N, n, p = self.num_envs, self.n_state, self.n_obs
+        S, L, ok = self._gains_at(mean, idx)
+        bad = np.flatnonzero(~ok)
+        if len(bad):
+            target = np.broadcast_to(self.model.x_target, (len(bad), n))
+            St, Lt, okt = self._gains_at(target, idx[bad])
+            if not okt.all():
+                if len(idx) == N:
+                    self._X = None  # nothing valid to start from: the filter needs a new reset
+                where = f"copies {idx[bad].tolist()[:10]}" if self.batched else "the prior mean"
+                raise RiccatiError(
+                    f"{type(self).__name__}: the filter ARE has no stabilising solution (the pair "
+                    f"(A(x), C(x)) is not detectable, or the solver failed) both at {where} and at the "
+                    f"target {self.model.x_target.tolist()}; the filter has no gain to start from"
+                )
+            S[bad], L[bad] = St, Lt
+        if self._P is None or self._P.shape[0] != N:
+            self._P = np.zeros((N, n, n))
+            self._L = np.zeros((N, n, p))
+        self._X[idx] = mean
+        self._P[idx] = S
+        self._L[idx] = L
+        self._counts[idx, _AT_TARGET] = ~ok
 
-    def _update_fast(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        # n = 2, p = m = 1, companion A = [[0, 1], [a, c]], B = [0, b]', C = [g, 0]: eq. (15) in Python
-        # floats, the gain of _try_gain_fast inlined (numpy costs ~1 us per call on 2-vectors)
-        dt, diag = self.dt, self.diagnostics
-        x0, x1 = self._x.tolist()
-        xt0, xt1 = self._xt0, self._xt1
-        u0 = u.item(0)
-        yv = None if y is None else y.item(0)
-        coeffs, output, h_of = self._coeffs_scalar, self._output_scalar, self._h_scalar
-        w11, w12, w22 = self._w
-        r, rtol = self._r, self.observability_rtol
-        t_left = dt
-        held = 0
-        while t_left > 0.0:
-            a, c, b = coeffs(x0, x1)
-            g = output(x0, x1)
-            gf = None
-            if companion_observable(a, c, g, rtol):  # paper eq. (16)
-                try:
-                    gf = companion_filter_gain(a, c, g, w11, w12, w22, r)  # eq. (15), lines 2-3
-                except RiccatiError:
-                    diag["riccati_failures"] += 1
-            else:
-                diag["unobservable_substeps"] += 1
-            if gf is None:
-                held += 1
-                gf = self._gain_f
-            else:
-                self._gain_f = gf
-            l1, l2 = gf[0], gf[1]
-            e0, e1 = x0 - xt0, x1 - xt1
-            d0 = e1  # eq. (15), line 1: A row 0 = [0, 1], B row 0 = 0
-            d1 = a * e0 + c * e1 + b * u0
-            if yv is not None:
-                innov = yv - h_of(x0, x1)
-                d0 += l1 * innov
-                d1 += l2 * innov
-                rho = max(1.0 + abs(l1 * g), abs(a - l2 * g) + abs(c))
-            else:
-                rho = max(1.0, abs(a) + abs(c))
-            h = dt / self.substeps if self.substeps else next_step(t_left, dt, rho, self.max_step, self.max_substeps)
-            x0 += h * d0
-            x1 += h * d1
-            t_left = t_left - h if h < t_left else 0.0
-            diag["substeps"] += 1
-        self._x = np.array((x0, x1))
-        if held:
-            diag["held_gain_steps"] += 1
-            diag["held_gain_substeps"] += held
+    def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
+        kern = self._kernel()[0]
+        if self._python:
+            with np.errstate(all="ignore"):
+                kern(self._X, self._P, self._L, U, Y, miss, active, self._params, self._consts, self._h,
+                     self.substeps, self._ms, self._counts)
+        else:
+            kern(self._X, self._P, self._L, U, Y, miss, active, self._params, self._consts, self._h,
+                 self.substeps, self._ms, self._counts)

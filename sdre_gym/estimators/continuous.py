@@ -1,0 +1,66 @@
+"""Options shared by the continuous-time filters (SDRE-KF, EKF): noise intensities and sub-steps.
+
+A continuous-time filter reads ``process_cov`` as the process-noise intensity
+``W`` and the sampled-measurement covariance ``R`` as the intensity
+``R_c = R dt`` (see :mod:`sdre_gym.estimators`). Each sample interval is
+integrated in ``substeps`` equal sub-steps of ``dt / substeps`` seconds.
+"""
+
+from __future__ import annotations
+
+import operator
+from typing import Any
+
+import numpy as np
+
+from sdre_gym._validation import check_covariance
+from sdre_gym.models.base import SDCModel
+
+__all__ = ["MAX_SUBSTEPS", "check_substeps", "continuous_noise"]
+
+#: the largest accepted ``substeps``: beyond it a sub-step is far below any time scale a
+#: model at a sample time of ``dt`` resolves, and an update would take seconds
+MAX_SUBSTEPS = 10_000
+
+
+def check_substeps(value: Any, name: str = "substeps") -> int:
+    """Validate a fixed sub-step count.
+
+    :param value: an integer in ``[1, MAX_SUBSTEPS]`` (a Python or numpy integer;
+        ``bool``, floats such as ``1.5`` or ``4.0``, NaN, inf, strings and ``None``
+        are rejected).
+    :param name: the parameter name used in the message.
+    :returns: the count as an ``int``.
+    :raises ValueError: naming ``name`` and the allowed range.
+    """
+    msg = f"{name} must be an integer in [1, {MAX_SUBSTEPS}], got {value!r}"
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(msg)
+    try:
+        k = operator.index(value)
+    except TypeError:
+        raise ValueError(msg) from None
+    if not 1 <= k <= MAX_SUBSTEPS:
+        raise ValueError(msg)
+    return int(k)
+
+
+def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated noise settings of a continuous-time filter on ``model``.
+
+    :param model: the filter's model (``dt``, ``process_cov``, ``meas_cov``, dimensions).
+    :param process_cov: intensity ``W`` ``(n, n)``, symmetric PSD (a scalar or a vector
+        means a diagonal matrix), in (state units)^2 / s; default ``model.process_cov * dt``
+        (matched to the env's per-step noise ``dt w``, increment covariance ``Sigma_w dt^2``).
+    :param meas_cov: sampled-measurement covariance ``R`` ``(p, p)``, symmetric PD; default
+        ``model.meas_cov``.
+    :returns: ``(W, R, R_c)`` with ``R_c = R dt`` the measurement-noise intensity.
+    :raises ValueError: naming the bad parameter (wrong shape, NaN/inf, not PSD/PD).
+    """
+    W = check_covariance(model.process_cov * model.dt if process_cov is None else process_cov,
+                         "process_cov", model.n_state)
+    R = check_covariance(model.meas_cov if meas_cov is None else meas_cov, "meas_cov", model.n_obs, definite=True)
+    Rc = R * model.dt
+    if not np.all(np.isfinite(Rc)) or np.linalg.eigvalsh(Rc).min() <= 0.0:
+        raise ValueError(f"meas_cov * dt must be positive definite and finite, got {Rc.tolist()}")
+    return W, R, Rc
