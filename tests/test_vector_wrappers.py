@@ -10,12 +10,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_batched import assert_same
-
 import sdre_gym  # noqa: F401  (registers the envs)
 from agents import SDREAgent
 from sdre_gym.estimators import paper_tuning
-from sdre_gym.estimators.batched import BatchedSDREKalmanFilter
+from sdre_gym.estimators import SDREKalmanFilter
 from sdre_gym.vector_wrappers import EstimatedVectorObservation
 from sdre_gym.wrappers import EstimatedObservation
 
@@ -45,7 +43,7 @@ def single_closed_loop(env_id, name, kwargs, seed, steps, horizon, scale):
 
 
 CASES = [("pendulum", "sdre-kf", 1.0), ("vanderpol", "sdre-kf", -3.0), ("pendulum", "ekf", 1.0),
-         ("vanderpol", "pf", 1.0), ("pendulum", "ukf", 1.0)]
+         ("vanderpol", "pf", 1.0), ("pendulum", "ukf", 1.0), ("vanderpol", "dekf", -3.0)]
 
 
 @pytest.mark.parametrize(("system", "name", "scale"), CASES)
@@ -70,14 +68,11 @@ def test_each_copy_equals_the_single_wrapper(system: str, name: str, scale: floa
         assert np.array(TE).any()  # termination and its autoreset were exercised (truncation always is)
     for i in range(N):
         o, x, c, r = single_closed_loop(env_id, name, kwargs, 21 + i, steps, horizon, scale)
-        if name == "ukf":
-            np.testing.assert_allclose(O[:, i], o, rtol=1e-10, atol=1e-12)
-            np.testing.assert_allclose(C[:, i], c, rtol=1e-8, atol=1e-12)
-        else:
-            assert_same(X[:, i], x)
-            assert_same(O[:, i], o)
-            assert_same(C[:, i], c)
-            assert_same(R[:, i], r)
+        # the same estimator class and kernel: bit for bit, every filter
+        np.testing.assert_array_equal(X[:, i], x)
+        np.testing.assert_array_equal(O[:, i], o)
+        np.testing.assert_array_equal(C[:, i], c)
+        np.testing.assert_array_equal(R[:, i], r)
 
 
 def test_autoreset_restarts_the_estimator_from_the_prior_and_info() -> None:
@@ -104,20 +99,23 @@ def test_autoreset_restarts_the_estimator_from_the_prior_and_info() -> None:
 
 def test_wrapper_options_and_errors() -> None:
     venv = gym.make_vec("SDREVanDerPol-v0", num_envs=4)
-    est = BatchedSDREKalmanFilter(venv.unwrapped.model, 4)
+    est = SDREKalmanFilter(venv.unwrapped.model)
     wrapped = EstimatedVectorObservation(venv, est, prior_mean=[0.5, 0.0], prior_cov=2.0 * np.eye(2))
     obs, _ = wrapped.reset(seed=1)
     np.testing.assert_array_equal(obs, np.tile([0.5, 0.0], (4, 1)))
+    assert est.batched and est.num_envs == 4
     pf = gym.make_vec("SDREPendulum-v0", num_envs=3, estimator="pf", estimator_kwargs={"n_particles": 50})
-    assert pf.estimator.rng_layout == "shared"  # follows the env's default layout
     a, _ = pf.reset(seed=3)
+    a1 = pf.step(np.zeros((3, 1)))[0]
     b, _ = pf.reset(seed=3)
+    b1 = pf.step(np.zeros((3, 1)))[0]
     np.testing.assert_array_equal(a, b)
-    with pytest.raises(ValueError, match="copies"):
-        EstimatedVectorObservation(gym.make_vec("SDREPendulum-v0", num_envs=2), est)
+    np.testing.assert_array_equal(a1, b1)
     with pytest.raises(ValueError, match="estimator_kwargs"):
-        EstimatedVectorObservation(venv, est, estimator_kwargs={"max_step": 0.1})
+        EstimatedVectorObservation(venv, est, estimator_kwargs={"substeps": 2})
+    with pytest.raises(ValueError, match="include_covariance must be True or False"):
+        EstimatedVectorObservation(venv, "ekf", include_covariance="no")
     with pytest.raises(ValueError, match="need an estimator"):
-        gym.make_vec("SDREPendulum-v0", num_envs=2, estimator_kwargs={"max_step": 0.1})
+        gym.make_vec("SDREPendulum-v0", num_envs=2, estimator_kwargs={"substeps": 2})
     with pytest.raises(ValueError, match="unknown estimator"):
         gym.make_vec("SDREPendulum-v0", num_envs=2, estimator="kf")

@@ -36,14 +36,16 @@ class Spy(Estimator):
 
     name = "spy"
 
-    def _reset(self, mean: np.ndarray, cov: np.ndarray, seed: Any) -> None:
+    def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: Any) -> None:
         self.calls: list[tuple[np.ndarray, np.ndarray | None]] = []
-        self.reset_args = (mean.copy(), cov.copy(), seed)
-        self._x, self._P = mean, cov
+        self.reset_args = (mean[0].copy(), cov[0].copy(), seed)
+        self._X[idx] = mean
+        self._P = cov.copy()
 
-    def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        self.calls.append((u.copy(), None if y is None else y.copy()))
-        self._x = np.concatenate([y, np.zeros(self.n_state - self.n_obs)])
+    def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
+        self.calls.append((U[0].copy(), None if miss[0] else Y[0].copy()))
+        if not miss[0]:
+            self._X[0] = np.concatenate([Y[0], np.zeros(self.n_state - self.n_obs)])
 
 
 class Decay(gym.Env):
