@@ -18,7 +18,6 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 from gymnasium.envs.registration import register, registry
 
 __all__ = [
@@ -51,27 +50,20 @@ def register_envs() -> None:
                      max_episode_steps=MAX_EPISODE_STEPS)
 
 
-def _flag(value: Any, name: str) -> bool:
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    raise ValueError(f"{name} must be True or False, got {value!r}")
-
-
 def _wrap(env: Any, estimator: Any, estimator_kwargs: dict[str, Any] | None, include_covariance: Any,
           vector: bool) -> Any:
-    """``env`` itself without an estimator (then no estimator option may be given), else wrapped."""
-    include_covariance = _flag(include_covariance, "include_covariance")
-    if estimator_kwargs is not None and not isinstance(estimator_kwargs, dict):
-        raise ValueError(f"estimator_kwargs must be a dict or None, got {type(estimator_kwargs).__name__}")
-    if estimator is None:
-        if include_covariance or estimator_kwargs:
-            raise ValueError("include_covariance/estimator_kwargs need an estimator (e.g. estimator='sdre-kf')")
+    """``env`` itself without an estimator (then no estimator option may be given), else wrapped
+    (:func:`sdre_gym.wrappers.with_estimator`, the one place of that rule). A bare env with no
+    estimator option imports no wrapper."""
+    if estimator is None and estimator_kwargs is None and include_covariance is False:
         return env
+    from sdre_gym.wrappers import with_estimator
+
     if vector:
         from sdre_gym.vector_wrappers import EstimatedVectorObservation as wrapper
     else:
         from sdre_gym.wrappers import EstimatedObservation as wrapper
-    return wrapper(env, estimator, include_covariance=include_covariance, estimator_kwargs=estimator_kwargs)
+    return with_estimator(env, estimator, wrapper, estimator_kwargs, include_covariance)
 
 
 def make_pendulum(

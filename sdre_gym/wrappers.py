@@ -249,8 +249,12 @@ def with_estimator(
     """``env`` itself when ``estimator`` is ``None`` (then no estimator option may be given), else
     ``wrapper(env, estimator, ...)``: the rule of :func:`make_estimated_env` and the vector entry points.
 
-    :raises ValueError: on ``include_covariance``/``estimator_kwargs`` without an estimator.
+    :raises ValueError: on ``include_covariance``/``estimator_kwargs`` without an estimator, a
+        non-bool ``include_covariance`` or a non-dict ``estimator_kwargs``.
     """
+    include_covariance = check_flag(include_covariance, "include_covariance")
+    if estimator_kwargs is not None and not isinstance(estimator_kwargs, dict):
+        raise ValueError(f"estimator_kwargs must be a dict or None, got {type(estimator_kwargs).__name__}")
     if estimator is None:
         if include_covariance or estimator_kwargs:
             raise ValueError("include_covariance/estimator_kwargs need an estimator (e.g. estimator='sdre-kf')")

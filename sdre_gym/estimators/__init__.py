@@ -49,8 +49,8 @@ the SDRE-KF near the upright pendulum) and at least as accurate. The particle
 filter owes that to its regularisation (see
 :class:`~sdre_gym.estimators.ParticleFilter`): as the paper's plain bootstrap
 filter with the tiny matched process noise its cloud collapses after
-resampling and many pendulum runs from ``P0 = I`` lose track. The SDRE-KF on Van der Pol recovers from the prior's unit error
-much faster with :func:`paper_tuning` (its matched gain is ~1/s).
+resampling and many pendulum runs from ``P0 = I`` lose track. The SDRE-KF on
+Van der Pol recovers from the prior's unit error much faster with :func:`paper_tuning` (its matched gain is ~1/s).
 """
 
 from __future__ import annotations
