@@ -306,7 +306,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--vector-steps", type=int, default=300, help="steps per timed vector pass (default 300)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/benchmark.json"))
-    parser.add_argument("--docs", type=Path, default=Path("docs/benchmarks.md"),
+    parser.add_argument("--docs", type=str, default="docs/benchmarks.md",
                         help="generated Markdown page (default docs/benchmarks.md; '' to skip)")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.vector_steps < 1:
@@ -428,8 +428,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             results["soak"] = previous["soak"]
     atomic_write(args.out, json.dumps(results, indent=2))
     print(f"\nwrote {args.out}")
-    if str(args.docs):
-        atomic_write(args.docs, markdown(results))
+    if args.docs:
+        atomic_write(Path(args.docs), markdown(results))
         print(f"wrote {args.docs}")
     return results
 

@@ -23,10 +23,7 @@ randomised initial states and next-step autoresets every
 * wall time and env-steps per second.
 
 The particle filter runs with ``--pf-particles`` particles (default 100: 1024 x
-500 particles would take minutes; the algorithm is the same). The discrete EKF
-has no vectorised batch (a :class:`~sdre_gym.estimators.batched.LoopedEstimator`
-steps 1024 single filters in Python, ~6k env-steps/s), so it runs
-``--looped-steps`` steps (default 100: 10^5 env-steps). A one-line
+500 particles would take minutes; the algorithm is the same). A one-line
 summary per run and an overall line are printed and merged as the ``"soak"``
 entry into ``--out`` (default ``results/benchmark.json``, the benchmark's file).
 
@@ -130,9 +127,8 @@ def soak_one(system: str, name: str, num_envs: int, steps: int, episode_steps: i
 
 def one_line(r: dict[str, Any]) -> str:
     c = r["estimator_counters"]
-    fallbacks = {k: v for k, v in c.items() if k in ("held_gain_steps", "riccati_failures", "unobservable_substeps",
-                                                      "degenerate_steps", "nonfinite_particles", "cov_repairs",
-                                                      "reset_gain_at_target") and v}
+    routine = ("steps", "missing_measurements", "substeps", "resamples")
+    fallbacks = {k: v for k, v in c.items() if k not in routine and v}
     m = r["memory"]
     nan = float("nan")
     mem = (f"rss {m['start']['rss_mib']:.1f}->{m['start'].get('rss_after_mib', nan):.1f}->"
@@ -155,20 +151,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--episode-steps", type=int, default=250, help="max_episode_steps: autoreset period")
     p.add_argument("--window", type=int, default=50, help="steps of each memory window")
     p.add_argument("--pf-particles", type=int, default=100, help="particles of the PF soak (default 100)")
-    p.add_argument("--looped-steps", type=int, default=100,
-                   help="steps of the looped (not vectorised) discrete EKF soak (default 100)")
     p.add_argument("--systems", nargs="+", choices=sorted(SYSTEMS), default=sorted(SYSTEMS))
     p.add_argument("--estimators", nargs="+", choices=sorted(ESTIMATORS), default=list(ESTIMATORS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/benchmark.json"))
     args = p.parse_args(argv)
-    if min(args.num_envs, args.steps, args.episode_steps, args.window, args.looped_steps) < 1 \
-            or 2 * args.window > args.steps:
-        p.error("--num-envs, --steps, --episode-steps, --window, --looped-steps must be >= 1, --steps >= 2 --window")
+    if min(args.num_envs, args.steps, args.episode_steps, args.window) < 1 or 2 * args.window > args.steps:
+        p.error("--num-envs, --steps, --episode-steps, --window must be >= 1, and --steps >= 2 --window")
     runs = []
     for system in args.systems:
         for name in args.estimators:
-            steps = min(args.steps, args.looped_steps) if name == "dekf" else args.steps
+            steps = args.steps
             window = min(args.window, max(1, steps // 2))
             episode = min(args.episode_steps, max(1, steps // 2))  # a short run still resets
             r = soak_one(system, name, args.num_envs, steps, episode, window, args.pf_particles, args.seed)

@@ -15,8 +15,18 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     spec.loader.exec_module(module)
     out = tmp_path / "sub" / "bench.json"
     results = module.main(["--steps", "5", "--repeats", "1", "--n-particles", "20", "--vector-sizes", "1", "4",
-                           "--vector-steps", "3", "--out", str(out)])
+                           "--vector-steps", "3", "--out", str(out), "--docs", str(tmp_path / "bench.md")])
     on_disk = json.loads(out.read_text())
+    page = (tmp_path / "bench.md").read_text()
+    assert page.startswith("# Benchmarks") and "## Targets" in page and "## Compilation" in page
+    # every target is a ratio to a baseline of this run, and the page lists each one
+    assert {t["name"].split(": ", 1)[1] for t in on_disk["targets"]} >= {
+        "raw env step / Pendulum-v1 step", "SDRE-KF wrapper + SDREAgent.predict / Pendulum-v1",
+        "PF wrapped step / Pendulum-v1"}
+    for t in on_disk["targets"]:
+        assert t["name"] in page and t["met"] == (t["measured"] <= t["bound"] if t["op"] == "<=" else
+                                                   t["measured"] >= t["bound"])
+    assert set(on_disk["compile"]) >= {"import", "sdre-kf", "ekf", "pf", "ukf", "dekf", "sdre-agent", "env-step"}
     assert on_disk == json.loads(json.dumps(results))
     assert set(on_disk["systems"]) == {"pendulum", "vanderpol"}
     for row in on_disk["systems"].values():
@@ -48,5 +58,5 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     on_disk["soak"] = {"summary": "x"}
     out.write_text(json.dumps(on_disk))
     module.main(["--steps", "3", "--repeats", "1", "--n-particles", "10", "--systems", "pendulum",
-                 "--estimators", "sdre-kf", "--vector-sizes", "--out", str(out)])
+                 "--estimators", "sdre-kf", "--vector-sizes", "--out", str(out), "--docs", ""])
     assert json.loads(out.read_text())["soak"] == {"summary": "x"}
