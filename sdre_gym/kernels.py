@@ -65,6 +65,8 @@ class ModelRows:
     :param key: identifies the row functions for memoising kernels (same key, same
         functions); ``params`` is not part of it, so models that differ only in their
         parameters share compiled kernels.
+    :param dims: ``(n, m, p)``, the state, action and measurement sizes (``None``: not
+        declared). Kernels may close over them, so compiled loops have constant bounds.
     """
 
     f: Callable[..., Any]
@@ -75,10 +77,12 @@ class ModelRows:
     jit: bool = False
     companion: bool = False
     key: Any = field(default=None)
+    dims: tuple[int, int, int] | None = None
 
     def kernel_key(self) -> Any:
         """The memoisation key of kernels built on these rows."""
-        return self.key if self.key is not None else (self.f, self.h, self.sdc, self.jac, self.jit)
+        base = self.key if self.key is not None else (self.f, self.h, self.sdc, self.jac, self.jit)
+        return (base, self.dims)
 
 
 _FACTORY_CACHE: dict[tuple[str, Any, tuple[Any, ...]], Any] = {}

@@ -136,7 +136,8 @@ class SDCModel:
         if cached is None:
             f, h, sdc, jac = self._jit_rows
             cached = ModelRows(f, h, sdc, jac, model_params(*self._row_params()), jit=True,
-                               companion=self._companion, key=type(self))
+                               companion=self._companion, key=type(self),
+                               dims=(self.n_state, self.n_action, self.n_obs))
             self.__dict__["_jit_rows_obj"] = cached
         return cached
 
@@ -318,4 +319,5 @@ def _python_rows(model: SDCModel) -> ModelRows:
         Fu[:] = model.jac_u(x, u)
         H[:] = model.jac_h(x)
 
-    return ModelRows(f, h, sdc, jac, np.zeros(0), jit=False, companion=False)
+    return ModelRows(f, h, sdc, jac, np.zeros(0), jit=False, companion=False,
+                     dims=(model.n_state, model.n_action, model.n_obs))
