@@ -28,7 +28,15 @@ from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["EstimatedObservation", "make_estimated_env", "with_estimator", "check_flag", "ESTIMATOR_SPAWN_KEY"]
+__all__ = [
+    "EstimatedObservation",
+    "NoisyObservation",
+    "make_estimated_env",
+    "with_estimator",
+    "check_flag",
+    "ESTIMATOR_SPAWN_KEY",
+    "NOISE_SPAWN_KEY",
+]
 
 
 def check_flag(value: Any, name: str) -> bool:
@@ -44,6 +52,8 @@ def check_flag(value: Any, name: str) -> bool:
 #: estimator is seeded with ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``
 #: while Gymnasium seeds ``env.np_random`` with ``SeedSequence(seed)``.
 ESTIMATOR_SPAWN_KEY = 0x5D7E
+#: spawn key of :class:`NoisyObservation`'s own generator: ``SeedSequence(seed, spawn_key=(NOISE_SPAWN_KEY,))``
+NOISE_SPAWN_KEY = 0x5D7F
 
 
 class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -87,6 +97,10 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     :param prior_mean: prior mean ``(n,)`` (overrides the env's).
     :param prior_cov: prior covariance ``(n, n)`` (overrides the env's).
     :param estimator_kwargs: constructor keywords when ``estimator`` is a name.
+    :param model: the :class:`~sdre_gym.models.base.SDCModel` to build a named
+        estimator with (default ``env.unwrapped.model``): how a filter given by name
+        goes on an env that carries no model, e.g. ``EstimatedObservation(env, "ukf",
+        model=m, prior_mean=..., prior_cov=...)``.
     :raises ValueError: for an unknown name, an env without a model when a name
         is given, mismatched spaces, or no prior available.
     """
@@ -100,6 +114,7 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         prior_mean: Any = None,
         prior_cov: Any = None,
         estimator_kwargs: dict[str, Any] | None = None,
+        model: SDCModel | None = None,
     ) -> None:
         # recorded so that env.spec can rebuild the wrapper; an instance is copied, never shared
         gym.utils.RecordConstructorArgs.__init__(
@@ -109,21 +124,25 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             prior_mean=prior_mean,
             prior_cov=prior_cov,
             estimator_kwargs=estimator_kwargs,
+            model=model,
         )
         gym.Wrapper.__init__(self, env)
+        if model is not None and not isinstance(model, SDCModel):
+            raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
         if isinstance(estimator, str):
-            model = getattr(env.unwrapped, "model", None)
+            model = getattr(env.unwrapped, "model", None) if model is None else model
             if not isinstance(model, SDCModel):
                 raise ValueError(
                     f"estimator={estimator!r} is a name, but {type(env.unwrapped).__name__} has no "
                     "`.model` (an sdre_gym SDCModel) to build it with; pass an Estimator instance instead, "
-                    "e.g. EstimatedObservation(env, SDREKalmanFilter(model), prior_mean=..., prior_cov=...) "
-                    "with model = sdre_gym.models.ODEModel(f, h, ...)"
+                    "or model=..., e.g. EstimatedObservation(env, 'ukf', model=m, prior_mean=..., prior_cov=...) "
+                    "with m = sdre_gym.models.ODEModel(f, h, ...)"
                 )
             estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
         elif isinstance(estimator, Estimator):
-            if estimator_kwargs:
-                raise ValueError("estimator_kwargs only apply when estimator is a name, not an Estimator instance")
+            if estimator_kwargs or model is not None:
+                raise ValueError("estimator_kwargs and model only apply when estimator is a name, "
+                                 "not an Estimator instance (which has its model)")
         else:
             raise ValueError(f"estimator must be a name or an Estimator instance, got {type(estimator).__name__}")
         self.estimator = estimator
@@ -260,3 +279,108 @@ def with_estimator(
             raise ValueError("include_covariance/estimator_kwargs need an estimator (e.g. estimator='sdre-kf')")
         return env
     return wrapper(env, estimator, include_covariance=include_covariance, estimator_kwargs=estimator_kwargs)
+
+
+class NoisyObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Make any env with a Box observation partially observed and noisy: ``y = g(obs) + v``.
+
+    ``g`` selects what is measured: a list of observation indices, or a callable of the
+    observation returning ``(p,)``. ``v ~ N(0, noise_cov)`` is drawn from the wrapper's own
+    generator, and with probability ``dropout`` a step's whole measurement is missing
+    (all NaN), which every sdre-gym estimator reads as "predict only". The wrapper draws
+    nothing from the env's generator, so the env's own randomness is unchanged.
+
+    **Seeding.** ``reset(seed=s)`` seeds the generator with
+    ``SeedSequence(s, spawn_key=(NOISE_SPAWN_KEY,))``; ``reset()`` without a seed keeps it.
+    Every step draws ``p`` normals and one uniform (whether or not ``dropout`` is 0), so a
+    seed fixes the noise sequence.
+
+    **info** gains ``"clean_observation"`` (the env's observation, copied) and
+    ``"measurement_missing"`` (bool).
+
+    Composes with :class:`EstimatedObservation` given a model of the env::
+
+        env = NoisyObservation(gym.make("Pendulum-v1"), observe=[0, 1], noise_cov=1e-4)
+        env = EstimatedObservation(env, "ukf", model=m, prior_mean=m0, prior_cov=P0)
+
+    :param env: an env with a ``Box`` observation space.
+    :param observe: indices of the observation to measure (default: all), or a callable
+        ``obs -> (p,)`` array.
+    :param noise_cov: covariance of ``v``: a scalar, a vector of variances or ``(p, p)``, PSD.
+    :param dropout: probability in ``[0, 1]`` that a step's measurement is missing.
+    :raises ValueError: naming the parameter (bad indices, shapes, covariance, dropout).
+    """
+
+    def __init__(self, env: gym.Env, observe: Any = None, noise_cov: Any = 0.0, dropout: float = 0.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, observe=observe, noise_cov=noise_cov, dropout=dropout)
+        gym.ObservationWrapper.__init__(self, env)
+        space = env.observation_space
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"env's observation space must be a 1-D Box, got {space}")
+        d = space.shape[0]
+        if callable(observe):
+            self._select = observe
+            probe = np.asarray(observe(np.asarray(space.sample(), dtype=np.float64)), dtype=np.float64)
+            if probe.ndim != 1 or probe.size < 1:
+                raise ValueError(f"observe(obs) must return a 1-D array, got shape {probe.shape}")
+            p = probe.shape[0]
+        else:
+            idx = np.arange(d) if observe is None else np.asarray(observe)
+            if idx.ndim != 1 or idx.size < 1 or idx.dtype.kind not in "iu" or idx.min() < -d or idx.max() >= d:
+                raise ValueError(f"observe must be a non-empty list of observation indices in [0, {d}), "
+                                 f"or a callable, got {observe!r}")
+            self._idx = idx % d
+            self._select = self._take
+            p = idx.size
+        self.noise_cov = check_covariance(noise_cov, "noise_cov", p)
+        self._factor = _psd_factor(self.noise_cov)
+        try:
+            self.dropout = float(dropout)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}") from exc
+        if not 0.0 <= self.dropout <= 1.0:
+            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout!r}")
+        self.n_obs = p
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(p,), dtype=np.float64)
+        self.noise_rng = np.random.default_rng()
+        self._clean: np.ndarray | None = None
+        self._missing = False
+
+    def _take(self, obs: np.ndarray) -> np.ndarray:
+        return obs[self._idx]
+
+    def observation(self, observation: Any) -> np.ndarray:
+        """The noisy (or missing) measurement of ``observation``, ``(p,)``."""
+        obs = np.asarray(observation, dtype=np.float64)
+        self._clean = obs.copy()
+        y = np.asarray(self._select(obs), dtype=np.float64).reshape(self.n_obs)
+        rng = self.noise_rng
+        y = y + self._factor @ rng.standard_normal(self.n_obs)
+        self._missing = bool(rng.random() < self.dropout)
+        if self._missing:
+            y = np.full(self.n_obs, np.nan)
+        return y
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """Reset the env; with ``seed``, seed the noise generator too (see the class docstring)."""
+        if seed is not None:
+            self.noise_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(NOISE_SPAWN_KEY,)))
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self.observation(obs), self._info(info)
+
+    def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
+        """Step the env and measure its new observation."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.observation(obs), reward, terminated, truncated, self._info(info)
+
+    def _info(self, info: dict[str, Any]) -> dict[str, Any]:
+        info = dict(info)
+        info["clean_observation"] = self._clean
+        info["measurement_missing"] = self._missing
+        return info
+
+
+def _psd_factor(cov: np.ndarray) -> np.ndarray:
+    """``F`` with ``F F' = cov`` for a PSD ``cov`` (eigen-decomposition: zero directions allowed)."""
+    w, V = np.linalg.eigh(cov)
+    return V * np.sqrt(np.clip(w, 0.0, None))

@@ -266,3 +266,97 @@ def test_default_prior_follows_the_reset_initial_state() -> None:
     vdp = EstimatedObservation(gym.make("SDREVanDerPol-v0"), "ekf")
     obs, _ = vdp.reset(seed=0, options={"initial_state": [0.5, 0.5]})
     np.testing.assert_array_equal(obs, [0.0, 0.0])
+
+
+# ------------------------------------------------------------------------ NoisyObservation
+def test_noisy_observation_measures_selected_components_with_its_own_noise() -> None:
+    from sdre_gym.wrappers import NoisyObservation
+
+    base = gym.make("Pendulum-v1")
+    env = NoisyObservation(gym.make("Pendulum-v1"), observe=[0, 2], noise_cov=[1e-2, 4e-2])
+    assert env.observation_space.shape == (2,)
+    y, info = env.reset(seed=4)
+    obs, _ = base.reset(seed=4)
+    np.testing.assert_array_equal(info["clean_observation"], obs)  # the env's own draws are untouched
+    rng = np.random.default_rng(1)
+    residuals = []
+    for _ in range(3000):
+        a = rng.uniform(-2.0, 2.0, (1,)).astype(np.float32)
+        y, _, te, tr, info = env.step(a)
+        obs = base.step(a)[0]
+        np.testing.assert_array_equal(info["clean_observation"], obs)
+        assert info["measurement_missing"] is False
+        residuals.append(y - obs[[0, 2]])
+    r = np.array(residuals)
+    assert (np.abs(r.mean(axis=0)) < 4 * np.sqrt(np.array([1e-2, 4e-2]) / 3000)).all()
+    np.testing.assert_allclose(r.var(axis=0), [1e-2, 4e-2], rtol=0.1)  # 3000 draws: sd of the ratio ~ 2.6 %
+    # the same seed gives the same noise; no seed keeps the generator going
+    env2 = NoisyObservation(gym.make("Pendulum-v1"), observe=[0, 2], noise_cov=[1e-2, 4e-2])
+    a, _ = env.reset(seed=9)
+    b, _ = env2.reset(seed=9)
+    np.testing.assert_array_equal(a, b)
+    c, _ = env.reset()
+    assert not np.array_equal(c, a)
+
+
+def test_noisy_observation_dropout_frequency_and_callable_observe() -> None:
+    from sdre_gym.wrappers import NoisyObservation
+
+    env = NoisyObservation(gym.make("Pendulum-v1"), observe=lambda o: np.array([np.arctan2(o[1], o[0])]),
+                           noise_cov=0.0, dropout=0.3)
+    y, info = env.reset(seed=0)
+    missing = 0
+    for _ in range(4000):
+        y, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
+        if info["measurement_missing"]:
+            assert np.isnan(y).all()
+            missing += 1
+        else:
+            o = info["clean_observation"]
+            np.testing.assert_array_equal(y, [np.arctan2(o[1], o[0])])  # zero noise: exactly the angle
+    # binomial(4000, 0.3): sd = 29, so the count is within 4 sd of 1200
+    assert abs(missing - 1200) < 4 * 29
+
+
+def test_noisy_observation_errors_name_the_parameter() -> None:
+    from sdre_gym.wrappers import NoisyObservation
+
+    pend = gym.make("Pendulum-v1")
+    with pytest.raises(ValueError, match="dropout"):
+        NoisyObservation(pend, dropout=1.5)
+    with pytest.raises(ValueError, match="dropout"):
+        NoisyObservation(pend, dropout="often")
+    with pytest.raises(ValueError, match="observe"):
+        NoisyObservation(pend, observe=[0, 3])
+    with pytest.raises(ValueError, match="observe"):
+        NoisyObservation(pend, observe=[0.5])
+    with pytest.raises(ValueError, match="noise_cov"):
+        NoisyObservation(pend, observe=[0], noise_cov=-1.0)
+    with pytest.raises(ValueError, match="1-D Box"):
+        NoisyObservation(gym.make("FrozenLake-v1"))
+
+
+def test_noisy_observation_composes_with_a_named_estimator_and_a_model() -> None:
+    """A fully observed user env, made partially observed and noisy, filtered by name with a model."""
+    from sdre_gym.wrappers import NoisyObservation
+
+    class Exact(Decay):  # Decay observed without noise: the state itself
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return self.x.copy(), {}
+
+        def step(self, action):
+            super().step(action)
+            return self.x.copy(), 0.0, False, False, {}
+
+    env = EstimatedObservation(NoisyObservation(Exact(), noise_cov=0.01, dropout=0.2), "ukf",
+                               model=decay_model(), prior_mean=[0.0], prior_cov=[[4.0]])
+    obs, _ = env.reset(seed=3)
+    errs = []
+    for _ in range(400):
+        obs, _, _, _, info = env.step(np.zeros(1))
+        errs.append(obs[0] - info["clean_observation"][0])
+    assert env.estimator.diagnostics["missing_measurements"] > 40
+    assert np.sqrt(np.mean(np.square(errs[100:]))) < 0.05  # well below the measurement noise's sd 0.1
+    with pytest.raises(ValueError, match="model must be an sdre_gym SDCModel"):
+        EstimatedObservation(Decay(), "ukf", model="decay", prior_mean=[0.0], prior_cov=[[1.0]])
