@@ -141,7 +141,7 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
         elif isinstance(estimator, Estimator):
             if estimator_kwargs or model is not None:
-                raise ValueError("estimator_kwargs and model only apply when estimator is a name, "
+                raise ValueError("estimator_kwargs only apply (and model) when estimator is a name, "
                                  "not an Estimator instance (which has its model)")
         else:
             raise ValueError(f"estimator must be a name or an Estimator instance, got {type(estimator).__name__}")
