@@ -1,292 +1,668 @@
-"""Bootstrap particle filter: paper Sec. III-B, eqs. (12)-(13), vectorised over particles.
+"""Particle filter: the paper's bootstrap filter (Sec. III-B, eqs. 12-13), with a regulariser that
+keeps the posterior's first two moments.
 
-One step (the paper's list, with weights kept in log space)::
+One step per copy, in one kernel (:func:`pf_kernel`), the paper's list with the weights in log space
+(the model, eq. 12, in the env's form ``x' = Phi_dt(x, u) + dt w``, ``y = h(x) + v``)::
 
-    prediction     x_i^- = Phi_dt(x_i^+, u) + dt w_i,   w_i ~ N(0, Sigma_w)     eq. (13)
-    update         log q_i = log p(y | x_i^-) = -1/2 |y - h(x_i^-)|^2_{R^{-1}} + const
-    normalisation  log w_i <- log w_i + log q_i - max_j(...);  w_i = exp(log w_i) / sum_j exp(log w_j)
-    estimation     mean = sum_i w_i x_i^-,   cov = sum_i w_i (x_i^- - mean)(x_i^- - mean)'
-    resampling     systematic: one np.searchsorted over the cumulative weights (when ESS < N/2)
-    regularisation x_i^+ += h G z_i,  G G' = cov,  z_i ~ N(0, I)   (after resampling; h = 0: the paper's)
+    prediction      x_j^- = Phi_dt(x_j^+, u) + dt w_j,   w_j ~ N(0, Sigma_w)                  eq. (13)
+    dead particles  x_j^- non-finite or outside the escape box: weight 0, counted
+    update          log q_j = -1/2 |y - h(x_j^-)|^2_{R^{-1}}
+    normalisation   log w_j <- log w_j + log q_j - max_i(...),  w_j = exp(log w_j) / sum_i exp(log w_i)
+    estimation      mean = sum_j w_j x_j^-,   cov = sum_j w_j (x_j^- - mean)(x_j^- - mean)'
+    ESS             1 / sum_j w_j^2
+    resampling      systematic, one pass over the cumulative weights (when ESS < threshold * P)
+    regularisation  x_j <- a x_j + (1 - a) mean + h' G z_j,  G G' = cov,  a = sqrt(1 - h^2)   (Liu-West)
 
 The estimate is the weighted mean and covariance *before* resampling: the same
-distribution as the resampled particles' (which the paper reports), without
-the extra resampling noise.
+distribution as the resampled particles' (which the paper reports), without the
+extra resampling noise.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, ClassVar
 
 import numpy as np
+from numba.typed import List as TypedList
 
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.models.base import SDCModel, scalar_twin
+from sdre_gym.kernels import ModelRows, chol_psd, flow_kernel, jit_if, kernel_factory, njit
+from sdre_gym.models.base import SDCModel
 
 __all__ = [
     "ParticleFilter",
+    "pf_kernel",
+    "heun_kernel",
+    "systematic_resample",
+    "kernel_bandwidth",
     "INTEGRATORS",
-    "heun_columns",
-    "heun_flow",
-    "pf_predict",
-    "pf_log_likelihood",
-    "normalise_log_weights",
-    "weighted_moments",
-    "systematic_resample_indices",
-    "psd_sqrt",
+    "LOG_WEIGHT_FLOOR",
+    "MAX_INFLATION",
 ]
 
+# counter columns (after the base class's "steps", "missing_measurements")
+_RESAMPLES, _DEAD, _SKIPPED, _RECOVERIES = 2, 3, 4, 5
+#: log-weights this far below the largest give weight 0 (see :func:`_normalise`)
+LOG_WEIGHT_FLOOR = -300.0
+#: the largest covariance inflation a recovery applies (see ``ParticleFilter``, "Lost track")
+MAX_INFLATION = 1e12
 
+
+# ------------------------------------------------------------------- model-independent helpers
+def kernel_bandwidth(n_particles: int, n_state: int) -> float:
+    """The optimal Gaussian-kernel bandwidth ``(4 / (P (n + 2)))^(1 / (n + 4))`` (Silverman's rule,
+    as in the regularised PF of Musso, Oudjane and Le Gland, 2001), in units of the cloud's spread.
+
+    :param n_particles: ``P``. :param n_state: ``n``.
+    """
+    return (4.0 / (n_particles * (n_state + 2))) ** (1.0 / (n_state + 4))
+
+
+@njit
+def systematic_resample(w: np.ndarray, u0: float, idx: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Systematic resampling: one pass over the cumulative weights.
+
+    ``idx[j]`` is the first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]`` (what
+    ``np.searchsorted(np.cumsum(w), positions, side="right")`` and filterpy's
+    ``systematic_resample`` give), never beyond the last particle of positive weight (so rounding in
+    the cumulative sum cannot select a dead particle).
+
+    :param w: normalised weights ``(P,)``. :param u0: a uniform in ``[0, 1)``.
+    :param idx: ``(P,)`` integer output.
+    """
+    P = w.shape[0]
+    last = P - 1
+    while last > 0 and not w[last] > 0.0:
+        last -= 1
+    i = 0
+    c = w[0]
+    for j in range(P):
+        pos = (u0 + j) / P
+        while pos >= c and i < last:
+            i += 1
+            c += w[i]
+        idx[j] = i
+
+
+@njit
+def _draw_affine(mean: np.ndarray, L: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
+    """``out[j] = mean + L z[j]`` for standard normals ``z (P, n)``, ``L`` lower triangular ``(n, n)``."""
+    n = mean.shape[0]
+    for j in range(z.shape[0]):
+        for r in range(n):
+            s = mean[r]
+            for c in range(r + 1):
+                s += L[r, c] * z[j, c]
+            out[j, r] = s
+
+
+@njit
+def _moments(X: np.ndarray, w: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:  # pragma: no cover
+    """Weighted mean ``(n,)`` and covariance ``(n, n)`` of ``X (P, n)`` (particles of weight 0 are
+    skipped, whatever their value), into ``mean`` and ``cov``; returns the ESS ``1 / sum w^2``."""
+    P, n = X.shape
+    for r in range(n):
+        mean[r] = 0.0
+        for c in range(n):
+            cov[r, c] = 0.0
+    s2 = 0.0
+    for j in range(P):
+        wj = w[j]
+        if wj > 0.0:
+            s2 += wj * wj
+            for r in range(n):
+                mean[r] += wj * X[j, r]
+    for j in range(P):
+        wj = w[j]
+        if wj > 0.0:
+            for r in range(n):
+                dr = X[j, r] - mean[r]
+                for c in range(r + 1):
+                    cov[r, c] += wj * dr * (X[j, c] - mean[c])
+    for r in range(n):
+        for c in range(r):
+            cov[c, r] = cov[r, c]
+    return 1.0 / s2
+
+
+@njit
+def _normalise(lw: np.ndarray, w: np.ndarray) -> None:  # pragma: no cover
+    """Normalisation in log space: ``lw <- lw - max(lw)`` (a maximum of 0, so the weights cannot all
+    underflow) and ``w = exp(lw) / sum(exp(lw))``; ``lw`` must have a finite maximum.
+
+    A particle below :data:`LOG_WEIGHT_FLOOR` relative to the best gets weight 0 (its log-weight is
+    kept, so later measurements can revive it): below ``e^-300`` its share is nil, and its square
+    and products would underflow into subnormal numbers, whose arithmetic is slow.
+    """
+    mx = -math.inf
+    for j in range(lw.shape[0]):
+        if lw[j] > mx:
+            mx = lw[j]
+    tot = 0.0
+    for j in range(lw.shape[0]):
+        v = lw[j] - mx
+        lw[j] = v
+        w[j] = math.exp(v) if v > LOG_WEIGHT_FLOOR else 0.0
+        tot += w[j]
+    for j in range(lw.shape[0]):
+        w[j] = w[j] / tot
+
+
+@njit
+def _finite_rows(a: np.ndarray, B: np.ndarray) -> bool:  # pragma: no cover
+    """Every entry of ``a (n,)`` and ``B (n, n)`` is finite."""
+    for r in range(a.shape[0]):
+        if not math.isfinite(a[r]):
+            return False
+        for c in range(B.shape[1]):
+            if not math.isfinite(B[r, c]):
+                return False
+    return True
+
+
+@njit
+def _factor(cov: np.ndarray, L: np.ndarray) -> None:  # pragma: no cover
+    """A lower factor ``L L' = cov`` of a PSD ``cov``; if rounding made it indefinite, the square
+    roots of the clipped diagonal (a covariance computed as a weighted sum is PSD up to rounding)."""
+    if not chol_psd(cov, L):
+        n = cov.shape[0]
+        for r in range(n):
+            for c in range(n):
+                L[r, c] = 0.0
+            L[r, r] = math.sqrt(max(cov[r, r], 0.0))
+
+
+@njit
+def _spd_solve(A: np.ndarray, B: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
+    """``out = A^{-1} B`` for a symmetric positive definite ``A (p, p)`` and ``B (p, k)``
+    (Cholesky factor into ``L``)."""
+    p = A.shape[0]
+    chol_psd(A, L)
+    for c in range(B.shape[1]):
+        for r in range(p):  # forward: L v = b
+            s = B[r, c]
+            for q in range(r):
+                s -= L[r, q] * out[q, c]
+            out[r, c] = s / L[r, r]
+        for r in range(p - 1, -1, -1):  # back: L' x = v
+            s = out[r, c]
+            for q in range(r + 1, p):
+                s -= L[q, r] * out[q, c]
+            out[r, c] = s / L[r, r]
+
+
+@njit
+def _inflated_nis(lam: float, Sh: np.ndarray, R: np.ndarray, r: np.ndarray, A: np.ndarray, L: np.ndarray,
+                  v: np.ndarray) -> float:  # pragma: no cover
+    """The innovation's squared Mahalanobis distance ``r' (lam Sh + R)^{-1} r``."""
+    p = r.shape[0]
+    for a in range(p):
+        for b in range(p):
+            A[a, b] = lam * Sh[a, b] + R[a, b]
+        v[a, 0] = r[a]
+    _spd_solve(A, v.copy(), L, v)
+    s = 0.0
+    for a in range(p):
+        s += r[a] * v[a, 0]
+    return s
+
+
+@njit
+def _inflation(Sh: np.ndarray, R: np.ndarray, r: np.ndarray) -> float:  # pragma: no cover
+    """The factor ``lam >= 1`` on the predicted covariance that makes the innovation ``r (p,)``
+    consistent: ``r' (lam Sh + R)^{-1} r = p`` (``Sh = H S H'``), found by bisection on ``log lam``;
+    1 when the innovation is consistent already, :data:`MAX_INFLATION` at most."""
+    p = r.shape[0]
+    A, L, v = np.empty((p, p)), np.empty((p, p)), np.empty((p, 1))
+    if _inflated_nis(1.0, Sh, R, r, A, L, v) <= p:
+        return 1.0
+    hi = math.log(MAX_INFLATION)
+    if _inflated_nis(MAX_INFLATION, Sh, R, r, A, L, v) >= p:
+        return MAX_INFLATION
+    lo = 0.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if _inflated_nis(math.exp(mid), Sh, R, r, A, L, v) > p:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(hi)
+
+
+@njit
+def _reseed_gaussian(m: np.ndarray, S: np.ndarray, H: np.ndarray, R: np.ndarray, r: np.ndarray,
+                     ma: np.ndarray, Sa: np.ndarray) -> None:  # pragma: no cover
+    """The inflated Kalman update of a lost cloud: ``lam`` from :func:`_inflation`, ``S_l = lam S``,
+    ``K = S_l H' (H S_l H' + R)^{-1}``, ``ma = m + K r``, ``Sa = S_l - K H S_l`` (symmetrised)."""
+    n, p = m.shape[0], r.shape[0]
+    HS = np.zeros((p, n))
+    for a in range(p):
+        for b in range(n):
+            s = 0.0
+            for q in range(n):
+                s += H[a, q] * S[q, b]
+            HS[a, b] = s
+    Sh = np.zeros((p, p))
+    for a in range(p):
+        for b in range(a + 1):
+            s = 0.0
+            for q in range(n):
+                s += HS[a, q] * H[b, q]
+            Sh[a, b] = Sh[b, a] = s
+    lam = _inflation(Sh, R, r)
+    A = np.empty((p, p))
+    for a in range(p):
+        for b in range(p):
+            A[a, b] = lam * Sh[a, b] + R[a, b]
+    HSl = np.empty((p, n))
+    for a in range(p):
+        for b in range(n):
+            HSl[a, b] = lam * HS[a, b]
+    Kt = np.empty((p, n))  # K' = A^{-1} H S_l
+    _spd_solve(A, HSl, np.empty((p, p)), Kt)
+    for a in range(n):
+        s = m[a]
+        for b in range(p):
+            s += Kt[b, a] * r[b]
+        ma[a] = s
+    for a in range(n):
+        for b in range(n):
+            s = lam * S[a, b]
+            for q in range(p):
+                s -= Kt[q, a] * HSl[q, b]
+            Sa[a, b] = s
+    for a in range(n):
+        for b in range(a):
+            Sa[a, b] = Sa[b, a] = 0.5 * (Sa[a, b] + Sa[b, a])
+
+
+# ---------------------------------------------------------------------------------- the kernel
+#: the particle propagations ``ParticleFilter(integrator=...)`` offers
+INTEGRATORS = ("rk4", "heun")
+
+
+@kernel_factory
+def heun_kernel(rows: ModelRows) -> Callable[..., None]:
+    """Heun's method (the explicit trapezoid, 2nd order) on one state, in place: ``k`` steps of
+    ``h`` seconds, ``k1 = f(x)``, ``k2 = f(x + h k1)``, ``x <- x + h/2 (k1 + k2)``.
+
+    ``heun(x (n,), u (m,), p, h, k, k1 (n,), k2 (n,), z (n,))``; ``k1``, ``k2``, ``z`` are scratch.
+    """
+    f = rows.f
+    n_const = rows.dims[0] if rows.dims is not None else 0
+
+    def heun(x, u, p, h, k, k1, k2, z):  # pragma: no cover - compiled or run as is
+        n = n_const if n_const else x.shape[0]  # a constant where the rows declare it: loops unroll
+        h2 = 0.5 * h
+        for _ in range(k):
+            f(x, u, p, k1)
+            for r in range(n):
+                z[r] = x[r] + h * k1[r]
+            f(z, u, p, k2)
+            for r in range(n):
+                x[r] = x[r] + h2 * (k1[r] + k2[r])
+
+    return jit_if(heun, rows.jit)
+
+
+@kernel_factory
+def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
+    """The particle filter's step for a batch of copies, on ``rows`` (compiled when they are).
+
+    Per active copy, the module docstring's list (see :class:`ParticleFilter` for each rule):
+    prediction with the process noise and the dead-particle test, the log-likelihoods, the
+    degenerate-correction rule (skip, or re-seed around the measurement), normalisation in log
+    space, the weighted moments and the ESS, then systematic resampling and the Liu-West kernel.
+
+    ``step(X, LW, W, U, Y, miss, active, P, gens, cfg, Lq, Qd, G, R, box, counts, streak, M, C, ESS,
+    buf) -> int``:
+
+    :param X: particles ``(N, P, n)``, updated in place.
+    :param LW: log-weights ``(N, P)``, shifted to a maximum of 0; :param W: weights ``(N, P)``.
+    :param U: actions ``(N, m)``. :param Y: measurements ``(N, p)`` (rows with ``miss`` unread).
+    :param miss, active: ``(N,)`` booleans: no measurement / step this copy.
+    :param P: parameter rows ``(Np, k)``, row ``min(i, Np - 1)`` for copy ``i``.
+    :param gens: the copies' ``numpy.random.Generator`` (a sequence of ``N``).
+    :param cfg: ``(h_sub, substeps, resample_threshold, min_log_likelihood, a, h, recover_after)``
+        (``h_sub`` the sub-step in s, ``a`` and ``h`` the Liu-West shrinkage and bandwidth).
+    :param Lq: lower factor ``(n, n)`` of the per-step process covariance ``Qd = dt^2 Sigma_w``;
+        :param Qd: that covariance ``(n, n)``.
+    :param G: ``(p, p)`` with ``G' G = R^{-1}``; :param R: measurement covariance ``(p, p)``.
+    :param box: ``(2, n)``: the escape box (a particle outside it, or non-finite, is dead).
+    :param counts: the filter's counters ``(N, C)``; :param streak: ``(N,)`` consecutive degenerate
+        corrections per copy. :param M, C, ESS: the estimate ``(N, n)``, ``(N, n, n)``, ``(N,)``.
+    :param buf: scratch ``(P, n)``.
+    :param integrator: the propagation, one of :data:`INTEGRATORS` (a factory option).
+    :returns: ``-1``, or the first copy whose particles all died (its state is then undefined).
+    """
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    use_heun = integrator == "heun"
+    rk4 = flow_kernel(rows)
+    heun = heun_kernel(rows)
+    hrow, jac = rows.h, rows.jac
+    n_const, p_const = (rows.dims[0], rows.dims[2]) if rows.dims is not None else (0, 0)
+
+    def step(X, LW, W, U, Y, miss, active, P, gens, cfg, Lq, Qd, G, R, box, counts, streak, M, C, ESS,
+             buf):  # pragma: no cover - compiled or run as is
+        N, Pn = X.shape[0], X.shape[1]
+        n = n_const if n_const else X.shape[2]  # constants where the rows declare them: loops unroll
+        p = p_const if p_const else Y.shape[1]
+        h_sub, k_sub, thr, min_ll = cfg[0], int(cfg[1]), cfg[2], cfg[3]
+        a_shrink, bw, patience = cfg[4], cfg[5], int(cfg[6])
+        lo, hi = box[0], box[1]
+        work = np.empty((5, n))
+        x, k1, k2, z = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        yv, res = np.empty(p), np.empty(p)
+        ll = np.empty(Pn)
+        live = np.empty(Pn, dtype=np.bool_)
+        idx = np.empty(Pn, dtype=np.int64)
+        L = np.empty((n, n))
+        m0, ma, S0, Sa = np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
+        Fx, Fu, Hm = np.empty((n, n)), np.empty((n, U.shape[1])), np.empty((p, n))
+        failed = -1
+        for i in range(N):
+            if not active[i]:
+                continue
+            g = gens[i]
+            prow = P[min(i, P.shape[0] - 1)]
+            Xi, lw, w, u = X[i], LW[i], W[i], U[i]
+            has_y = not miss[i]
+            # -- prediction, eq. (13): x_j^- = Phi_dt(x_j^+, u) + dt w_j (dead: non-finite or escaped),
+            #    and the update: log q_j = -1/2 |G (y - h(x_j^-))|^2 (-inf when dead or NaN)
+            n_dead = 0
+            ll_max = -math.inf
+            for j in range(Pn):
+                for r in range(n):
+                    x[r] = Xi[j, r]
+                if use_heun:
+                    heun(x, u, prow, h_sub, k_sub, k1, k2, z)
+                else:
+                    rk4(x, u, prow, h_sub, k_sub, x, work)
+                for r in range(n):
+                    z[r] = g.standard_normal()
+                ok = True
+                for r in range(n):
+                    s = x[r]
+                    for c in range(r + 1):
+                        s += Lq[r, c] * z[c]
+                    x[r] = s
+                    Xi[j, r] = s
+                    if not (math.isfinite(s) and lo[r] <= s <= hi[r]):
+                        ok = False
+                live[j] = ok
+                v = -math.inf
+                if not ok:
+                    n_dead += 1
+                elif has_y:
+                    hrow(x, prow, yv)
+                    for r in range(p):
+                        res[r] = Y[i, r] - yv[r]
+                    q = 0.0
+                    for r in range(p):
+                        s = 0.0
+                        for c in range(r + 1):
+                            s += G[r, c] * res[c]
+                        q += s * s
+                    v = -0.5 * q
+                    if not v == v:  # h gave NaN: no likelihood
+                        v = -math.inf
+                    if v > ll_max:
+                        ll_max = v
+                ll[j] = v
+            if n_dead == Pn:
+                if failed < 0:
+                    failed = i
+                continue
+            counts[i, _DEAD] += n_dead
+            corrected = False
+            recover = False
+            if has_y:
+                if ll_max >= min_ll and ll_max > -math.inf:
+                    streak[i] = 0
+                    for j in range(Pn):
+                        lw[j] = lw[j] + ll[j]
+                    corrected = True
+                else:  # every likelihood vanishes or is absurdly small: an outlier, or the track is lost
+                    streak[i] += 1
+                    if streak[i] >= patience:
+                        streak[i] = 0
+                        recover = True
+                    else:
+                        counts[i, _SKIPPED] += 1
+            if not corrected and n_dead:
+                for j in range(Pn):
+                    if not live[j]:
+                        lw[j] = -math.inf
+            changed = corrected or n_dead > 0
+            # -- normalisation in log space (a maximum of 0: the weights cannot all underflow)
+            if changed:
+                _normalise(lw, w)
+            if recover:
+                # re-seed around the measurement: the inflated Kalman update of the predicted cloud
+                # (prior weights, live particles) plus the per-step process covariance
+                _moments(Xi, w, m0, S0)
+                for r in range(n):
+                    for c in range(n):
+                        S0[r, c] += Qd[r, c]
+                jac(m0, u, prow, Fx, Fu, Hm)
+                hrow(m0, prow, yv)
+                for r in range(p):
+                    res[r] = Y[i, r] - yv[r]
+                _reseed_gaussian(m0, S0, Hm, R, res, ma, Sa)
+                if _finite_rows(ma, Sa):
+                    counts[i, _RECOVERIES] += 1
+                    _factor(Sa, L)
+                    for j in range(Pn):
+                        for r in range(n):
+                            z[r] = g.standard_normal()
+                        for r in range(n):
+                            s = ma[r]
+                            for c in range(r + 1):
+                                s += L[r, c] * z[c]
+                            Xi[j, r] = s
+                        lw[j] = 0.0
+                        w[j] = 1.0 / Pn
+                    ESS[i] = _moments(Xi, w, M[i], C[i])
+                    continue
+                counts[i, _SKIPPED] += 1  # no finite re-seed (h or its Jacobian not finite): skip
+            # -- estimation: weighted moments before resampling, and the ESS
+            ess = _moments(Xi, w, M[i], C[i])
+            ESS[i] = ess
+            # -- systematic resampling, then the Liu-West kernel (mean and covariance kept)
+            if changed and (n_dead > 0 or thr >= 1.0 or ess < thr * Pn):
+                counts[i, _RESAMPLES] += 1
+                systematic_resample(w, g.random(), idx)
+                for j in range(Pn):
+                    for r in range(n):
+                        buf[j, r] = Xi[idx[j], r]
+                if bw > 0.0:
+                    # the jitter's scale: bandwidth plus the weighted covariance's small-sample deficit
+                    kappa = (1.0 - 1.0 / Pn) * ess / (ess - 1.0) if ess > 1.0 else 1.0
+                    bwe = math.sqrt(bw * bw + max(kappa - 1.0, 0.0))
+                    _factor(C[i], L)
+                    mean = M[i]
+                    for j in range(Pn):
+                        for r in range(n):
+                            z[r] = g.standard_normal()
+                        for r in range(n):
+                            s = 0.0
+                            for c in range(r + 1):
+                                s += L[r, c] * z[c]
+                            Xi[j, r] = a_shrink * buf[j, r] + (1.0 - a_shrink) * mean[r] + bwe * s
+                else:
+                    for j in range(Pn):
+                        for r in range(n):
+                            Xi[j, r] = buf[j, r]
+                for j in range(Pn):
+                    lw[j] = 0.0
+                    w[j] = 1.0 / Pn
+        return failed
+
+    if rows.jit:
+        return jit_if(step, True)
+
+    def quiet(*args: Any) -> int:  # run as Python: overflow is detected and counted, not warned about
+        with np.errstate(all="ignore"):
+            return step(*args)
+
+    return quiet
+
+
+# ------------------------------------------------------------------------------------ the filter
 def _as_float(value: Any, name: str) -> float:
+    if isinstance(value, bool | np.bool_) or isinstance(value, str):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
     try:
         return float(value)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a real number, got {value!r}") from exc
 
 
-def psd_sqrt(cov: np.ndarray) -> np.ndarray:
-    """A factor ``G`` with ``G G' = cov`` for a symmetric PSD ``cov`` ``(n, n)``.
-
-    Cholesky when ``cov`` is positive definite, else the symmetric square root
-    from ``eigh`` with negative rounding eigenvalues set to 0 (a singular
-    ``cov``, e.g. a known component, is allowed).
-    """
-    try:
-        return np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        w, V = np.linalg.eigh(cov)
-        return V * np.sqrt(np.clip(w, 0.0, None))
-
-
-#: the particle propagations ``ParticleFilter(integrator=...)`` offers
-INTEGRATORS = ("heun", "rk4")
-
-
-def heun_columns(f2: Any, x0: Any, x1: Any, u0: Any, h: float, k: int) -> tuple[Any, Any]:
-    """Heun's method (explicit trapezoid, 2nd order) on columns with a column twin ``f2 = f_columns``.
-
-    ``k`` steps of ``h`` seconds: ``k1 = f(x)``, ``k2 = f(x + h k1)``, ``x <- x + h/2 (k1 + k2)``.
-    Elementwise operations only, so an entry does not depend on the shape it is computed in.
-    """
-    hh, h2 = np.array(h), np.array(0.5 * h)
-    for _ in range(k):
-        a0, a1 = f2(x0, x1, u0)
-        b0, b1 = f2(x0 + hh * a0, x1 + hh * a1, u0)
-        x0 = x0 + h2 * (a0 + b0)
-        x1 = x1 + h2 * (a1 + b1)
-    return x0, x1
-
-
-def heun_flow(model: SDCModel, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Heun's method over one sample interval (the model's ``dt`` in ``substeps`` steps) on ``x (..., n)``."""
-    k = model.substeps
-    h = model.dt / k
-    for _ in range(k):
-        k1 = model.f(x, u)
-        k2 = model.f(x + h * k1, u)
-        x = x + (0.5 * h) * (k1 + k2)
-    return x
-
-
-def pf_predict(model: SDCModel, particles: np.ndarray, u: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """Prediction step, paper eq. (13): ``x_i^- = Phi_dt(x_i^+, u) + dt w_i``.
-
-    :param model: the model (its vectorised RK4 :meth:`~SDCModel.flow`).
-    :param particles: ``x_i^+``, ``(N, n)``.
-    :param u: action ``(m,)`` held over the interval.
-    :param noise: the per-step increments ``dt w_i``, ``(N, n)``.
-    :returns: ``x_i^-``, ``(N, n)``.
-    """
-    return model.flow(particles, u) + noise
-
-
-def pf_log_likelihood(residual: np.ndarray, R_inv_factor: np.ndarray) -> np.ndarray:
-    """Update step: ``log p(y | x_i^-) = -1/2 r_i' R^{-1} r_i`` up to a constant.
-
-    :param residual: ``r_i = y - h(x_i^-)``, ``(N, p)``.
-    :param R_inv_factor: ``G`` with ``G' G = R^{-1}``, ``(p, p)``.
-    :returns: ``(N,)`` (NaN where a residual is NaN).
-    """
-    if residual.shape[1] == 1:
-        z = residual[:, 0] * R_inv_factor[0, 0]
-        return -0.5 * (z * z)
-    z = residual @ R_inv_factor.T
-    return -0.5 * np.einsum("ij,ij->i", z, z)
-
-
-def normalise_log_weights(log_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Normalisation step in log space: ``log_w - logsumexp(log_w)`` and its ``exp``.
-
-    :param log_w: unnormalised log-weights ``(N,)`` with a finite maximum.
-    :returns: normalised log-weights ``(N,)`` and weights ``(N,)`` summing to 1.
-    """
-    mx = log_w.max()
-    w = np.exp(log_w - mx)
-    total = w.sum()
-    w /= total
-    return log_w - (mx + np.log(total)), w
-
-
-def weighted_moments(particles: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Estimation step: weighted mean ``(n,)`` and covariance ``(n, n)`` of ``particles (N, n)``, ``w (N,)``."""
-    mean = w @ particles
-    d = particles - mean
-    return mean, (d.T * w) @ d
-
-
-def systematic_resample_indices(weights: np.ndarray, u0: float) -> np.ndarray:
-    """Systematic resampling: indices ``(N,)`` for normalised ``weights (N,)`` and one uniform ``u0`` in [0, 1).
-
-    Positions ``(u0 + i) / N``; index ``j`` is the first with ``positions[i] <
-    cumsum(weights)[j]``: one ``np.searchsorted``, the same indices as
-    ``filterpy.monte_carlo.systematic_resample`` given the same uniform.
-    """
-    N = weights.shape[0]
-    cumulative = np.cumsum(weights)
-    cumulative[-1] = 1.0  # guard against rounding: every position is < 1
-    positions = (u0 + np.arange(N)) / N
-    return np.searchsorted(cumulative, positions, side="right")
+def _as_int(value: Any, name: str, low: int) -> int:
+    bad = isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer | float | np.floating)
+    if not bad:
+        f = float(value)
+        bad = not (math.isfinite(f) and f == int(f) and f >= low)
+    if bad:
+        raise ValueError(f"{name} must be an integer in [{low}, inf), got {value!r}")
+    return int(value)
 
 
 class ParticleFilter(Estimator):
-    """Bootstrap particle filter (paper Sec. III-B), regularised, vectorised over particles.
+    """Bootstrap particle filter (paper Sec. III-B) with moment-preserving regularisation.
 
-    Propagation moves all particles at once over the sample interval with the
-    filter's ``integrator`` and adds the per-step increment ``dt w``, ``w ~ N(0,
-    process_cov)`` (the env's convention). Log-likelihoods are Gaussian in ``y -
-    h(x)``; weights live in log space, shifted to a maximum of 0 before they are
-    exponentiated (so they cannot all underflow) and then normalised. Systematic
-    resampling is one ``np.searchsorted`` with a uniform from the filter's own
-    :class:`numpy.random.Generator`, so the same seed gives the same estimate
-    bit for bit, and the global numpy RNG is never touched.
+    One filter or a batch of ``N`` independent ones, decided by the prior given
+    to :meth:`reset` (see :class:`~sdre_gym.estimators.base.Estimator`); each
+    copy carries ``P = n_particles`` particles. The step is :func:`pf_kernel`,
+    compiled for models with compiled row functions (both paper systems) and
+    run as Python for any other model (an :class:`~sdre_gym.models.ODEModel`:
+    the same arithmetic, slower).
 
-    **Propagation.** The paper only says that the PF "requires discretization
-    of the system dynamics". ``integrator="heun"`` (the default for models that
-    use the base class's RK4 ``flow``) takes Heun's method, the explicit
-    trapezoid: two evaluations of ``f`` per step instead of RK4's four. Over one
-    0.01 s interval it stays within ~1e-5 of the RK4 flow
-    (tests/test_estimators.py). That is two orders of magnitude below the
-    filter's own per-step process noise (``dt sqrt(0.1) = 3.2e-3`` with the
-    paper's tuning). Over 200 paired reproduction runs (``reproduce_paper.py
-    --runs 200``) the PF's MSE and MAE with Heun differ from RK4's by at most
-    1.3 standard errors, and in 600 pendulum runs (seeds 1000-1599) each lost
-    track in 2. Through the linear-feature product (see "Layout and speed") a Heun
-    update takes 40-41 us on the pendulum and 36 us on Van der Pol, against 71-75
-    and 57-58 us with RK4 (paper tuning, 500 particles). ``integrator="rk4"``
-    propagates with the model's ``flow``: the env's own RK4, or a model's own
-    discretisation (the default for models that override ``flow``).
+    **Propagation.** Each particle moves over the sample interval by the
+    filter's ``integrator`` plus the per-step increment ``dt w``, ``w ~ N(0,
+    process_cov)``: per-step covariance ``process_cov * dt**2``, the env's
+    convention. ``"heun"`` (the default) is Heun's method, the explicit
+    trapezoid (:func:`heun_kernel`, on the model's ``substeps``): two
+    evaluations of ``f`` per step instead of RK4's four. Over one 0.01 s
+    interval of the paper systems it stays within 3e-5 of the RK4 flow, far
+    below the per-step process noise (``dt sqrt(Sigma_w) = 1e-3``). ``"rk4"`` is
+    the model's own RK4 flow, the env's discretisation
+    (:func:`sdre_gym.kernels.flow_kernel`).
 
-    **Layout and speed.** The particles are kept as contiguous columns ``(n, N)``.
-    Where the model gives Heun's step in *linear-feature form* (``heun_features``,
-    ``heun_matrix``: both paper systems, see :class:`~sdre_gym.models.SDCModel`),
-    the particles are rows of a work array ``[x0, x1, y0, features, 1, z0, z1]``
-    and one matrix product ``P @ W`` gives the propagated particles with their
-    process noise, the next step's Heun predictor ``y0 = x0 + h x1`` and, where
-    the measurement is ``x0``, the scaled residuals ``s (y - x0)`` (so the
-    log-likelihood is ``-r^2``). ``P = B0 + u B1 + y B2`` is affine in the action
-    and the measurement, so a step sets a few of its entries. The features are
-    two ``sin`` for the pendulum and four products for Van der Pol. Other 2-state
-    models with a column twin (``f_columns``) run Heun's method on the columns;
-    the rest go through the model's ``flow`` on rows. Per step the filter draws
-    ``standard_normal((n, N))`` into a preallocated buffer and, when it resamples,
-    one uniform. The step is the one-copy case of :meth:`_step_batch`, the kernel
-    of :class:`~sdre_gym.estimators.batched.BatchedParticleFilter`: the same
-    floating-point operations, so a batched copy equals this filter bit for bit.
-    The common step (finite particles, an informative measurement) is settled
-    with one reduction over the log-weights; anything else takes the general
-    path, which handles each case separately. With 500 particles an update
-    takes about 40-43 us here on the pendulum and 35-37 us on Van der Pol
-    (``scripts/benchmark.py``). Timed inside the update loop, ~12 us are the 1000
-    normal draws and each of the ~20 other numpy calls costs about 1 us, twice
-    its cost when timed alone: the per-call cost, not the arithmetic, dominates.
+    **Weights** live in log space, shifted to a maximum of 0 before they are
+    exponentiated and normalised, so they cannot all underflow (a particle more
+    than ``e^300`` below the best gets weight 0). The estimate is the weighted
+    mean and covariance before resampling.
 
-    **Degenerate steps.** When every likelihood vanishes (all log-likelihoods
-    ``-inf``) or the best particle is absurdly unlikely (max log-likelihood
-    below ``min_log_likelihood``, default -500: a residual above ~31.6
-    measurement standard deviations for every particle, e.g. an outlier
-    ``y = 1e6``), the correction is skipped for that step: the weights stay
-    the prior ones, nothing is resampled, and
-    ``diagnostics["degenerate_steps"]`` counts it. The estimate never becomes
-    NaN. Particles whose propagation is non-finite get weight 0 (counted in
-    ``diagnostics["nonfinite_particles"]``) and are replaced at the next
-    resampling, which is then forced.
-
-    **diagnostics**: ``steps``, ``missing_measurements``,
-    ``degenerate_steps``, ``resampling_steps``, ``nonfinite_particles``, and
-    ``ess`` (effective sample size of the last step, not a counter).
+    **Resampling** is systematic: one pass over the cumulative weights with one
+    uniform from the copy's own :class:`numpy.random.Generator`, when the
+    effective sample size ``ESS = 1 / sum w^2`` falls below
+    ``resample_threshold * P`` (``1.0``: at every corrected step, the paper's
+    list) or a particle died.
 
     **Regularisation** (``regularization``, default 1). After each resampling
-    every particle is moved by ``h G z``, ``z ~ N(0, I)``, where ``G G'`` is the
-    weighted covariance just before resampling and ``h = regularization * (4 /
-    (N (n + 2)))^(1 / (n + 4))`` the optimal Gaussian-kernel bandwidth
-    (0.355 for 500 particles and 2 states): the regularised PF of Musso,
-    Oudjane and Le Gland (2001). Resampling duplicates particles; the jitter
-    restores the diversity that a small process noise cannot, and costs one
-    ``(n, N)`` normal draw per resampling step. ``regularization=0`` is the plain
-    bootstrap filter of the paper (``scripts/reproduce_paper.py`` uses it).
-    Measured in closed loop, SDRE control on the estimate, 500 particles,
-    Heun propagation, through ``reproduce_paper.py`` with ``--seed 1000``:
+    the particles are moved by the Liu-West kernel (Liu and West, 2001)::
 
-    - Paper tuning, pendulum, 1500 runs. Plain: 3 runs lose track (MSE of
-      theta > 0.01), median MSE 0.000515 (theta) and 0.00285 (theta').
-      Regularised: none lose track, median 0.000474 and 0.00258. Bandwidth
-      factors 0.25 and 0.5 lose none either.
-    - Paper tuning, Van der Pol, 1000 runs. Plain: 5 runs above 5x the median
-      MSE of x1; mean MSE 0.00181 (x1) and 0.0197 (x2). Regularised: none;
-      mean MSE 0.00129 and 0.0175.
-    - The matched noise (model noise, ``process_inflation=1``), pendulum, 300
-      runs. Plain: 119 lose track. With the tiny matched process noise the
-      per-step spread ``dt sqrt(Sigma_w) = 0.001`` cannot restore the diversity
-      that resampling removes, and the cloud collapses onto a few clusters that
-      drift off the unstable upright. Regularised: none lose track, median
-      MSE 0.000477.
+        x_j <- a x_j + (1 - a) mean + h' G z_j,   G G' = cov,   a = sqrt(1 - h^2),   z_j ~ N(0, I)
 
-    The defaults are therefore the model's own noise (``process_inflation=1``,
-    as for every other filter) with regularisation. Over 10 seeds of closed
-    loop (tests/test_estimators.py) the NEES after the first 2 s is 1.98
-    [1.47, 2.54] on the pendulum and 2.3 [0.85, 4.7] on Van der Pol: a
-    consistent filter (n = 2).
+    with ``mean``, ``cov`` the weighted moments just before resampling, the
+    bandwidth ``h = regularization * (4 / (P (n + 2)))^(1 / (n + 4))`` (the
+    optimal Gaussian-kernel bandwidth, :func:`kernel_bandwidth`: 0.355 for 500
+    particles and 2 states) and ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P)
+    ESS / (ESS - 1)``. Resampling duplicates particles; the jitter makes them
+    distinct again, which the small process noise of the paper systems cannot.
+    The shrinkage toward the mean keeps the cloud's mean and covariance
+    (``a^2 + h^2 = 1``), where a jitter alone widens the cloud by ``h^2 cov`` at
+    every resampling and biases the posterior. ``kappa`` undoes the small-sample
+    shrinkage of a weighted covariance (its expectation is ``(1 - 1/ESS)`` of the
+    posterior's, that of ``P`` equally weighted draws ``(1 - 1/P)``), which
+    would otherwise accumulate over resamplings. Against an exact grid filter
+    (tests/test_particle_filter.py) the default filter's seed-averaged mean and
+    variance match the exact posterior's. ``regularization=0`` is the paper's
+    plain bootstrap filter (no jitter, no correction).
 
-    **Measured with the paper's tuning** (tests/test_estimators.py: SDRE control
-    on the estimate, the paper's tuning and prior, 500 particles, the defaults
-    otherwise, 10 s, seeds 0-19; measurement-noise variance 0.01). MSE of the
-    measured state 0.00053 (pendulum) and 0.00035 (Van der Pol); after the
-    first 2 s, 0.00047 and 0.00012. Time-averaged NEES, mean over seeds
-    [range]: 0.20 [0.14, 0.28] and 0.24 [0.11, 0.52]. These are conservative
-    because the paper's tuning inflates both noise levels. Without
-    regularisation (Heun) they were 0.00068 and 0.0011 (full run), with NEES
-    up to 1.64 and 4.3: a few seeds impoverished and recovered. The filter
-    resamples on 2-3% of the steps. Resampling at every step
-    (``resample_threshold=1``, the paper's list; measured with RK4 and no
-    regularisation) gave the same accuracy (settled pendulum MSE 0.00048 over
-    260 seeds either way). It lost track in one of the 260 pendulum runs,
-    against none with 0.5, and costs ~8 us more per step.
+    **Dead particles.** A particle whose propagated state is non-finite or
+    leaves the *escape box* gets weight 0, is counted in ``dead_particles``,
+    and is replaced at the resampling that its death forces; the moments (and so
+    the regulariser's covariance) come from live particles only. The escape box
+    is the model's safe region scaled about the target by ``escape_factor``
+    (default 10): ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)``.
+    The env terminates an episode where the state leaves the safe region, so a
+    particle far outside it describes no state the filter can be asked about.
+    When every particle of a copy dies the filter raises
+    :class:`FloatingPointError` naming it (the prior or the noise is then far
+    outside the model's region; reset it).
 
-    :param model: the SDC model (its ``flow`` and ``h`` must accept ``(N, n)``).
-    :param n_particles: ``N``, an integer >= 2 (paper: 500).
-    :param process_cov: ``Sigma_w`` of the filter, covariance of the noise on
-        the derivative ``(n, n)``; per-step covariance ``process_cov * dt**2``.
-        Default ``process_inflation * model.process_cov``. Paper tuning ``0.1 I``.
+    **Lost track.** A correction is *degenerate* when no live particle has a
+    finite log-likelihood or the largest one is below ``min_log_likelihood``
+    (default -500: every residual beyond 31.6 measurement standard deviations,
+    an impossible measurement for every particle). An isolated degenerate
+    measurement (an outlier) is skipped: the step is a prediction only,
+    counted in ``skipped_corrections``. At the ``recover_after``-th consecutive
+    degenerate correction (default 3) the filter has lost track and re-seeds
+    around the measurement, counted in ``recoveries``: with the predicted
+    cloud's mean ``m`` and covariance ``S`` (plus the per-step process
+    covariance), ``H = dh/dx(m)`` and the innovation ``r = y - h(m)``, the
+    covariance is inflated by the smallest ``lam >= 1`` that makes ``r``
+    consistent (``r' (lam H S H' + R)^{-1} r = p``), and the particles are drawn
+    afresh from the Kalman update ``N(m + K r, (I - K H) lam S)``,
+    ``K = lam S H' (lam H S H' + R)^{-1}`` (``lam`` at most ``MAX_INFLATION``),
+    with uniform weights. The filter then goes on tracking from there. Where
+    ``h`` or its Jacobian give no finite re-seed, the correction is skipped and
+    counted instead.
+
+    **Random numbers.** Each copy owns a :class:`numpy.random.Generator`. At
+    :meth:`reset` a copy draws its ``P x n`` prior normals; per step it draws
+    ``P x n`` process normals (particle by particle), and, when it resamples, one
+    uniform and then, with regularisation, ``P x n`` jitter normals (a recovery
+    draws ``P x n`` normals instead). The same seed gives the same trajectory
+    bit for bit; a pickled or copied filter continues bit-identically; the
+    global numpy RNG is never touched. Seeds (``seed`` of the constructor, used
+    at the first reset, or of :meth:`reset`, which wins):
+
+    - one filter: an int, a :class:`numpy.random.SeedSequence` (``default_rng(seed)``) or a
+      :class:`numpy.random.Generator` (used as it is);
+    - a batch of ``N``: an int ``s`` gives copy ``i`` the generator of ``s + i``
+      (Gymnasium's vector-env convention: copy ``i`` equals a single filter seeded
+      ``s + i``, bit for bit); a SeedSequence gives copy ``i`` its ``i``-th
+      spawned child; a sequence of ``N`` seeds (or, with ``mask``, one per reset
+      copy) seeds each copy as a single filter. A single Generator cannot feed
+      several copies.
+    - ``None`` keeps the copies' current generators (the first reset, or one
+      that changes ``N``, seeds from the constructor's seed).
+
+    **diagnostics**: ``steps``, ``missing_measurements``, ``resamples``,
+    ``dead_particles`` (particles killed, summed over steps),
+    ``skipped_corrections``, ``recoveries``, and ``ess`` (the effective sample
+    size of the last step, not a counter).
+
+    :param model: the SDC model.
+    :param n_particles: ``P``, an integer ``>= 2`` (paper: 500).
+    :param process_cov: ``Sigma_w`` of the filter ``(n, n)`` (noise on the derivative; per-step
+        covariance ``process_cov * dt**2``), default ``process_inflation * model.process_cov``.
     :param meas_cov: measurement covariance ``R`` ``(p, p)``, default ``model.meas_cov``.
-    :param process_inflation: factor on the model's process noise when
-        ``process_cov`` is not given, in ``[1, inf)`` (default 1: the model's noise).
-    :param resample_threshold: resample when the effective sample size is
-        below ``resample_threshold * N`` (default 0.5, see "Measured"); ``1.0``
-        means every step (the paper's list), ``0.0`` never.
-    :param seed: seed of the filter's generator (int, SeedSequence, Generator or None).
-    :param integrator: ``"heun"``, ``"rk4"`` or ``None`` (see "Propagation"): ``None`` picks
-        ``"heun"`` for a model with the base class's RK4 ``flow``, else ``"rk4"`` (its own ``flow``).
-    :param regularization: bandwidth factor of the jitter after resampling, in ``[0, inf)``
-        (default 1: the optimal Gaussian-kernel bandwidth; 0: the plain bootstrap filter).
-    :param min_log_likelihood: degeneracy threshold on the largest
-        log-likelihood (``-1/2`` squared Mahalanobis distance), in ``[-inf, 0)``;
-        ``-inf`` skips a correction only when every likelihood vanishes.
-    :param nan_policy: see :class:`Estimator`.
+    :param resample_threshold: resample when ``ESS < resample_threshold * P``, in ``(0, 1]``.
+    :param seed: the generators' seed (see "Random numbers").
+    :param process_inflation: factor on ``model.process_cov`` when ``process_cov`` is not
+        given, in ``[1, inf)``.
+    :param regularization: bandwidth factor of the Liu-West kernel, in ``[0, 1 / h_opt)`` with
+        ``h_opt`` = :func:`kernel_bandwidth` (so that ``h < 1``); 0: the plain bootstrap filter.
+    :param min_log_likelihood: degeneracy threshold on the largest log-likelihood
+        (``-1/2`` the squared Mahalanobis distance), in ``[-inf, 0)``.
+    :param recover_after: consecutive degenerate corrections that trigger a re-seed, an integer
+        ``>= 1`` (1: re-seed at once).
+    :param escape_factor: scale of the escape box about the target, in ``[1, inf]``.
+    :param integrator: the propagation, ``"heun"`` or ``"rk4"`` (see "Propagation").
+    :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     """
 
     name = "pf"
     time_model = "discrete"
+    counters: ClassVar[tuple[str, ...]] = ("steps", "missing_measurements", "resamples", "dead_particles",
+                                           "skipped_corrections", "recoveries")
 
     def __init__(
         self,
@@ -295,557 +671,204 @@ class ParticleFilter(Estimator):
         process_cov: Any = None,
         meas_cov: Any = None,
         resample_threshold: float = 0.5,
-        seed: SeedLike = None,
+        seed: SeedLike | Sequence[Any] = None,
         *,
         process_inflation: float = 1.0,
-        min_log_likelihood: float = -500.0,
-        integrator: str | None = None,
         regularization: float = 1.0,
+        min_log_likelihood: float = -500.0,
+        recover_after: int = 3,
+        escape_factor: float = 10.0,
+        integrator: str = "heun",
         nan_policy: str = "skip",
     ) -> None:
-        if isinstance(n_particles, bool) or int(n_particles) != n_particles or n_particles < 2:
-            raise ValueError(f"n_particles must be an integer in [2, inf), got {n_particles!r}")
-        inflation = float(process_inflation)
-        if not (math.isfinite(inflation) and inflation >= 1.0):
-            raise ValueError(f"process_inflation must be in [1, inf), got {process_inflation!r}")
-        self.n_particles = int(n_particles)
+        P = _as_int(n_particles, "n_particles", 2)
         super().__init__(model, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
+        self.n_particles = P
+        inflation = _as_float(process_inflation, "process_inflation")
+        if not (math.isfinite(inflation) and inflation >= 1.0):
+            raise ValueError(f"process_inflation must be in [1, inf), got {process_inflation!r}")
         self.process_inflation = inflation
         self.process_cov = self._validated_noise(process_cov, inflation * model.process_cov, "process_cov", n,
                                                  definite=False)
         self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
         thr = _as_float(resample_threshold, "resample_threshold")
-        if not 0.0 <= thr <= 1.0:
-            raise ValueError(f"resample_threshold must be in [0, 1], got {resample_threshold!r}")
+        if not 0.0 < thr <= 1.0:
+            raise ValueError(f"resample_threshold must be in (0, 1], got {resample_threshold!r}")
         self.resample_threshold = thr
+        h_opt = kernel_bandwidth(P, n)
+        reg = _as_float(regularization, "regularization")
+        if not (0.0 <= reg < 1.0 / h_opt):
+            raise ValueError(f"regularization must be in [0, {1.0 / h_opt:.6g}) (bandwidth h = "
+                             f"regularization * {h_opt:.6g} below 1), got {regularization!r}")
+        self.regularization = reg
+        #: the Liu-West bandwidth ``h`` and shrinkage ``a = sqrt(1 - h^2)``
+        self.bandwidth = reg * h_opt
+        self.shrinkage = math.sqrt(1.0 - self.bandwidth**2)
         mll = _as_float(min_log_likelihood, "min_log_likelihood")
-        if not mll < 0.0:
+        if not mll < 0.0:  # NaN fails too
             raise ValueError(f"min_log_likelihood must be in [-inf, 0), got {min_log_likelihood!r}")
         self.min_log_likelihood = mll
-        reg = _as_float(regularization, "regularization")
-        if not (math.isfinite(reg) and reg >= 0.0):
-            raise ValueError(f"regularization must be in [0, inf), got {regularization!r}")
-        self.regularization = reg
-        # Gaussian-kernel bandwidth of the regularised PF (Musso, Oudjane & Le Gland 2001), times `reg`
-        self._bandwidth = reg * (4.0 / (self.n_particles * (n + 2))) ** (1.0 / (n + 4))
-        own_flow = type(model).flow is not SDCModel.flow
-        if integrator is None:
-            integrator = "rk4" if own_flow else "heun"
+        self.recover_after = _as_int(recover_after, "recover_after", 1)
+        esc = _as_float(escape_factor, "escape_factor")
+        if not esc >= 1.0:
+            raise ValueError(f"escape_factor must be in [1, inf], got {escape_factor!r}")
+        self.escape_factor = esc
         if integrator not in INTEGRATORS:
-            raise ValueError(f"integrator must be one of {INTEGRATORS} or None, got {integrator!r}")
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
         self.integrator = integrator
-        self._col_step = heun_columns if integrator == "heun" else SDCModel._rk4_columns
+        self.seed = seed
+        # constant kernel arguments
         k = model.substeps
-        self._k = k
-        self._hh, self._h2 = np.array(model.dt / k), np.array(0.5 * (model.dt / k))  # Heun's h, h/2 (0-d)
-        self._h_sub = model.dt / k
-        Qd = self.process_cov * self.dt**2
-        off_diag = Qd - np.diag(np.diag(Qd))
-        # diagonal noise: scale standard normals per state (cheaper than a matrix product)
-        noise_std = self.dt * np.sqrt(np.diag(self.process_cov))
-        self._noise_col = noise_std[:, None] if not off_diag.any() else None  # (n, 1)
-        # isotropic diagonal noise: one 0-d factor (a broadcast (n, 1) product costs twice as much)
-        iso = self._noise_col is not None and bool((noise_std == noise_std[0]).all())
-        self._noise_iso = np.array(noise_std[0]) if iso else None
-        self._noise_factor = psd_sqrt(Qd)
-        self._R_inv_factor = np.linalg.inv(np.linalg.cholesky(self.meas_cov))
-        # -1/2 R^-1 for a scalar measurement, 0-d (no per-call float conversion)
-        self._ll_scale = np.array(-0.5 * self._R_inv_factor[0, 0] ** 2) if p == 1 else None
-        self._rng = np.random.default_rng(seed)
-        P = self.n_particles
-        self._uniform_log_w = np.zeros(P)  # log-weights up to a constant: kept at a maximum of 0
-        self._uniform_w = np.full(P, 1.0 / P)
-        # the propagation on contiguous columns (2-state, 1-input models with a trusted column twin)
-        fcol = scalar_twin(model, "f_columns", "f")
-        self._fcol = fcol if (fcol is not None and n == 2 and self.n_action == 1 and not own_flow) else None
-        self._hcol = scalar_twin(model, "h_columns", "h") if p == 1 else None
-        # Heun's step as one matrix product where the model has its linear-feature form (both paper
-        # systems): work rows [x0, x1, features, 1, z0, z1] -> P @ rows = the new particles with their noise
-        feats = scalar_twin(model, "heun_features", "f", "f_columns")
-        mat = scalar_twin(model, "heun_matrix", "f", "f_columns")
-        self._lin = None
-        if feats is not None and mat is not None and self._fcol is not None and integrator == "heun":
-            self._init_linear(feats, mat, noise_std)
-        self._X2: np.ndarray | None = None  # particles as contiguous columns (n, N)
-        self._buf_a, self._buf_b, self._buf_t = np.empty((n, P)), np.empty((n, P)), np.empty((n, P))
-        self._log_w: np.ndarray | None = None
-        self._w: np.ndarray | None = None
+        self._cfg = np.array([self.dt / k, k, thr, mll, self.shrinkage, self.bandwidth, self.recover_after],
+                             dtype=np.float64)
+        self._Qd = np.ascontiguousarray(self.process_cov * self.dt**2)
+        self._Lq = np.zeros((n, n))
+        if not chol_psd(self._Qd, self._Lq):  # validated PSD: rounding only
+            self._Lq = np.diag(np.sqrt(np.clip(np.diag(self._Qd), 0.0, None)))
+        self._G = np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(self.meas_cov)))  # G' G = R^-1
+        self._R = np.ascontiguousarray(self.meas_cov)
+        xt = np.asarray(model.x_target, dtype=np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            low = xt - esc * (xt - np.asarray(model.state_low, dtype=np.float64))
+            high = xt + esc * (np.asarray(model.state_high, dtype=np.float64) - xt)
+        self._box = np.ascontiguousarray(np.stack([np.where(np.isnan(low), -np.inf, low),
+                                                   np.where(np.isnan(high), np.inf, high)]))
+        self._gens: list[np.random.Generator] | None = None
+        self._Xp: np.ndarray | None = None  # particles (N, P, n)
+        self._LW: np.ndarray | None = None  # log-weights (N, P), maximum 0
+        self._W: np.ndarray | None = None  # weights (N, P)
+        self._C: np.ndarray | None = None  # covariances (N, n, n)
+        self._ess: np.ndarray | None = None  # (N,)
+        self._streak: np.ndarray | None = None  # consecutive degenerate corrections (N,)
+        self._buf = np.empty((P, n))
 
-    def _init_linear(self, feats: Any, mat: Any, noise_std: np.ndarray) -> None:
-        """Set up Heun's step as one matrix product (the model's ``heun_features`` and ``heun_matrix``).
+    # ------------------------------------------------------------------ kernel
+    def _build_kernel(self) -> Any:
+        return pf_kernel(self.rows, self.integrator)
 
-        Work rows ``W``: ``[y0, x0, x1, features (nf), 1, z0, z1]`` with Heun's predictor ``y0 = x0 +
-        h x1`` (next to ``x0``: the model takes both as one block) and the standard normals ``z``.
-        Product rows ``P``: the next step's ``y0 = x0' + h x1'``, the new ``x0``, ``x1`` (``A0 + u A1``
-        and the noise factor), and, where the measurement is
-        ``x0`` itself (its column twin returns its first argument), the scaled residual ``s (y - x0')``
-        with ``s^2 = -ll_scale``, so that ``ll = -r^2``. One product then yields the propagated
-        particles with their noise, their next predictor row and their residuals.
-        """
-        model, P, k = self.model, self.n_particles, self._k
-        h = model.dt / k
-        nf = int(model.heun_n_features)
-        A0, A1 = (np.ascontiguousarray(a, dtype=np.float64) for a in mat(h))
-        cols = [1, 2, *range(3, 3 + nf), 3 + nf]  # the model's [x0, x1, features, 1] in the work rows
-        probe = np.zeros(1)
-        res = self._hcol is not None and self._hcol(probe, np.zeros(1)) is probe
-        self._res_s = math.sqrt(-float(self._ll_scale)) if res else None
-        n_rows = 6 + nf
-        # the product rows are affine in the action and the measurement: P = B0 + u B1 + y B2
-        B0, B1 = np.zeros((4 if res else 3, n_rows)), np.zeros((4 if res else 3, n_rows))
-        B2 = np.zeros_like(B0)
-        B0[1:3, cols], B1[1:3, cols] = A0, A1
-        B0[1:3, 4 + nf:] = np.diag(noise_std) if self._noise_col is not None else self._noise_factor
-        for B in (B0, B1):
-            B[0] = B[1] + h * B[2]
-            if res:
-                B[3] = -self._res_s * B[1]
-        if res:
-            B2[3, 3 + nf] = self._res_s
-        for B in (B0, B1, B2):
-            B += 0.0  # no negative zeros: an entry then equals its batched twin B1 u + B0 + B2 y exactly
-        self._B = (B0, B1, B2)
-        self._P1 = B0.copy()  # the single filter's product rows
-        self._lin = (feats, nf)
-        # the entries that depend on u or y, as Python floats (the batch's B1 u + B0 + B2 y entrywise)
-        self._P1_uy = [(int(i), int(j), float(B0[i, j]), float(B1[i, j]), float(B2[i, j]))
-                       for i, j in np.argwhere((B1 != 0.0) | (B2 != 0.0))]
-        self._W_a, self._W_b = np.empty((n_rows, P)), np.empty((n_rows, P))
-        self._W_a[3 + nf] = self._W_b[3 + nf] = 1.0
-        self._make_views()
-
-    def _make_views(self) -> None:
-        """The views the single filter's step writes through (rebuilt after a copy or unpickling,
-        which turn views into arrays of their own)."""
-        nf, m = self._lin[1], len(self._P1)
-        # per work array: its rows [y0, x0], x1, features, normals, and the other array's product rows
-        self._Wv_a, self._Wv_b = (
-            (W[0:2], W[2], W[3:3 + nf], W[4 + nf:], other[:m])
-            for W, other in ((self._W_a, self._W_b), (self._W_b, self._W_a))
-        )
-
-    def _batch_work(self, E: int, N: int) -> tuple[np.ndarray, np.ndarray]:
-        """The batch kernel's work rows ``(E, 6 + nf, N)`` (ones row set) and product rows: leading slices
-        of one pair of arrays kept for the largest batch seen (a fresh multi-megabyte array every step
-        costs its page faults; one pair bounds the memory whatever subsets of copies step)."""
-        bufs = self.__dict__.get("_batch_buffers")
-        if bufs is None or bufs[0].shape[0] < E or bufs[0].shape[2] != N:
-            nf = self._lin[1]
-            W = np.empty((E, 6 + nf, N))
-            W[:, 3 + nf] = 1.0
-            bufs = self._batch_buffers = (W, np.empty((E, len(self._P1), N)))
-        return bufs[0][:E], bufs[1][:E]
+    def _gen_arg(self) -> Any:
+        """The generators as the kernel takes them (a typed list for compiled kernels)."""
+        g = self.__dict__.get("_gen_cache")
+        if g is None:
+            g = TypedList(self._gens) if self.rows.jit else list(self._gens)
+            self.__dict__["_gen_cache"] = g
+        return g
 
     def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        for key in ("_Wv_a", "_Wv_b", "_batch_buffers"):
-            state.pop(key, None)
-        if self._lin is not None and self._X2 is not None:  # which work array the particles live in
-            base = self._X2.base
-            state["_X2_in"] = "a" if base is self._W_a else ("b" if base is self._W_b else None)
+        state = super().__getstate__()
+        state.pop("_gen_cache", None)  # rebuilt on demand, around the same Generator objects
         return state
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        where = state.pop("_X2_in", None)
-        self.__dict__.update(state)
-        if self._lin is not None:
-            self._make_views()
-            if where is not None:  # the particles as a view again, with their predictor row
-                self._X2 = (self._W_a if where == "a" else self._W_b)[1:3]
+    # ------------------------------------------------------------------ seeding
+    def _generator(self, seed: Any, copy: int | None) -> np.random.Generator:
+        """The generator for one copy: ``copy`` is its index in a batch (``None``: one filter)."""
+        if isinstance(seed, np.random.Generator):
+            if copy is not None and self.num_envs > 1:
+                raise ValueError("a single Generator cannot seed several copies; pass a sequence of N seeds")
+            return seed
+        if isinstance(seed, np.random.SeedSequence):
+            if copy is None:
+                return np.random.default_rng(seed)
+            child = np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, copy),
+                                           pool_size=seed.pool_size)
+            return np.random.default_rng(child)
+        if seed is None:
+            return np.random.default_rng()
+        if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer):
+            raise ValueError(f"seed must be None, an int, a SeedSequence, a Generator or a sequence of "
+                             f"those, got {seed!r}")
+        return np.random.default_rng(int(seed) + (copy or 0))
 
-    def _jitter_factor(self, cov: np.ndarray) -> np.ndarray:
-        """``h G`` with ``G G' = cov`` (the weighted covariance before resampling) and ``h`` the bandwidth."""
-        return self._bandwidth * psd_sqrt(cov)
+    def _seed_copies(self, idx: np.ndarray, seed: Any) -> None:
+        N = self.num_envs
+        copy_of = (lambda i: i) if self.batched else (lambda i: None)
+        if self._gens is None or len(self._gens) != N:
+            base = self.seed
+            if isinstance(base, list | tuple | np.ndarray):
+                if len(base) != N:
+                    raise ValueError(f"seed must be a sequence of {N} seeds for this batch, got {len(base)}")
+                self._gens = [self._generator(base[i], None) for i in range(N)]
+            else:
+                self._gens = [self._generator(base, copy_of(i)) for i in range(N)]
+            self.__dict__.pop("_gen_cache", None)
+        if seed is None:
+            return
+        if isinstance(seed, list | tuple | np.ndarray):
+            if len(seed) == N:
+                seeds = [seed[i] for i in idx.tolist()]
+            elif len(seed) == len(idx):
+                seeds = list(seed)
+            else:
+                raise ValueError(f"seed must be a sequence of {N} seeds (or one per reset copy), got {len(seed)}")
+            new = [self._generator(s, None) for s in seeds]
+        else:
+            new = [self._generator(seed, copy_of(i)) for i in idx.tolist()]
+        cache = self.__dict__.get("_gen_cache")
+        for i, g in zip(idx.tolist(), new, strict=True):
+            self._gens[i] = g
+            if cache is not None:
+                cache[i] = g
 
-    def _flow(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The noise-free propagation of particles ``x (..., n)`` over one sample interval."""
-        return heun_flow(self.model, x, u) if self.integrator == "heun" else self.model.flow(x, u)
+    # ------------------------------------------------------------------ reset and update
+    def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
+        N, P, n = self.num_envs, self.n_particles, self.n_state
+        if self._Xp is None or self._Xp.shape[0] != N:
+            self._Xp = np.zeros((N, P, n))
+            self._LW = np.zeros((N, P))
+            self._W = np.full((N, P), 1.0 / P)
+            self._C = np.zeros((N, n, n))
+            self._ess = np.full(N, float(P))
+            self._streak = np.zeros(N, dtype=np.int64)
+        self._seed_copies(idx, seed)
+        L = np.empty((n, n))
+        z = np.empty((P, n))
+        for j, i in enumerate(idx.tolist()):
+            _factor(np.ascontiguousarray(cov[j]), L)
+            self._gens[i].standard_normal(out=z)
+            _draw_affine(mean[j], L, z, self._Xp[i])
+            self._LW[i] = 0.0
+            self._W[i] = 1.0 / P
+            self._ess[i] = _moments(self._Xp[i], self._W[i], self._X[i], self._C[i])
+            self._streak[i] = 0
 
-    def _new_diagnostics(self) -> dict[str, Any]:
-        d = super()._new_diagnostics()
-        d.update(degenerate_steps=0, resampling_steps=0, nonfinite_particles=0, ess=float(self.n_particles))
-        return d
+    def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
+        failed = self._kernel()(
+            self._Xp, self._LW, self._W, U, Y, miss, active, self._params, self._gen_arg(), self._cfg,
+            self._Lq, self._Qd, self._G, self._R, self._box, self._counts, self._streak, self._X, self._C,
+            self._ess, self._buf,
+        )
+        if failed >= 0:
+            where = f"copy {failed}" if self.batched else f"step {int(self._counts[0, 0])}"
+            raise FloatingPointError(
+                f"ParticleFilter: every particle of {where} died (non-finite, or outside the escape box "
+                f"{self._box.tolist()}); the prior or the noise is far outside the model's region: reset it"
+            )
 
+    def _cov(self) -> np.ndarray:
+        if self._C is None:
+            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
+        return self._C
+
+    # ------------------------------------------------------------------ read-outs
     @property
     def particles(self) -> np.ndarray:
-        """The current particles ``(N, n)`` (a copy; after the last resampling)."""
-        if self._X2 is None:
-            raise RuntimeError("call reset(mean, cov) first")
-        return self._X2.T.copy()
+        """The particles ``(P, n)`` or ``(N, P, n)`` (a copy; after the last resampling)."""
+        if self._Xp is None:
+            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
+        return self._Xp.copy() if self.batched else self._Xp[0].copy()
 
     @property
     def weights(self) -> np.ndarray:
-        """The current normalised weights ``(N,)`` (a copy)."""
-        if self._w is None:
-            raise RuntimeError("call reset(mean, cov) first")
-        return self._w.copy()
+        """The normalised weights ``(P,)`` or ``(N, P)`` (a copy)."""
+        if self._W is None:
+            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
+        return self._W.copy() if self.batched else self._W[0].copy()
 
-    def _initial_particles(self, rng: np.random.Generator, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        """Particles ``(n, N)`` (contiguous) drawn from the prior ``N(mean, cov)`` with ``rng`` (the reset draw)."""
-        z = rng.standard_normal((self.n_particles, self.n_state))
-        return np.ascontiguousarray((mean + z @ psd_sqrt(cov).T).T)
-
-    def _reset(self, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        self._X2 = self._initial_particles(self._rng, mean, cov)
-        self._log_w, self._w = self._uniform_log_w, self._uniform_w
-        m, C, _ = self._moments(self._X2[None], self._w[None])
-        self._x, self._P = m[0], C[0]
-
-    def _update(self, u: np.ndarray, y: np.ndarray | None) -> None:
-        # one copy of _step_batch in 1-D arrays and Python scalars: the same floating-point operations
-        # (so the batched filter matches it bit for bit) with as few numpy calls as the common case
-        # allows (each costs ~1 us at 500 particles inside the loop, more than its arithmetic)
-        X = self._X2
-        r_scaled = None  # the scaled residuals, where the propagation's product makes them
-        if self._lin is not None:  # the particles are rows 1-2 of one of two work arrays
-            base = X.base
-            Win = base if (base is self._W_a or base is self._W_b) else None
-            if Win is None:  # fresh particles (reset, resampling): their predictor row explicitly
-                Win = self._W_a
-                np.copyto(Win[1:3], X)
-                np.multiply(Win[2], self._h_sub, out=Win[0])
-                np.add(Win[0], Win[1], out=Win[0])
-            yx, x1, feat, noise, out = self._Wv_a if Win is self._W_a else self._Wv_b
-            self._rng.standard_normal(out=noise)
-            u0 = u.item(0)
-            yv = y.item(0) if y is not None else 0.0
-            P1 = self._P1
-            for i, j, b0, b1, b2 in self._P1_uy:
-                P1[i, j] = b1 * u0 + b0 + b2 * yv
-            if self._k == 1:  # _heun_linear's one sub-step, inline
-                self._lin[0](yx, x1, u0, self._h_sub, feat)
-                rows = np.matmul(P1, Win, out=out)
-            else:
-                rows = self._heun_linear(Win, yx, x1, feat, u0, P1, out)
-            Xn = rows[1:3]
-            if self._res_s is not None:
-                r_scaled = rows[3]
-        else:
-            # draw into whichever of the two work buffers does not hold the particles (no allocation)
-            Z = self._rng.standard_normal(out=self._buf_b if X is self._buf_a else self._buf_a)
-            self._scale_noise(Z)
-            if self._fcol is None:
-                Xn = np.ascontiguousarray((self._flow(X.T, u) + Z.T).T)
-            elif self.integrator == "heun":
-                Xn = self._heun_into(X, u.item(0), Z, self._buf_t, Z)
-            else:
-                x0, x1 = self._col_step(self._fcol, X[0], X[1], u.item(0), self.model.dt / self._k, self._k)
-                np.add(x0, Z[0], out=Z[0])
-                np.add(x1, Z[1], out=Z[1])
-                Xn = Z
-        # the common case: finite particles (one cheap test) and an informative measurement; anything
-        # else takes the general path
-        if not math.isfinite(Xn.sum()):
-            return self._update_general(Xn, y, r_scaled)
-        log_w, w = self._log_w, self._w
-        if y is not None:
-            if r_scaled is not None:
-                candidate = log_w - r_scaled * r_scaled
-            elif self._hcol is not None:
-                r = y.item(0) - self._hcol(Xn[0], Xn[1])
-                candidate = log_w + (r * r) * self._ll_scale
-            else:
-                candidate = log_w + self._log_likelihood(Xn[None], y[None])[0]
-            c_max = candidate.max()
-            # log_w <= 0, so c_max >= the threshold implies max(ll) >= it (NaN fails: general path)
-            if not c_max >= self.min_log_likelihood:
-                return self._update_general(Xn, y, r_scaled)
-            log_w = candidate - c_max  # shifted to a maximum of 0: nothing can underflow to all-zero
-            w = np.exp(log_w)
-            w /= w.sum()
-        self._commit(Xn, log_w, w, Xn @ w, log_w is not self._log_w, 0)
-
-    def _commit(self, X: np.ndarray, log_w: np.ndarray, w: np.ndarray, mean: np.ndarray, changed: bool,
-                n_bad: int) -> None:
-        """Estimation from the weighted particles (before resampling), then resampling if due."""
-        d = X - mean[:, None]
-        self._x, self._P = mean, (d * w) @ d.T
-        N = self.n_particles
-        ess_f = 1.0 / float(w @ w)
-        diag = self.diagnostics
-        diag["ess"] = ess_f
-        if changed and (n_bad or self.resample_threshold >= 1.0 or ess_f < self.resample_threshold * N):
-            X = X[:, systematic_resample_indices(w, self._rng.random())]
-            if self._bandwidth:
-                X += self._jitter_factor(self._P) @ self._rng.standard_normal((self.n_state, N))
-            log_w, w = self._uniform_log_w, self._uniform_w
-            diag["resampling_steps"] += 1
-        self._X2, self._log_w, self._w = X, log_w, w
-
-    def _update_general(self, X: np.ndarray, y: np.ndarray | None, r_scaled: np.ndarray | None = None) -> None:
-        """The weighting of the propagated particles ``X (n, N)`` with every case handled: non-finite
-        particles (weight 0), NaN likelihoods, degenerate measurements (the correction skipped).
-        ``r_scaled``: the scaled residuals from the propagation's product (``ll = -r^2``), if it made them."""
-        diag = self.diagnostics
-        N = self.n_particles
-        prior_log_w = log_w = self._log_w
-        bad = None
-        n_bad = 0
-        if not math.isfinite(X.sum()):  # cheap test; find the culprits only when needed
-            bad = ~np.isfinite(X).all(axis=0)
-            n_bad = int(bad.sum())
-            if n_bad == N:
-                raise FloatingPointError("ParticleFilter: every particle became non-finite in the prediction")
-            if n_bad:
-                diag["nonfinite_particles"] += n_bad
-                X[:, bad] = 0.0
-                log_w = log_w.copy()
-                log_w[bad] = -np.inf
-            else:  # the sum overflowed, no particle is bad
-                bad = None
-        mx = None
-        if y is not None:
-            if r_scaled is not None:
-                ll = -(r_scaled * r_scaled)
-            elif self._hcol is not None:
-                r = y.item(0) - self._hcol(X[0], X[1])
-                ll = (r * r) * self._ll_scale
-            else:
-                ll = self._log_likelihood(X[None], y[None])[0]
-            if bad is not None:
-                ll[bad] = -np.inf
-            ll_max = ll.max()
-            if math.isnan(ll_max):
-                ll[np.isnan(ll)] = -np.inf
-                ll_max = ll.max()
-            candidate = log_w + ll
-            c_max = candidate.max()
-            # every likelihood vanishes, or the best particle is absurdly unlikely: skip the correction
-            if ll_max >= self.min_log_likelihood and c_max > -np.inf:
-                log_w, mx = candidate, c_max
-            else:
-                diag["degenerate_steps"] += 1
-        if log_w is prior_log_w:  # no correction and no dead particle: the weights are unchanged
-            w = self._w
-        else:  # log-weights shifted to a maximum of 0 (nothing can underflow to all-zero), then normalised
-            log_w = log_w - (log_w.max() if mx is None else mx)
-            w = np.exp(log_w)
-            w /= w.sum()
-        self._commit(X, log_w, w, X @ w, log_w is not prior_log_w, n_bad)
-
-    def _heun_linear(self, W: np.ndarray, yx: np.ndarray, x1: np.ndarray, feat: np.ndarray, u0: Any,
-                     P: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """Heun's step plus noise through the model's linear-feature form (see :meth:`_init_linear`).
-
-        :param W: work rows ``(..., 6 + nf, N)`` with the particles, their predictor ``y0``, the ones and
-            the standard normals filled in (``yx``: the view of rows 0-1, ``[y0, x0]``; ``x1``: row 2);
-            the features go into ``feat`` (the view of rows ``3 .. 3 + nf``).
-        :param u0: the action: a float (one filter) or ``(E,)`` (the copies of a batch).
-        :param P: the product rows ``(..., 3 or 4, 6 + nf)``.
-        :param out: ``(..., 3 or 4, N)``, not overlapping ``W``: ``P @ W``.
-        """
-        feats, nf = self._lin[0], self._lin[1]
-        h = self._h_sub
-        for _ in range(self._k - 1):  # the sub-steps before the last: no noise yet
-            feats(yx, x1, u0, h, feat)
-            W[..., :3, :] = np.matmul(np.ascontiguousarray(P[..., :3, :4 + nf]), W[..., :4 + nf, :])
-        feats(yx, x1, u0, h, feat)
-        return np.matmul(P, W, out=out)
-
-    def _heun_into(self, X: np.ndarray, u0: Any, Z: np.ndarray, T: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out = Heun(X) + Z`` on columns ``X (..., 2, N)`` (``T``: scratch of that shape; ``out`` may be
-        ``Z`` or ``X``). The operations of :func:`heun_columns` followed by ``+ Z``, with the last
-        sub-step's update done on both rows at once: the same values, bit for bit."""
-        f2, hh, h2 = self._fcol, self._hh, self._h2
-        x0, x1 = X[..., 0, :], X[..., 1, :]
-        for _ in range(self._k - 1):
-            a0, a1 = f2(x0, x1, u0)
-            b0, b1 = f2(x0 + hh * a0, x1 + hh * a1, u0)
-            x0 = x0 + h2 * (a0 + b0)
-            x1 = x1 + h2 * (a1 + b1)
-        a0, a1 = f2(x0, x1, u0)
-        b0, b1 = f2(x0 + hh * a0, x1 + hh * a1, u0)
-        np.add(a0, b0, out=T[..., 0, :])
-        np.add(a1, b1, out=T[..., 1, :])
-        T *= h2
-        if self._k == 1:
-            T += X
-        else:
-            T[..., 0, :] += x0
-            T[..., 1, :] += x1
-        return np.add(T, Z, out=out)
-
-    # ------------------------------------------------------------ the batch kernel
-    def _scale_noise(self, Z: np.ndarray) -> None:
-        """Standard normals ``Z (..., n, N)`` -> per-step process increments ``dt w``, in place."""
-        if self._noise_iso is not None:
-            Z *= self._noise_iso
-        elif self._noise_col is not None:
-            Z *= self._noise_col
-        elif Z.shape[-2] == 2:
-            F = self._noise_factor
-            z0, z1 = Z[..., 0, :].copy(), Z[..., 1, :].copy()
-            Z[..., 0, :] = F[0, 0] * z0 + F[0, 1] * z1
-            Z[..., 1, :] = F[1, 0] * z0 + F[1, 1] * z1
-        else:
-            Z[:] = np.einsum("ij,...jk->...ik", self._noise_factor, Z)
-
-    def _log_likelihood(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Update step: ``log p(y | x_i^-) = -1/2 |y - h(x_i^-)|^2_{R^-1}`` for particles ``X (E, n, N)``,
-        measurements ``y (E, p)``; ``(E, N)`` (NaN where a residual is NaN)."""
-        if self._hcol is not None:
-            r = y[:, :1] - self._hcol(X[:, 0], X[:, 1])
-            return (r * r) * self._ll_scale
-        r = y[:, None, :] - np.asarray(self.model.h(X.transpose(0, 2, 1)))
-        if r.shape[2] == 1:
-            z = r[:, :, 0] * self._R_inv_factor[0, 0]
-            return -0.5 * (z * z)
-        zz = r @ self._R_inv_factor.T
-        return -0.5 * np.einsum("eij,eij->ei", zz, zz)
-
-    def _moments(self, X: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Estimation step over copies: weighted means ``(E, n)``, covariances ``(E, n, n)`` and ESS ``(E,)``.
-
-        One stacked matrix product per quantity (numpy calls BLAS per copy with the
-        same shapes, so a copy's result does not depend on how many are stacked).
-        """
-        wc = w[:, :, None]
-        mean = (X @ wc)[:, :, 0]
-        d = X - mean[:, :, None]
-        cov = (d * w[:, None, :]) @ d.transpose(0, 2, 1)
-        ess = 1.0 / (w[:, None, :] @ wc)[:, 0, 0]
-        return mean, cov, ess
-
-    def _step_batch(
-        self,
-        X: np.ndarray,
-        log_w: np.ndarray,
-        w: np.ndarray,
-        u: np.ndarray,
-        y: np.ndarray,
-        has_y: np.ndarray,
-        Z: np.ndarray,
-        resample_draws: Any,
-        Y0: np.ndarray | None = None,
-        y0_ok: np.ndarray | None = None,
-    ) -> dict[str, np.ndarray]:
-        """One filter step for ``E`` independent copies, in place: paper eqs. (12)-(13).
-
-        :param X: particles ``(E, n, N)``, updated in place (prediction, then resampling).
-        :param log_w: log-weights ``(E, N)`` up to a per-copy constant (maximum 0), updated in place.
-        :param w: weights ``(E, N)``, updated in place.
-        :param u: actions ``(E, m)``. :param y: measurements ``(E, p)`` (rows without one: ignored).
-        :param has_y: ``(E,)``: the copy has a measurement this step.
-        :param Z: standard normals ``(E, n, N)`` for the process noise (scaled in place).
-        :param resample_draws: ``resample_draws(rows) -> (u0, J)`` for the copies ``rows`` that resample: ``u0
-            (len(rows),)`` uniforms in [0, 1) for the systematic resampling and, with
-            ``regularization > 0``, ``J (len(rows), n, N)`` standard normals for the jitter (else
-            ``None``); per copy drawn after the noise, uniform first (the single filter's stream order).
-        :param Y0, y0_ok: with the linear-feature propagation, each copy's predictor row ``x0 + h x1``
-            ``(E, N)`` as the previous product left it and whether it is current (``(E,)``; ``False``
-            after a reset or a resampling); updated in place. ``None``: computed from ``X``.
-        :returns: per-copy ``mean (E, n)``, ``cov (E, n, n)``, ``ess (E,)`` and the counter
-            increments ``degenerate_steps``, ``resampling_steps``, ``nonfinite_particles`` ``(E,)``.
-        :raises FloatingPointError: when every particle of a copy became non-finite.
-        """
-        E, n, N = X.shape
-        r_scaled = None  # scaled residuals s (y - x0) from the propagation's product, where it makes them
-        # prediction, eq. (13): x_i^- = Phi_dt(x_i^+, u) + dt w_i
-        if self._lin is not None:
-            nf = self._lin[1]
-            h = self._h_sub
-            W, out = self._batch_work(E, N)
-            W[:, 1:3] = X
-            if Y0 is not None and y0_ok is not None and y0_ok.all():
-                W[:, 0] = Y0
-            else:  # fresh particles: the predictor row explicitly (the single filter's operations)
-                explicit = X[:, 1] * h + X[:, 0]
-                W[:, 0] = explicit if Y0 is None or y0_ok is None else np.where(y0_ok[:, None], Y0, explicit)
-            W[:, 4 + nf:] = Z
-            u0 = np.ascontiguousarray(u[:, 0])
-            yv = np.where(has_y, y[:, 0], 0.0)
-            B0, B1, B2 = self._B
-            Pb = B1 * u0[:, None, None] + B0 + B2 * yv[:, None, None]  # the single filter's operations
-            self._heun_linear(W, W[:, 0:2], W[:, 2], W[:, 3:3 + nf], u0, Pb, out)
-            X[:] = out[:, 1:3]
-            if Y0 is not None and y0_ok is not None:
-                Y0[:] = out[:, 0]
-                y0_ok[:] = True
-            if self._res_s is not None:
-                r_scaled = out[:, 3]
-        elif self._fcol is not None:
-            self._scale_noise(Z)
-            model = self.model
-            k = model.substeps
-            x0, x1 = self._col_step(self._fcol, X[:, 0], X[:, 1], u[:, 0, None], model.dt / k, k)
-            np.add(x0, Z[:, 0], out=X[:, 0])
-            np.add(x1, Z[:, 1], out=X[:, 1])
-        else:
-            self._scale_noise(Z)
-            flowed = self._flow(X.transpose(0, 2, 1), u[:, None, :]) + Z.transpose(0, 2, 1)
-            X[:] = flowed.transpose(0, 2, 1)
-        changed = np.zeros(E, dtype=bool)
-        n_bad = np.zeros(E, dtype=np.int64)
-        bad = None
-        if not math.isfinite(X.sum()):  # cheap test; find the culprits only when needed
-            bad = ~np.isfinite(X).all(axis=1)
-            n_bad = bad.sum(axis=1)
-            if (n_bad == N).any():
-                raise FloatingPointError(
-                    f"ParticleFilter: every particle became non-finite in the prediction "
-                    f"(copies {np.flatnonzero(n_bad == N).tolist()[:10]})"
-                )
-            if n_bad.any():
-                X.transpose(0, 2, 1)[bad] = 0.0
-                log_w[bad] = -np.inf
-                changed = n_bad > 0
-            else:  # the sum overflowed, no particle is bad
-                bad = None
-        # update: log q_i = -1/2 |y - h(x_i^-)|^2_{R^-1}
-        degenerate = np.zeros(E, dtype=bool)
-        corrected = np.zeros(E, dtype=bool)
-        if has_y.any():
-            ll = -(r_scaled * r_scaled) if r_scaled is not None else self._log_likelihood(X, y)
-            if bad is not None:
-                ll[bad] = -np.inf
-            ll_max = ll.max(axis=1)
-            if math.isnan(ll_max.sum()):
-                ll[np.isnan(ll)] = -np.inf
-                ll_max = ll.max(axis=1)
-            candidate = log_w + ll
-            # every likelihood vanishes, or the best particle is absurdly unlikely: skip the correction
-            corrected = has_y & (ll_max >= self.min_log_likelihood) & (candidate.max(axis=1) > -np.inf)
-            degenerate = has_y & ~corrected
-            if corrected.all():
-                log_w[:] = candidate
-            elif corrected.any():
-                log_w[corrected] = candidate[corrected]
-            changed = changed | corrected
-        # normalisation in log space, for the copies whose weights changed: log-weights shifted to a
-        # maximum of 0 (nothing can underflow to all-zero), weights normalised
-        if changed.any():
-            rows = slice(None) if changed.all() else changed
-            lw = log_w[rows]
-            lw = lw - lw.max(axis=1, keepdims=True)
-            wn = np.exp(lw)
-            wn /= wn.sum(axis=1, keepdims=True)
-            log_w[rows] = lw
-            w[rows] = wn
-        # estimation: weighted moments before resampling
-        mean, cov, ess = self._moments(X, w)
-        # systematic resampling
-        thr = self.resample_threshold
-        if thr >= 1.0:
-            resample = changed
-        else:
-            resample = changed & ((n_bad > 0) | (ess < thr * N))
-        if resample.any():
-            rows_idx = np.flatnonzero(resample)
-            u0s, jitter = resample_draws(rows_idx)
-            for j, (r, u0) in enumerate(zip(rows_idx.tolist(), u0s.tolist(), strict=True)):
-                take = systematic_resample_indices(w[r], u0)
-                X[r] = X[r][:, take]
-                if jitter is not None:
-                    X[r] += self._jitter_factor(cov[r]) @ jitter[j]
-            log_w[rows_idx] = self._uniform_log_w
-            w[rows_idx] = self._uniform_w
-            if y0_ok is not None:
-                y0_ok[rows_idx] = False
-        return {
-            "mean": mean, "cov": cov, "ess": ess,
-            "degenerate_steps": degenerate.astype(np.int64), "resampling_steps": resample.astype(np.int64),
-            "nonfinite_particles": n_bad,
-        }
+    @property
+    def diagnostics(self) -> dict[str, Any]:
+        """The counters (see the class docstring) and ``ess``, the last step's effective sample size."""
+        d = super().diagnostics
+        if self._ess is not None:
+            d["ess"] = self._ess.copy() if self.batched else float(self._ess[0])
+        return d
