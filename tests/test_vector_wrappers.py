@@ -10,10 +10,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+
 import sdre_gym  # noqa: F401  (registers the envs)
 from agents import SDREAgent
-from sdre_gym.estimators import paper_tuning
-from sdre_gym.estimators import SDREKalmanFilter
+from sdre_gym.estimators import SDREKalmanFilter, paper_tuning
 from sdre_gym.vector_wrappers import EstimatedVectorObservation
 from sdre_gym.wrappers import EstimatedObservation
 
