@@ -263,3 +263,26 @@ def test_a_subclass_that_redefines_a_numpy_method_runs_on_it():
     s.rows().sdc(x, s.rows().params, A, np.empty((2, 1)), np.empty((1, 2)))
     assert A[1, 0] == pytest.approx(2.0 * m.A(x)[1, 0])
     np.testing.assert_allclose(s.flow(x, np.zeros(1)), m.flow(x, np.zeros(1)), rtol=1e-15)
+
+
+def test_angle_residuals_wrap_and_means_are_circular():
+    m = ODEModel(lambda x, u: np.array([x[1], -np.sin(x[0]) + u[0]]), lambda x: x[:1], n_state=2, n_action=1,
+                 n_obs=1, angle_states=(0,), angle_outputs=[0])
+    assert m.angle_states == (0,) and m.angle_outputs == (0,)
+    np.testing.assert_allclose(m.residual_y(np.array([3.1]), np.array([-3.1])), [6.2 - 2 * np.pi])
+    np.testing.assert_allclose(m.residual_x(np.array([-3.0, 1.0]), np.array([3.0, 0.5])), [2 * np.pi - 6.0, 0.5])
+    assert m.residual_y(np.array([np.pi]), np.array([-np.pi]))[0] == pytest.approx(0.0)
+    assert m.residual_y(np.array([0.0]), np.array([np.pi]))[0] == pytest.approx(np.pi)  # (-pi, pi]: +pi
+    mean = m.mean_x(np.array([[3.1, 0.0], [-3.1, 1.0]]), np.array([0.5, 0.5]))
+    np.testing.assert_allclose(mean, [np.pi, 0.5], atol=1e-12)
+    plain = PendulumModel()
+    np.testing.assert_array_equal(plain.residual_y(np.array([3.1]), np.array([-3.1])), [6.2])
+    with pytest.raises(ValueError, match="angle_states"):
+        ODEModel(lambda x, u: x * 0.0, lambda x: x[:1], n_state=2, n_action=1, n_obs=1, angle_states=(2,))
+
+
+def test_a_nan_drift_at_the_target_is_an_error():
+    with pytest.raises(ValueError, match="finite"):
+        ODEModel(lambda x, u: np.array([np.nan, 0.0]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
+    with pytest.raises(ValueError, match="finite"):
+        ODEModel(lambda x, u: np.zeros(2), lambda x: np.array([np.nan]), n_state=2, n_action=1, n_obs=1)

@@ -29,7 +29,7 @@ import numpy as np
 from sdre_gym._validation import as_finite_array, check_covariance, check_positive
 from sdre_gym.kernels import ModelRows, model_params, rows_kernels
 
-__all__ = ["SDCModel"]
+__all__ = ["SDCModel", "wrap_angles"]
 
 
 class SDCModel:
@@ -228,6 +228,44 @@ class SDCModel:
         state.pop("_jit_rows_obj", None)
         return state
 
+    # ------------------------------------------------------------ residuals and means
+    #: indices of state components that are angles (wrapped to (-pi, pi] in residuals, averaged
+    #: on the circle); set with ``angle_states=`` on user models
+    angle_states: tuple[int, ...] = ()
+    #: indices of measured components that are angles (wrapped in innovations)
+    angle_outputs: tuple[int, ...] = ()
+    #: model time convention: ``"continuous"`` (an ODE integrated by RK4) or ``"discrete"`` (a map)
+    time_model: str = "continuous"
+
+    def _set_angles(self, angle_states: Any, angle_outputs: Any) -> None:
+        """Validate and store the ``angle_states`` / ``angle_outputs`` shortcuts."""
+        for name, value, size in (("angle_states", angle_states, self.n_state),
+                                  ("angle_outputs", angle_outputs, self.n_obs)):
+            idx = tuple(int(i) for i in np.atleast_1d(np.asarray(value, dtype=np.int64))) if len(value) else ()
+            if any(i < 0 or i >= size for i in idx) or len(set(idx)) != len(idx):
+                raise ValueError(f"{name} must be distinct indices in [0, {size}), got {value!r}")
+            setattr(self, name, idx)
+
+    def residual_y(self, y: np.ndarray, y_hat: np.ndarray) -> np.ndarray:
+        """Measurement residual ``y - y_hat`` (``(..., p)``), angle outputs wrapped to ``(-pi, pi]``."""
+        r = np.asarray(y, dtype=np.float64) - np.asarray(y_hat, dtype=np.float64)
+        return wrap_angles(r, self.angle_outputs)
+
+    def residual_x(self, x: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
+        """State residual ``x - x_ref`` (``(..., n)``), angle states wrapped to ``(-pi, pi]``."""
+        r = np.asarray(x, dtype=np.float64) - np.asarray(x_ref, dtype=np.float64)
+        return wrap_angles(r, self.angle_states)
+
+    def mean_x(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """Weighted mean of states ``points (K, n)`` with ``weights (K,)`` (summing to 1): the plain
+        mean, and for angle states the circular mean ``atan2(sum w sin, sum w cos)``."""
+        points = np.asarray(points, dtype=np.float64)
+        weights = np.asarray(weights, dtype=np.float64)
+        out = weights @ points
+        for i in self.angle_states:
+            out[i] = np.arctan2(weights @ np.sin(points[:, i]), weights @ np.cos(points[:, i]))
+        return out
+
     # ------------------------------------------------------------ derived tools
     def error(self, x: np.ndarray) -> np.ndarray:
         """State error ``x - x*`` (``(..., n)``)."""
@@ -298,6 +336,17 @@ def _overrides_numpy_methods(cls: type) -> bool:
         if any(name in vars(klass) for name in _NUMPY_METHODS):
             return True
     return False
+
+
+def wrap_angles(r: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
+    """``r`` with the components ``indices`` (last axis) wrapped to ``(-pi, pi]``."""
+    if not indices:
+        return r
+    r = np.array(r, dtype=np.float64)
+    idx = list(indices)
+    w = np.mod(r[..., idx] + np.pi, 2.0 * np.pi) - np.pi
+    r[..., idx] = np.where(w == -np.pi, np.pi, w)
+    return r
 
 
 def _python_rows(model: SDCModel) -> ModelRows:

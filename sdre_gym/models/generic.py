@@ -108,6 +108,9 @@ class ODEModel(SDCModel):
     :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see
         :func:`numerical_jacobian`).
     :param vectorized: ``f`` and ``h`` accept batches ``(..., n)``.
+    :param angle_states: indices of state components that are angles: every filter wraps their
+        residuals to ``(-pi, pi]`` and averages them on the circle.
+    :param angle_outputs: indices of measured components that are angles (innovations wrapped).
     :param kwargs: the :class:`SDCModel` parameters (``dt``, ``process_cov``,
         ``meas_cov``, ``Q``, ``R``, bounds); each has a neutral default.
     :raises ValueError: when ``f(x*, 0)`` is not zero (no SDC form around x*).
@@ -139,6 +142,8 @@ class ODEModel(SDCModel):
         action_high: Any = np.inf,
         substeps: int = 1,
         state_names: tuple[str, ...] | None = None,
+        angle_states: Any = (),
+        angle_outputs: Any = (),
     ) -> None:
         for name, val in (("n_state", n_state), ("n_action", n_action), ("n_obs", n_obs)):
             if int(val) != val or val < 1:
@@ -187,7 +192,10 @@ class ODEModel(SDCModel):
         h0 = np.asarray(h(self.x_target.copy()), dtype=np.float64)
         if h0.shape != (p,):
             raise ValueError(f"h(x) must return shape ({p},), got {h0.shape}")
+        if not (np.isfinite(f0).all() and np.isfinite(h0).all()):
+            raise ValueError(f"f(x_target, 0) and h(x_target) must be finite, got {f0} and {h0}")
         self._h_target = h0
+        self._set_angles(angle_states, angle_outputs)
 
     # -- user functions, batched
     def f(self, x: Array, u: Array) -> Array:
