@@ -40,15 +40,40 @@ from typing import Any
 import numba
 import numpy as np
 
-__all__ = ["ModelRows", "jit_if", "kernel_factory", "flow_kernel", "rows_kernels", "njit", "chol_psd", "model_params"]
+__all__ = ["ModelRows", "jit_if", "quiet_if_python", "kernel_factory", "flow_kernel", "rows_kernels", "njit",
+           "chol_psd", "matmul", "model_params"]
 
 #: numba's ``@njit`` with the project's settings (no fastmath: results are bit-reproducible)
 njit = functools.partial(numba.njit, cache=False, fastmath=False, nogil=True)
 
 
-def jit_if(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
-    """``njit(fn)`` when ``jit`` is true, else ``fn`` itself (the same code, run as Python)."""
-    return njit(fn) if jit else fn
+def jit_if(fn: Callable[..., Any], jit: bool, *, inline: bool = False) -> Callable[..., Any]:
+    """``njit(fn)`` when ``jit`` is true, else ``fn`` itself (the same code, run as Python).
+
+    :param inline: compiled, ``fn`` is inlined into every compiled caller (for the small
+        building blocks of a kernel: no call overhead, and the caller's constant sizes reach
+        its loops).
+    """
+    if not jit:
+        return fn
+    return njit(fn, inline="always") if inline else njit(fn)
+
+
+def quiet_if_python(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
+    """A kernel as :func:`jit_if` builds it; run as Python, numpy's floating-point warnings are off.
+
+    The kernels detect overflow and NaN themselves and count or report them (as the compiled
+    code does, silently), so the Python run of the same code must not warn either.
+    """
+    if jit:
+        return njit(fn)
+
+    @functools.wraps(fn)
+    def quiet(*args: Any) -> Any:
+        with np.errstate(all="ignore"):
+            return fn(*args)
+
+    return quiet
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,28 +143,30 @@ def flow_kernel(rows: ModelRows) -> Callable[..., None]:
     ``Phi(x, u)``; ``work`` is scratch space. ``out`` may be ``x`` itself.
     """
     f = rows.f
+    n_const = rows.dims[0] if rows.dims is not None else 0
 
     def flow(x, u, p, h, k, out, work):  # pragma: no cover - compiled or run as is
-        n = x.shape[0]
+        n = n_const if n_const else x.shape[0]  # a constant where the rows declare it: loops unroll
+        k1, k2, k3, k4, z = work[0], work[1], work[2], work[3], work[4]
         for j in range(n):
             out[j] = x[j]
         h2 = 0.5 * h
         h6 = h / 6.0
         for _ in range(k):
-            f(out, u, p, work[0])
+            f(out, u, p, k1)
             for j in range(n):
-                work[4, j] = out[j] + h2 * work[0, j]
-            f(work[4], u, p, work[1])
+                z[j] = out[j] + h2 * k1[j]
+            f(z, u, p, k2)
             for j in range(n):
-                work[4, j] = out[j] + h2 * work[1, j]
-            f(work[4], u, p, work[2])
+                z[j] = out[j] + h2 * k2[j]
+            f(z, u, p, k3)
             for j in range(n):
-                work[4, j] = out[j] + h * work[2, j]
-            f(work[4], u, p, work[3])
+                z[j] = out[j] + h * k3[j]
+            f(z, u, p, k4)
             for j in range(n):
-                out[j] = out[j] + h6 * (work[0, j] + 2.0 * work[1, j] + 2.0 * work[2, j] + work[3, j])
+                out[j] = out[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
-    return jit_if(flow, rows.jit)
+    return jit_if(flow, rows.jit, inline=True)
 
 
 @kernel_factory
@@ -210,6 +237,17 @@ def chol_psd(M: np.ndarray, L: np.ndarray) -> bool:  # pragma: no cover - compil
         for i in range(j):
             L[i, j] = 0.0
     return True
+
+
+@njit(inline="always")
+def matmul(A: np.ndarray, B: np.ndarray, out: np.ndarray, bt: bool = False) -> None:  # pragma: no cover
+    """``out = A B`` (``A B'`` where ``bt``) for the small matrices of a kernel, in plain loops."""
+    for a in range(out.shape[0]):
+        for c in range(out.shape[1]):
+            s = 0.0
+            for b in range(A.shape[1]):
+                s += A[a, b] * (B[c, b] if bt else B[b, c])
+            out[a, c] = s
 
 
 def model_params(*values: float) -> np.ndarray:

@@ -628,13 +628,12 @@ def test_config_is_shared_and_public() -> None:
     env = SDREVanDerPolEnv(mu=0.9, initial_state_cov=0.01)
     cfg = SDREVanDerPolEnv.build_config(mu=0.9, initial_state_cov=0.01)
     assert isinstance(env.config, SimConfig) and env.config.model.mu == 0.9
-    for name in ("initial_state", "initial_state_cov", "prior_mean", "prior_cov", "noise_factor", "meas_factor",
-                 "obs_low", "obs_high", "constants", "params"):
+    for name in ("initial_state", "initial_state_cov", "prior_mean", "prior_cov", "process_intensity", "obs_low",
+                 "obs_high", "constants", "params"):
         np.testing.assert_array_equal(getattr(env.config, name), getattr(cfg, name), err_msg=name)
         assert not getattr(cfg, name).flags.writeable
     np.testing.assert_array_equal(cfg.prior_mean, [0.0, 0.0])
-    g = cfg.noise_factor / cfg.dt
-    np.testing.assert_allclose(g @ g.T, cfg.model.process_cov, atol=1e-15)
+    np.testing.assert_array_equal(cfg.initial_state_cov, 0.01 * np.eye(2))
 
 
 # ----------------------------------------------------------- overflow ends the episode

@@ -1,13 +1,14 @@
 """Options shared by the continuous-time filters (SDRE-KF, EKF): noise intensities and sub-steps.
 
-A continuous-time filter reads ``process_cov`` as the process-noise intensity
-``W`` and the sampled-measurement covariance ``R`` as the intensity
-``R_c = R dt`` (see :mod:`sdre_gym.estimators`). Each sample interval is
-integrated in ``substeps`` equal sub-steps of ``dt / substeps`` seconds.
+A continuous-time filter reads ``process_cov`` as the process-noise intensity ``W`` and
+the sampled-measurement covariance ``R`` as the intensity ``R_c = R dt`` (see
+:mod:`sdre_gym.estimators`); each sample interval is integrated in ``substeps`` equal
+sub-steps of ``dt / substeps`` seconds.
 """
 
 from __future__ import annotations
 
+import contextlib
 import operator
 from typing import Any
 
@@ -24,34 +25,25 @@ MAX_SUBSTEPS = 10_000
 
 
 def check_substeps(value: Any, name: str = "substeps") -> int:
-    """Validate a fixed sub-step count.
+    """``value`` as an ``int`` in ``[1, MAX_SUBSTEPS]``: a Python or numpy integer.
 
-    :param value: an integer in ``[1, MAX_SUBSTEPS]`` (a Python or numpy integer;
-        ``bool``, floats such as ``1.5`` or ``4.0``, NaN, inf, strings and ``None``
-        are rejected).
-    :param name: the parameter name used in the message.
-    :returns: the count as an ``int``.
-    :raises ValueError: naming ``name`` and the allowed range.
+    :raises ValueError: naming ``name`` and the range for anything else (``bool``, floats
+        such as ``1.5`` or ``4.0``, NaN, inf, strings, ``None``, a value out of range).
     """
-    msg = f"{name} must be an integer in [1, {MAX_SUBSTEPS}], got {value!r}"
-    if isinstance(value, (bool, np.bool_)):
-        raise ValueError(msg)
-    try:
-        k = operator.index(value)
-    except TypeError:
-        raise ValueError(msg) from None
-    if not 1 <= k <= MAX_SUBSTEPS:
-        raise ValueError(msg)
-    return int(k)
+    if not isinstance(value, bool | np.bool_):
+        with contextlib.suppress(TypeError):
+            k = operator.index(value)
+            if 1 <= k <= MAX_SUBSTEPS:
+                return int(k)
+    raise ValueError(f"{name} must be an integer in [1, {MAX_SUBSTEPS}], got {value!r}")
 
 
 def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validated noise settings of a continuous-time filter on ``model``.
 
-    :param model: the filter's model (``dt``, ``process_cov``, ``meas_cov``, dimensions).
-    :param process_cov: intensity ``W`` ``(n, n)``, symmetric PSD (a scalar or a vector
-        means a diagonal matrix), in (state units)^2 / s; default ``model.process_cov * dt``
-        (matched to the env's per-step noise ``dt w``, increment covariance ``Sigma_w dt^2``).
+    :param process_cov: intensity ``W`` ``(n, n)`` in (state units)^2 / s, symmetric PSD (a
+        scalar or a vector means a diagonal); default ``model.process_cov * dt`` (matched to
+        the env's per-step noise ``dt w``, increment covariance ``Sigma_w dt^2``).
     :param meas_cov: sampled-measurement covariance ``R`` ``(p, p)``, symmetric PD; default
         ``model.meas_cov``.
     :returns: ``(W, R, R_c)`` with ``R_c = R dt`` the measurement-noise intensity.
