@@ -24,6 +24,13 @@ parameter vector; results are written into the trailing ``out`` arrays)::
     sdc(x, p, A, B, C)           SDC matrices A(x) (n, n), B(x) (n, m), C(x) (p, n) about the target
     jac(x, u, p, Fx, Fu, H)      Jacobians df/dx (n, n), df/du (n, m), dh/dx (p, n)
 
+and, optional (``None``: the defaults below)::
+
+    step(x, u, p, out)           a discrete-time model's map x' = F(x, u) (default: the RK4 flow of f)
+    res_y(y, y_hat, p, out)      measurement residual (default y - y_hat; angles wrapped on user models)
+    res_x(x, x_ref, p, out)      state residual (default x - x_ref)
+    mean_x(points, w, p, out)    weighted mean of states points (K, n), weights (K,) (default w @ points)
+
 A kernel factory takes a :class:`ModelRows` and returns the compiled (or plain)
 function; factories are memoised, so each kernel is compiled once per process.
 This module imports nothing from the rest of the project.
@@ -41,7 +48,7 @@ import numba
 import numpy as np
 
 __all__ = ["ModelRows", "jit_if", "quiet_if_python", "kernel_factory", "flow_kernel", "rows_kernels", "njit",
-           "chol_psd", "matmul", "model_params"]
+           "chol_psd", "matmul", "model_params", "residual_rows"]
 
 #: numba's ``@njit`` with the project's settings (no fastmath: results are bit-reproducible)
 njit = functools.partial(numba.njit, cache=False, fastmath=False, nogil=True)
@@ -92,6 +99,11 @@ class ModelRows:
         parameters share compiled kernels.
     :param dims: ``(n, m, p)``, the state, action and measurement sizes (``None``: not
         declared). Kernels may close over them, so compiled loops have constant bounds.
+    :param step: a discrete-time model's map (then ``flow_kernel`` applies it once, whatever
+        the step length: every part that steps a model steps it the same way).
+    :param res_y, res_x, mean_x: residuals and the weighted mean, for models with angles;
+        ``None`` where the plain difference and mean apply (read them through
+        :func:`residual_rows`).
     """
 
     f: Callable[..., Any]
@@ -103,6 +115,15 @@ class ModelRows:
     companion: bool = False
     key: Any = field(default=None)
     dims: tuple[int, int, int] | None = None
+    step: Callable[..., Any] | None = None
+    res_y: Callable[..., Any] | None = None
+    res_x: Callable[..., Any] | None = None
+    mean_x: Callable[..., Any] | None = None
+
+    @property
+    def discrete(self) -> bool:
+        """The model is a discrete-time map (:attr:`step` is set)."""
+        return self.step is not None
 
     def kernel_key(self) -> Any:
         """The memoisation key of kernels built on these rows."""
@@ -140,8 +161,19 @@ def flow_kernel(rows: ModelRows) -> Callable[..., None]:
     """The RK4 flow of one state under zero-order hold, ``k`` steps of ``h`` seconds.
 
     ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` receives
-    ``Phi(x, u)``; ``work`` is scratch space. ``out`` may be ``x`` itself.
+    ``Phi(x, u)``; ``work`` is scratch space. ``out`` may be ``x`` itself. For a
+    discrete-time model (``rows.step``) the flow is its map, applied once (``h`` and ``k``
+    are ignored: a map has one step).
     """
+    if rows.step is not None:
+        step = rows.step
+
+        def flow_map(x, u, p, h, k, out, work):  # pragma: no cover - run as is
+            step(x, u, p, work[4])
+            for j in range(x.shape[0]):
+                out[j] = work[4, j]
+
+        return jit_if(flow_map, rows.jit, inline=True)
     f = rows.f
     n_const = rows.dims[0] if rows.dims is not None else 0
 
@@ -206,6 +238,32 @@ def rows_kernels(rows: ModelRows) -> tuple[Callable[..., None], ...]:
 
     jit = rows.jit
     return tuple(jit_if(fn, jit) for fn in (f_b, h_b, sdc_b, jac_b, flow_b))
+
+
+# ------------------------------------------------------------------- residuals and means
+def _sub(a, b, p, out):  # pragma: no cover - compiled
+    for j in range(a.shape[0]):
+        out[j] = a[j] - b[j]
+
+
+def _wmean(points, w, p, out):  # pragma: no cover - compiled
+    for j in range(points.shape[1]):
+        s = 0.0
+        for i in range(points.shape[0]):
+            s += w[i] * points[i, j]
+        out[j] = s
+
+
+_sub_jit = njit(_sub, inline="always")
+_wmean_jit = njit(_wmean, inline="always")
+
+
+def residual_rows(rows: ModelRows) -> tuple[Callable[..., None], Callable[..., None], Callable[..., None]]:
+    """``(res_y, res_x, mean_x)`` of ``rows``: the model's own, or the plain difference and mean
+    (compiled where the rows are). Every filter forms its innovations, state residuals and
+    weighted means through these."""
+    sub, wmean = (_sub_jit, _wmean_jit) if rows.jit else (_sub, _wmean)
+    return (rows.res_y or sub, rows.res_x or sub, rows.mean_x or wmean)
 
 
 # ----------------------------------------------------------------- model-independent helpers

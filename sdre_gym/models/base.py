@@ -368,5 +368,26 @@ def _python_rows(model: SDCModel) -> ModelRows:
         Fu[:] = model.jac_u(x, u)
         H[:] = model.jac_h(x)
 
+    extra: dict[str, Any] = {}
+    if model.time_model == "discrete":
+        def step(x: np.ndarray, u: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
+            out[:] = model.flow(x, u)
+
+        # jac gives dF/dx and dF/du: a discrete model's f is F - x*, with the same Jacobians
+
+        extra["step"] = step
+    if model.angle_outputs:
+        def res_y(y: np.ndarray, y_hat: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
+            out[:] = model.residual_y(y, y_hat)
+
+        extra["res_y"] = res_y
+    if model.angle_states:
+        def res_x(x: np.ndarray, x_ref: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
+            out[:] = model.residual_x(x, x_ref)
+
+        def mean_x(points: np.ndarray, w: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
+            out[:] = model.mean_x(points, w)
+
+        extra.update(res_x=res_x, mean_x=mean_x)
     return ModelRows(f, h, sdc, jac, np.zeros(0), jit=False, companion=False,
-                     dims=(model.n_state, model.n_action, model.n_obs))
+                     dims=(model.n_state, model.n_action, model.n_obs), **extra)

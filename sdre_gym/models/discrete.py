@@ -1,0 +1,136 @@
+"""Discrete-time models: a user's map ``x_{k+1} = F(x_k, u_k) + w_k`` in SDC form.
+
+Many environments are maps, not ODEs (Gymnasium's ``Pendulum-v1`` is a semi-implicit
+Euler step with its speed clipped). :class:`DiscreteModel` describes one:
+
+    x_{k+1} = F(x_k, u_k) + w_k,    w_k ~ N(0, step_cov)      (per step)
+    y_k     = h(x_k) + v_k,         v_k ~ N(0, meas_cov)
+
+**Relation to the ODE convention.** An ODE model adds ``dt w`` with ``w ~ N(0, Sigma_w)``
+per step (increment covariance ``Sigma_w dt^2``). A discrete model's ``process_cov``
+keyword is the per-step covariance itself; the model stores the equivalent
+``Sigma_w = step_cov / dt^2`` as :attr:`process_cov`, so that every part of the library
+that adds ``dt^2 Sigma_w`` per step (the simulator, the discrete filters) adds exactly
+``step_cov``. :attr:`step_cov` gives it back.
+
+**SDC form of a map.** With ``F(x*, 0) = x*`` (the target is a fixed point),
+``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with ``A(x) = int_0^1 dF/dx(x* + s (x - x*), 0) ds``
+(Gauss-Legendre quadrature, as :class:`~sdre_gym.models.ODEModel` builds it) and
+``B(x) = dF/du(x, 0)`` for a map affine in ``u``. The discrete SDRE-KF and SDRE control
+solve the discrete algebraic Riccati equation with these matrices.
+
+The model's :meth:`flow` is ``F`` itself (one step of ``dt``), as an ODE model's ``flow``
+is its integrated step, so everything that steps a model steps this one the same way.
+Its :meth:`f` is ``F(x, u) - x*``, the map's increment about the target, which the
+factorisation uses; it is not a time derivative, and the continuous-time filters refuse
+discrete models.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from sdre_gym._validation import as_finite_array, check_covariance, check_positive
+from sdre_gym.models.generic import ODEModel
+
+__all__ = ["DiscreteModel"]
+
+Array = np.ndarray
+
+
+class DiscreteModel(ODEModel):
+    """A discrete-time model from a user's map ``F(x, u)`` and measurement ``h(x)``.
+
+    :param F: ``F(x (n,), u (m,)) -> (n,)``, the next state; ``F(x_target, 0)`` must equal
+        ``x_target``.
+    :param h: ``h(x (n,)) -> (p,)``.
+    :param n_state, n_action, n_obs: dimensions.
+    :param x_target: the fixed point ``x* (n,)`` (default 0).
+    :param dt: the step in seconds (default 1: a map without a physical step).
+    :param process_cov: per-step covariance of ``w_k``, ``(n, n)`` PSD (default ``1e-4 I``).
+    :param meas_cov: ``(p, p)`` PD (default ``1e-2 I``).
+    :param jac_x, jac_u, jac_h: optional Jacobians of one state (``dF/dx``, ``dF/du``, ``dh/dx``).
+    :param kwargs: the other :class:`~sdre_gym.models.ODEModel` keywords (``Q``, ``R``,
+        ``state_low``/``state_high``, ``action_low``/``action_high``, ``n_quad``, ``diff``,
+        ``state_names``, ``angle_states``, ``angle_outputs``).
+    :raises ValueError: naming the argument when ``F`` has the wrong shape, is not finite at
+        the target or does not fix it.
+    """
+
+    time_model = "discrete"
+
+    def __init__(
+        self,
+        F: Callable[[Array, Array], Array],
+        h: Callable[[Array], Array],
+        *,
+        n_state: int,
+        n_action: int,
+        n_obs: int,
+        x_target: Any = None,
+        dt: float = 1.0,
+        process_cov: Any = None,
+        meas_cov: Any = None,
+        jac_x: Callable[[Array, Array], Array] | None = None,
+        jac_u: Callable[[Array, Array], Array] | None = None,
+        jac_h: Callable[[Array], Array] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if not callable(F):
+            raise ValueError(f"F must be a callable F(x, u) -> (n,), got {F!r}")
+        dt = check_positive(dt, "dt")
+        n = int(n_state) if isinstance(n_state, int | np.integer) else n_state
+        target = np.zeros(n) if x_target is None else as_finite_array(x_target, "x_target")
+        if target.shape != (n,):
+            raise ValueError(f"x_target must have shape ({n},), got {target.shape}")
+        try:
+            F0 = np.asarray(F(target.copy(), np.zeros(int(n_action))), dtype=np.float64)
+        except Exception as exc:  # the user's function: report which argument failed
+            raise ValueError(f"F(x_target, 0) failed: {exc!r}") from exc
+        if F0.shape != (n,):
+            raise ValueError(f"F(x, u) must return shape ({n},), got {F0.shape}")
+        if not np.isfinite(F0).all():
+            raise ValueError(f"F(x_target, 0) must be finite, got {F0}")
+        if np.max(np.abs(F0 - target)) > 1e-9 * (1.0 + np.max(np.abs(target))):
+            raise ValueError(f"F(x_target, 0) must equal x_target (a fixed point), got {F0} for {target}")
+        step_cov = check_covariance(1e-4 * np.eye(n) if process_cov is None else process_cov, "process_cov", n)
+        self._F = F
+        self._target_copy = target.copy()
+        super().__init__(
+            lambda x, u: F(x, u) - self._target_copy,
+            h,
+            n_state=n_state,
+            n_action=n_action,
+            n_obs=n_obs,
+            x_target=target,
+            jac_x=jac_x,
+            jac_u=jac_u,
+            jac_h=jac_h,
+            dt=dt,
+            process_cov=step_cov / dt**2,
+            meas_cov=meas_cov,
+            **kwargs,
+        )
+
+    @property
+    def step_cov(self) -> np.ndarray:
+        """The per-step process covariance ``dt^2 Sigma_w``, ``(n, n)``."""
+        return self.process_cov * self.dt**2
+
+    def flow(self, x: np.ndarray, u: np.ndarray, dt: float | None = None, substeps: int | None = None) -> np.ndarray:
+        """One step of the map, ``F(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``.
+
+        :param dt: must be ``None`` or the model's ``dt`` (a map has one step).
+        :param substeps: must be ``None`` or 1.
+        """
+        if dt is not None and dt != self.dt:
+            raise ValueError(f"dt must be the model's step {self.dt} for a discrete model, got {dt!r}")
+        if substeps not in (None, 1):
+            raise ValueError(f"substeps must be 1 for a discrete model, got {substeps!r}")
+        lead, X, U = self._batch(x, u)
+        out = np.stack([np.asarray(self._F(X[i], U[i]), dtype=np.float64) for i in range(X.shape[0])]) \
+            if X.shape[0] else np.empty((0, self.n_state))
+        return out.reshape(lead + (self.n_state,))
