@@ -53,6 +53,9 @@ class EpisodeMetrics:
     :ivar est_mse, est_mae: per-state mean squared / absolute estimation error over
         the episode (``nan`` when the env reports no ``estimation_error``).
     :ivar policy_time: mean wall time of one ``predict`` call, in s.
+    :ivar trajectory: with ``evaluate(..., record=True)``: ``"t" (T+1,)`` in s, ``"x" (T+1, n)`` the true
+        state, ``"obs" (T+1, d)`` the observations (the estimates, under an estimator wrapper) and
+        ``"measurement" (T+1, p)`` where the env reports them; ``None`` otherwise.
     """
 
     seed: int
@@ -67,6 +70,7 @@ class EpisodeMetrics:
     est_mse: list[float] = field(default_factory=list)
     est_mae: list[float] = field(default_factory=list)
     policy_time: float = 0.0
+    trajectory: dict[str, np.ndarray] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -91,6 +95,8 @@ def evaluate(
     deterministic: bool = True,
     settle_tol: float = DEFAULT_SETTLE_TOL,
     max_steps: int | None = None,
+    include_initial: bool = False,
+    record: bool = False,
 ) -> list[EpisodeMetrics]:
     """Run ``n_episodes`` seeded episodes and return their metrics: the one rollout loop.
 
@@ -111,6 +117,9 @@ def evaluate(
     :param deterministic: passed to ``predict``.
     :param settle_tol: settling band on ``||x - x*||``, in state units (> 0).
     :param max_steps: optional cap on steps per episode (the env's own limit applies anyway).
+    :param include_initial: the estimation metrics also average the error of the estimate at the
+        reset (``info["estimation_error"]`` of ``reset``), so over ``T + 1`` samples.
+    :param record: keep each episode's trajectory (:attr:`EpisodeMetrics.trajectory`).
     :returns: one :class:`EpisodeMetrics` per episode, in seed order.
     """
     if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
@@ -124,8 +133,8 @@ def evaluate(
     results: list[EpisodeMetrics] = []
     first = int(seed)
     while len(results) < n_episodes:
-        batch = _rollout(agent, env, vector, N, first, deterministic, max_steps)
-        results.extend(_metrics(env, ep, settle_tol) for ep in batch[: n_episodes - len(results)])
+        batch = _rollout(agent, env, vector, N, first, deterministic, max_steps, include_initial, record)
+        results.extend(_metrics(env, ep, settle_tol, record) for ep in batch[: n_episodes - len(results)])
         first += N
     return results
 
@@ -136,6 +145,8 @@ class _Episode:
     states: list[np.ndarray] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
     est_err: list[np.ndarray] = field(default_factory=list)
+    obs: list[np.ndarray] = field(default_factory=list)
+    meas: list[np.ndarray] = field(default_factory=list)
     ret: float = 0.0
     steps: int = 0
     terminated: bool = False
@@ -156,15 +167,28 @@ def _row(info: dict[str, Any], key: str, i: int, vector: bool) -> np.ndarray | N
 
 
 def _rollout(
-    agent: Predictor, env: Any, vector: bool, N: int, seed: int, deterministic: bool, max_steps: int | None
+    agent: Predictor, env: Any, vector: bool, N: int, seed: int, deterministic: bool, max_steps: int | None,
+    include_initial: bool = False, record: bool = False,
 ) -> list[_Episode]:
     """One episode per copy (one for a single env), starting from ``seed + i``."""
     obs, info = env.reset(seed=seed)
     eps = [_Episode(seed=seed + i) for i in range(N)]
+
+    def keep(ep: _Episode, i: int, obs: Any, info: dict[str, Any]) -> None:
+        if record:
+            ep.obs.append(np.array(obs[i] if vector else obs, dtype=np.float64))
+            y = _row(info, "measurement", i, vector)
+            if y is not None:
+                ep.meas.append(y)
+
     for i, ep in enumerate(eps):
         x = _row(info, "state", i, vector)
         if x is not None:
             ep.states.append(x)
+        err = _row(info, "estimation_error", i, vector)
+        if include_initial and err is not None:
+            ep.est_err.append(err)
+        keep(ep, i, obs, info)
     rnn_state, episode_start = None, np.ones((N,), dtype=bool)
     while not all(ep.done for ep in eps):
         t0 = time.perf_counter()
@@ -191,12 +215,13 @@ def _rollout(
             err = _row(info, "estimation_error", i, vector)
             if err is not None:
                 ep.est_err.append(err)
+            keep(ep, i, obs, info)
             if term[i] or trunc[i] or (max_steps is not None and ep.steps >= max_steps):
                 ep.done, ep.terminated = True, bool(term[i])
     return eps
 
 
-def _metrics(env: Any, ep: _Episode, settle_tol: float) -> EpisodeMetrics:
+def _metrics(env: Any, ep: _Episode, settle_tol: float, record: bool = False) -> EpisodeMetrics:
     model = getattr(env.unwrapped, "model", None)
     dt = float(getattr(env.unwrapped, "dt", getattr(model, "dt", 1.0)))
     U = np.array(ep.actions)
@@ -221,6 +246,9 @@ def _metrics(env: Any, ep: _Episode, settle_tol: float) -> EpisodeMetrics:
         final_error=final_error, settling_time=settle, peak_control=float(u_norm.max()),
         rms_control=float(np.sqrt(np.mean(u_norm**2))), est_mse=mse, est_mae=mae,
         policy_time=ep.policy_time / ep.steps,
+        trajectory=None if not record else {
+            "t": np.arange(len(ep.obs)) * dt, "x": np.array(ep.states), "obs": np.array(ep.obs),
+            "measurement": np.array(ep.meas)},
     )
 
 
@@ -233,7 +261,7 @@ def summarize(metrics: list[EpisodeMetrics]) -> dict[str, dict[str, Any]]:
     if not metrics:
         raise ValueError("metrics must be a non-empty list")
     out: dict[str, dict[str, Any]] = {}
-    keys = [k for k in metrics[0].as_dict() if k != "seed"]
+    keys = [k for k in metrics[0].as_dict() if k not in ("seed", "trajectory")]
     for key in keys:
         vals = np.array([getattr(m, key) for m in metrics], dtype=np.float64)
         if key == "settling_time":

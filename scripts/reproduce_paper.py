@@ -16,9 +16,8 @@ time), and the paper's Figures 1-6 as PNGs.
 ``--backend batched`` (default) runs each filter's ``--runs`` runs as one batch:
 a native vector env (``rng="per-env"``, copy ``i`` seeded ``seed + i``), the
 estimator class run as one batch and the SDRE agent on the
-whole batch. It gives the sequential path's numbers (``--backend sequential``,
-one single env per run): the same bits for the SDRE-KF, EKF and PF, the UKF to
-~1e-12 (the sequential UKF is filterpy's, the batched one numpy's).
+whole batch, through ``agents.evaluate``. ``--backend sequential`` runs one single env per
+run: the same estimator class and kernel, so the same numbers bit for bit.
 
 ``results.json``::
 
@@ -28,7 +27,6 @@ one single env per run): the same bits for the SDRE-KF, EKF and PF, the UKF to
     results[system]["mse_se"|"mae_se"][filter] -> [standard error per state]
     results[system]["paired"][metric]["A vs B"] -> {"diff": [...], "se": [...], "frac_A_better": [...]}
     results[system]["time_per_step_us"][filter] -> mean wall time of one filter update, in microseconds
-                                                   (batched backend: per run, the batch's time / runs)
                                                    (--backend batched: one batch update / runs)
     results[system]["runs"][filter] -> {"mse": [[per state] per run], "mae": [...], "final_error": [...]}
     results["paper"][system][metric][filter] -> the paper's published values (Tables I-IV; no UKF)
@@ -65,7 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
-from agents.evaluation import json_safe  # noqa: E402
+from agents.evaluation import evaluate, json_safe  # noqa: E402
 from sdre_gym.estimators import paper_tuning  # noqa: E402
 from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
@@ -135,125 +133,48 @@ def filter_kwargs(system: str, filt: str, n_particles: int, pf_regularization: f
     return kwargs
 
 
-def run_closed_loop(
-    system: str, filt: str, seed: int, steps: int, n_particles: int, record: bool = False,
-    pf_regularization: float = 0.0,
-    include_initial: bool = True,
-) -> dict[str, Any]:
-    """One closed-loop run: SDRE control on the filter's estimate.
+def run_filter(
+    system: str, filt: str, seed: int, runs: int, steps: int, n_particles: int, *, backend: str = "batched",
+    record: bool = True, pf_regularization: float = 0.0, include_initial: bool = True,
+) -> list[dict[str, Any]]:
+    """``runs`` closed-loop runs of SDRE control on the filter's estimate, through ``agents.evaluate``.
+
+    Run ``i`` uses env seed ``seed + i``. ``backend="batched"`` runs them as one native vector
+    env (``rng="per-env"``: copy ``i`` is seeded as a single env reset with ``seed + i``) with the
+    estimator run as one batch; ``"sequential"`` runs one single env after the other. Both run
+    the same estimator class and kernel, so they give the same numbers bit for bit. A run that
+    terminates stops contributing at that step.
 
     :param include_initial: average the errors over all ``steps + 1`` samples
         ``t = 0, dt, ..., T``, the prior estimate at ``t = 0`` included (default);
         else over the ``steps`` post-update estimates only.
-    :returns: per-state ``mse``/``mae`` of the estimate over the run (time-averaged
-        over the samples), ``final_error`` of the true state,
-        the filter's update time, and (``record``) the trajectories ``t (T,)``,
-        ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``.
+    :returns: one dict per run: per-state ``mse``/``mae`` of the estimate (time averages),
+        ``final_error`` of the true state, ``terminated``, and for run 0 (``record``) the
+        trajectories ``t (T,)``, ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``. Every run also
+        carries ``update_time`` (s per step and run) and ``diagnostics`` (the estimator's
+        counters summed over the runs), which are the same for all runs.
     """
-    env = gym.make(SYSTEMS[system], max_episode_steps=steps)
     kwargs = filter_kwargs(system, filt, n_particles, pf_regularization)
-    wrapped = EstimatedObservation(env, filt, estimator_kwargs=kwargs)
-    agent = SDREAgent.for_env(wrapped)
-    obs, info = wrapped.reset(seed=seed)
-    xs, xh, ys = [info["state"]], [obs.copy()], [info["measurement"][0]]
-    for _ in range(steps):
-        action, _ = agent.predict(obs)
-        obs, _, terminated, truncated, info = wrapped.step(action)
-        xs.append(info["state"])
-        xh.append(obs.copy())
-        ys.append(info["measurement"][0])
-        if terminated:
-            break
-    X, XH = np.array(xs), np.array(xh)
-    err = X - XH if include_initial else X[1:] - XH[1:]
-    model = env.unwrapped.model
-    out: dict[str, Any] = {
-        "mse": (err**2).mean(axis=0).tolist(),
-        "mae": np.abs(err).mean(axis=0).tolist(),
-        "final_error": float(np.linalg.norm(X[-1] - model.x_target)),
-        "terminated": bool(terminated),
-        "update_time": update_time(wrapped.estimator),
-        "diagnostics": dict(getattr(wrapped.estimator, "diagnostics", {})),
-    }
-    if record:
-        out["t"] = np.arange(len(xs)) * model.dt
-        out["x"], out["xhat"], out["y"] = X, XH, np.array(ys)
+    if backend == "batched":
+        env = gym.make_vec(SYSTEMS[system], num_envs=runs, rng="per-env", max_episode_steps=steps,
+                           estimator=filt, estimator_kwargs=kwargs)
+        est, per_step = env.estimator, runs
+    else:
+        env = EstimatedObservation(gym.make(SYSTEMS[system], max_episode_steps=steps), filt, estimator_kwargs=kwargs)
+        est, per_step = env.estimator, 1
+    agent = SDREAgent.for_env(env)
+    metrics = evaluate(agent, env, n_episodes=runs, seed=seed, include_initial=include_initial, record=record)
     env.close()
-    return out
-
-
-def run_batched(
-    system: str, filt: str, seed: int, runs: int, steps: int, n_particles: int, record: bool = True,
-    pf_regularization: float = 0.0,
-    include_initial: bool = True,
-) -> list[dict[str, Any]]:
-    """``runs`` closed-loop runs as one batch: a native vector env and a batched estimator.
-
-    Copy ``i`` is run ``seed + i`` of :func:`run_closed_loop`: the env's ``rng="per-env"``
-    layout seeds copy ``i`` as a single env reset with ``seed + i``, the batched filter
-    seeds its copy as the single wrapper would, and the SDRE agent acts on the whole
-    batch. The results equal the sequential runs bit for bit for the SDRE-KF, the EKF
-    and the PF, and to ~1e-12 for the UKF (numpy's and filterpy's sums differ in order;
-    tests/test_reproduce.py). A copy that terminates stops contributing at that step,
-    as the sequential run stops. ``update_time`` is the batched update's wall time
-    divided by ``runs``.
-
-    :param include_initial: as :func:`run_closed_loop`.
-    :returns: one dict per run with the keys of :func:`run_closed_loop` (trajectories for run 0
-        when ``record``).
-    """
-    from sdre_gym.vector_wrappers import EstimatedVectorObservation
-
-    venv = gym.make_vec(SYSTEMS[system], num_envs=runs, rng="per-env", max_episode_steps=steps)
-    kwargs = filter_kwargs(system, filt, n_particles, pf_regularization)
-    wrapped = EstimatedVectorObservation(venv, filt, estimator_kwargs=kwargs)
-    est = wrapped.estimator
-    agent = SDREAgent.for_env(wrapped)
-    model = venv.unwrapped.model
-    obs, info = wrapped.reset(seed=seed)
-    alive = np.ones(runs, dtype=bool)
-    terminated_any = np.zeros(runs, dtype=bool)
-    err0 = info["state"] - obs
-    sq = err0**2 if include_initial else np.zeros_like(err0)
-    ab = np.abs(err0) if include_initial else np.zeros_like(err0)
-    count = np.full(runs, 1.0 if include_initial else 0.0)
-    last_state = info["state"].copy()
-    diag_final = {k: np.array(v, dtype=float) for k, v in est.diagnostics.items()}
-    trace = {"x": [info["state"][0].copy()], "xhat": [obs[0].copy()], "y": [float(info["measurement"][0, 0])]}
-    for _ in range(steps):
-        action, _ = agent.predict(obs)
-        obs, _, terminated, _, info = wrapped.step(action)
-        err = info["state"] - obs
-        sq[alive] += err[alive] ** 2
-        ab[alive] += np.abs(err[alive])
-        count[alive] += 1
-        last_state[alive] = info["state"][alive]
-        for k, v in diag_final.items():
-            v[alive] = est.diagnostics[k][alive]
-        if record and alive[0]:
-            trace["x"].append(info["state"][0].copy())
-            trace["xhat"].append(obs[0].copy())
-            trace["y"].append(float(info["measurement"][0, 0]))
-        ended = alive & terminated
-        terminated_any |= ended
-        alive &= ~ended
-        if not alive.any():
-            break
+    totals = {k: v for k, v in est.totals().items() if k not in ("steps", "missing_measurements", "substeps")}
     out = []
-    for i in range(runs):
-        r: dict[str, Any] = {
-            "mse": (sq[i] / count[i]).tolist(),
-            "mae": (ab[i] / count[i]).tolist(),
-            "final_error": float(np.linalg.norm(last_state[i] - model.x_target)),
-            "terminated": bool(terminated_any[i]),
-            "update_time": update_time(est) / runs,
-            "diagnostics": {k: (float(v[i]) if k == "ess" else int(v[i])) for k, v in diag_final.items()},
-        }
+    for i, m in enumerate(metrics):
+        r: dict[str, Any] = {"mse": m.est_mse, "mae": m.est_mae, "final_error": m.final_error,
+                             "terminated": m.terminated, "update_time": update_time(est) / per_step,
+                             "diagnostics": totals}
         if record and i == 0:
-            r["t"] = np.arange(len(trace["x"])) * model.dt
-            r["x"], r["xhat"], r["y"] = np.array(trace["x"]), np.array(trace["xhat"]), np.array(trace["y"])
+            tr = m.trajectory
+            r["t"], r["x"], r["xhat"], r["y"] = tr["t"], tr["x"], tr["obs"], tr["measurement"][:, 0]
         out.append(r)
-    venv.close()
     return out
 
 
@@ -459,25 +380,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         per_filter: dict[str, dict[str, Any]] = {}
         traces[system] = {}
         for filt in args.filters:
-            if args.backend == "batched":
-                runs = run_batched(system, filt, args.seed, args.runs, steps, args.particles,
-                                   include_initial=not args.exclude_initial,
-                                   pf_regularization=args.pf_regularization)
-                for _ in range(args.runs):
-                    progress.update(f"{system} {filt}")
-            else:
-                runs = []
-                for i in range(args.runs):
-                    runs.append(run_closed_loop(system, filt, args.seed + i, steps, args.particles,
-                                                record=(i == 0), include_initial=not args.exclude_initial,
-                                                pf_regularization=args.pf_regularization))
-                    progress.update(f"{system} {filt}")
+            runs = run_filter(system, filt, args.seed, args.runs, steps, args.particles, backend=args.backend,
+                              include_initial=not args.exclude_initial, pf_regularization=args.pf_regularization)
+            for _ in range(args.runs):
+                progress.update(f"{system} {filt}")
             traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
-            diag: dict[str, int] = {}
-            for r in runs:
-                for k, v in r["diagnostics"].items():
-                    if isinstance(v, int):  # counters (and flags, counted); not e.g. the last ESS
-                        diag[k] = diag.get(k, 0) + v
+            diag = runs[0]["diagnostics"]
             per_filter[filt] = {
                 "mse": np.array([r["mse"] for r in runs]), "mae": np.array([r["mae"] for r in runs]),
                 "final_error": [r["final_error"] for r in runs],

@@ -11,3 +11,12 @@ from sdre_gym.registration import register_envs
 __version__ = "0.1.0"
 
 register_envs()
+
+
+def __getattr__(name: str):  # noqa: ANN202 - module attribute hook
+    """``sdre_gym.make_estimated``, imported on first use (``import sdre_gym`` stays cheap)."""
+    if name == "make_estimated":
+        from sdre_gym.wrappers import make_estimated
+
+        return make_estimated
+    raise AttributeError(f"module 'sdre_gym' has no attribute {name!r}")

@@ -31,6 +31,7 @@ from sdre_gym.models.base import SDCModel
 __all__ = [
     "EstimatedObservation",
     "NoisyObservation",
+    "make_estimated",
     "make_estimated_env",
     "with_estimator",
     "check_flag",
@@ -384,3 +385,72 @@ def _psd_factor(cov: np.ndarray) -> np.ndarray:
     """``F`` with ``F F' = cov`` for a PSD ``cov`` (eigen-decomposition: zero directions allowed)."""
     w, V = np.linalg.eigh(cov)
     return V * np.sqrt(np.clip(w, 0.0, None))
+
+
+#: the one-call recipes of :func:`make_estimated`: env id -> (model factory, {observe name: (measure, selector)},
+#: prior mean, prior covariance of the env's own start)
+_RECIPES: dict[str, tuple[str, dict[str, tuple[str, Any]], tuple[float, ...], tuple[float, ...]]] = {
+    "Pendulum-v1": ("pendulum_v1", {"angle": ("angle", "angle_of_pendulum_v1"), "full": ("full", None)},
+                    (0.0, 0.0), (np.pi**2 / 3.0, 1.0 / 3.0)),
+    "MountainCarContinuous-v0": ("mountain_car_continuous", {"position": ("position", [0])},
+                                 (-0.5, 0.0), (0.2**2 / 12.0, 1e-6)),
+}
+
+
+def make_estimated(
+    env_id: str,
+    observe: str = "angle",
+    noise_std: float = 0.05,
+    estimator: str | Estimator = "ukf",
+    *,
+    dropout: float = 0.0,
+    prior_mean: Any = None,
+    prior_cov: Any = None,
+    estimator_kwargs: dict[str, Any] | None = None,
+    include_covariance: bool = False,
+    **make_kwargs: Any,
+) -> EstimatedObservation:
+    """A Gymnasium control task, measured noisily and filtered, in one call.
+
+    ``make_estimated("Pendulum-v1", observe="angle", noise_std=0.05, estimator="ukf")`` is
+    ``gym.make("Pendulum-v1")`` wrapped in :class:`NoisyObservation` (only the angle,
+    standard deviation 0.05 rad) and then in :class:`EstimatedObservation` with the matching
+    model of :mod:`sdre_gym.models.gymnasium` and a prior that covers the env's own start.
+    ``agents.SDREAgent.for_env`` accepts the result (the model comes from the estimator).
+    Reset options of the inner env (``Pendulum-v1``'s ``x_init``/``y_init``) pass through.
+
+    :param env_id: ``"Pendulum-v1"`` (``observe`` ``"angle"`` or ``"full"``) or
+        ``"MountainCarContinuous-v0"`` (``observe="position"``).
+    :param noise_std: measurement-noise standard deviation, > 0 (rad for the angle).
+    :param estimator: a registry name or an Estimator.
+    :param dropout: probability of a missing measurement, in ``[0, 1]``.
+    :param prior_mean, prior_cov: override the prior (default: the env's start distribution).
+    :param estimator_kwargs: the estimator's keywords (with a name).
+    :param make_kwargs: keywords of ``gymnasium.make``.
+    :raises ValueError: for an env id or an ``observe`` without a recipe.
+    """
+    from sdre_gym.models import gymnasium as gym_models
+
+    if env_id not in _RECIPES:
+        raise ValueError(f"env_id must be one of {sorted(_RECIPES)} (a recipe exists for those), got {env_id!r}")
+    factory, observers, mean0, var0 = _RECIPES[env_id]
+    if observe not in observers:
+        raise ValueError(f"observe must be one of {sorted(observers)} for {env_id}, got {observe!r}")
+    measure, selector = observers[observe]
+    noise_std = float(noise_std)
+    if not (np.isfinite(noise_std) and noise_std > 0.0):
+        raise ValueError(f"noise_std must be finite and in (0, inf), got {noise_std!r}")
+    kwargs: dict[str, Any] = {"meas_std": noise_std}
+    if factory == "pendulum_v1":
+        kwargs["measure"] = measure
+    model = getattr(gym_models, factory)(**kwargs)
+    if isinstance(selector, str):
+        selector = getattr(gym_models, selector)
+    env = NoisyObservation(gym.make(env_id, **make_kwargs), observe=selector, noise_cov=noise_std**2,
+                           dropout=dropout)
+    return EstimatedObservation(
+        env, estimator, model=None if isinstance(estimator, Estimator) else model,
+        prior_mean=np.array(mean0) if prior_mean is None else prior_mean,
+        prior_cov=np.diag(var0) if prior_cov is None else prior_cov,
+        estimator_kwargs=estimator_kwargs, include_covariance=include_covariance,
+    )

@@ -68,12 +68,12 @@ def test_results_json_has_the_documented_shape(small_run):
 
 def test_common_random_numbers_across_filters(small_run):
     repro, _, _ = small_run
-    a = repro.run_closed_loop("pendulum", "sdre-kf", 5, 50, 100, record=True)
-    b = repro.run_closed_loop("pendulum", "ekf", 5, 50, 100, record=True)
+    a = repro.run_filter("pendulum", "sdre-kf", 5, 1, 50, 100, backend="sequential")[0]
+    b = repro.run_filter("pendulum", "ekf", 5, 1, 50, 100, backend="sequential")[0]
     # the same seed gives the same initial measurement noise; the trajectories then differ by control only
     np.testing.assert_array_equal(a["y"][0], b["y"][0])
-    again = repro.run_closed_loop("pendulum", "pf", 5, 50, 100, record=True)
-    again2 = repro.run_closed_loop("pendulum", "pf", 5, 50, 100, record=True)
+    again = repro.run_filter("pendulum", "pf", 5, 1, 50, 100)[0]
+    again2 = repro.run_filter("pendulum", "pf", 5, 1, 50, 100)[0]
     np.testing.assert_array_equal(again["xhat"], again2["xhat"])  # bit-for-bit reproducible
 
 
@@ -88,9 +88,9 @@ def test_bad_arguments_are_rejected():
 
 
 def test_batched_backend_gives_the_sequential_numbers(small_run, tmp_path):
-    """The default batched backend equals the sequential one: bit for bit for the SDRE-KF, EKF and PF
-    (with the env's per-env RNG layout, each batched copy is the sequential run), the UKF to ~1e-12
-    (numpy against filterpy). The traces behind the figures agree too."""
+    """The default batched backend equals the sequential one bit for bit, every filter (with the env's
+    per-env RNG layout each batched copy is the sequential run, through the same estimator class).
+    The traces behind the figures agree too."""
     repro, batched, _ = small_run
     sequential = repro.main(["--runs", "3", "--duration", "2", "--particles", "200", "--out", str(tmp_path),
                              "--quiet", "--no-figures", "--backend", "sequential"])
@@ -99,14 +99,11 @@ def test_batched_backend_gives_the_sequential_numbers(small_run, tmp_path):
         for filt in ("sdre-kf", "ekf", "pf", "ukf"):
             a, b = batched[system]["runs"][filt], sequential[system]["runs"][filt]
             for key in ("mse", "mae", "final_error"):
-                if filt == "ukf":
-                    np.testing.assert_allclose(a[key], b[key], rtol=1e-9, atol=1e-15)
-                else:
-                    assert a[key] == b[key], (system, filt, key)
+                assert a[key] == b[key], (system, filt, key)
             assert batched[system]["diagnostics"][filt] == sequential[system]["diagnostics"][filt]
             assert batched[system]["terminated"][filt] == sequential[system]["terminated"][filt]
     for system in ("pendulum", "vanderpol"):
-        run = repro.run_batched(system, "sdre-kf", 0, 2, 50, 100)[0]
-        ref = repro.run_closed_loop(system, "sdre-kf", 0, 50, 100, record=True)
+        run = repro.run_filter(system, "sdre-kf", 0, 2, 50, 100)[0]
+        ref = repro.run_filter(system, "sdre-kf", 0, 2, 50, 100, backend="sequential")[0]
         for key in ("x", "xhat", "y"):
             np.testing.assert_array_equal(run[key], ref[key])

@@ -11,46 +11,14 @@ axis (see :mod:`sdre_gym.estimators.base`).
 :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` runs the same
 classes beside the native vector envs.
 
-Noise parameters
-----------------
-Every filter takes ``process_cov`` (its ``Q``) and ``meas_cov`` (its ``R``,
-the covariance of the *sampled* measurement). What ``process_cov`` means
-depends on the filter's time model, exactly as in the paper, which hands the
-same numbers to all of its filters:
-
-=================  =====================================  =========================  ============================
-filter             ``process_cov`` is                     used as                    default (matched to the env)
-=================  =====================================  =========================  ============================
-``sdre-kf``,       continuous-time intensity ``W``        ``W`` directly             ``model.process_cov * dt``
-``ekf``
-``pf``, ``ukf``,   ``Sigma_w``: covariance of the noise   per-step covariance        ``model.process_cov``
-``dekf``           on the derivative (env convention)     ``process_cov * dt**2``
-=================  =====================================  =========================  ============================
-
-``meas_cov`` (default ``model.meas_cov``, the matched value) is used as the
-intensity ``R_c = meas_cov * dt`` by the continuous filters and as it is by the
-discrete ones.
-
-The env simulates ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``w_k ~ N(0,
-Sigma_w)``: per-step increment covariance ``Sigma_w dt^2``, the same as
-continuous white noise of intensity ``Sigma_w dt``; a sampled measurement of
-covariance ``R`` stands for continuous noise of intensity ``R dt``. So the
-defaults are the matched (true) noise levels for every filter.
-
-The paper-faithful tuning that reproduces the paper's tables (``docs/design.md``,
-"Reading the paper's numbers") is :func:`paper_tuning`: ``Q = 0.1 I`` and
-``R = 0.1`` in every filter, read as above (``R_c = 0.1 dt`` in the
-continuous ones), 500 particles, and the prior ``P0 = I`` around the env's
-``prior_mean``. Against the env's ``Sigma_w = 0.01 I``, ``Sigma_v = 0.01``
-this tuning is deliberately inflated.
-
-Which to use: with the matched defaults every filter is consistent (NEES ~ n;
-the SDRE-KF near the upright pendulum) and at least as accurate. The particle
-filter owes that to its regularisation (see
-:class:`~sdre_gym.estimators.ParticleFilter`): as the paper's plain bootstrap
-filter with the tiny matched process noise its cloud collapses after
-resampling and many pendulum runs from ``P0 = I`` lose track. The SDRE-KF on
-Van der Pol recovers from the prior's unit error much faster with :func:`paper_tuning` (its matched gain is ~1/s).
+Noise parameters: every filter takes ``process_cov`` (its ``Q``) and ``meas_cov``
+(the covariance ``R`` of the *sampled* measurement, default ``model.meas_cov``).
+The continuous filters (``sdre-kf``, ``ekf``) read ``process_cov`` as an intensity
+``W`` (default ``model.process_cov * dt``) and use ``R_c = R dt``; the discrete ones
+(``pf``, ``ukf``, ``dekf``) read it as ``Sigma_w``, the noise on the derivative, and
+use ``process_cov * dt**2`` per step (default ``model.process_cov``). Both defaults
+are the env's true noise. :func:`paper_tuning` is the paper's deliberately inflated
+tuning (``docs/design.md``, "Reading the paper's numbers" and "The filters' time model").
 """
 
 from __future__ import annotations
