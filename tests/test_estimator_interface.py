@@ -128,7 +128,8 @@ def test_update_time_and_totals_come_from_the_estimator() -> None:
     for _ in range(5):
         est.update(np.zeros(1), np.array([np.pi]))
     est.update(np.zeros(1), np.array([np.nan]))
-    assert est.update_calls == 6 and est.update_seconds > 0.0
+    # the first call (compilation in a fresh process) is kept apart from the timing of the rest
+    assert est.update_calls == 5 and est.update_seconds > 0.0 and est.first_update_seconds > 0.0
     est.reset([np.pi, 0.0], np.eye(2))
     est.update(np.zeros(1), np.array([np.pi]))
     assert est.totals()["steps"] == 7 and est.totals()["missing_measurements"] == 1

@@ -117,9 +117,12 @@ class Estimator:
         self._lifetime = np.zeros(len(self.counters), dtype=np.int64)
         self._all = np.ones(1, dtype=bool)
         self._miss = np.zeros(1, dtype=bool)
-        #: wall time spent in :meth:`update` since construction, in s, and the number of calls
+        #: wall time spent in :meth:`update` since construction, in s, and the number of calls, both
+        #: without the first call (which compiles the kernel in a fresh process; its time is
+        #: :attr:`first_update_seconds`)
         self.update_seconds = 0.0
         self.update_calls = 0
+        self.first_update_seconds: float | None = None
 
     # ------------------------------------------------------------------ kernels
     @property
@@ -264,8 +267,11 @@ class Estimator:
                 "check the noise parameters and the prior"
             )
         out = X.copy() if self.batched else X[0].copy()
-        self.update_seconds += time.perf_counter() - t0
-        self.update_calls += 1
+        if self.first_update_seconds is None:
+            self.first_update_seconds = time.perf_counter() - t0
+        else:
+            self.update_seconds += time.perf_counter() - t0
+            self.update_calls += 1
         return out
 
     @property
