@@ -331,12 +331,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="average errors over t = dt..T only (default: t = 0..T, the prior estimate included)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no report on stdout")
+    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                   help="processes to share the system x filter runs (default min(2, cores)); each compiles "
+                        "the kernels it uses once, so two halve the start-up")
     p.add_argument("--backend", choices=("batched", "sequential"), default="batched",
                    help="batched: each filter's runs as one vector env + batched filter (default, fast); "
                         "sequential: one single env per run (the same numbers; the UKF to ~1e-12)")
     args = p.parse_args(argv)
     if args.runs < 1:
         p.error("--runs must be >= 1")
+    if args.jobs < 1:
+        p.error("--jobs must be >= 1")
     if not args.duration > 0:
         p.error("--duration must be > 0")
     if args.particles < 1:
@@ -376,14 +381,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     refs: dict[str, np.ndarray] = {}
     t_start = time.perf_counter()
     rows = []
+    pairs = [(system, filt) for system in args.systems for filt in args.filters]
+    job_kwargs = {"backend": args.backend, "include_initial": not args.exclude_initial,
+                  "pf_regularization": args.pf_regularization}
+    if args.jobs > 1 and len(pairs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(args.jobs, len(pairs))) as pool:
+            futures = {pair: pool.submit(run_filter, *pair, args.seed, args.runs, steps, args.particles,
+                                         **job_kwargs) for pair in pairs}
+            all_runs = {}
+            for pair, fut in futures.items():
+                all_runs[pair] = fut.result()
+                for _ in range(args.runs):
+                    progress.update(f"{pair[0]} {pair[1]}")
+    else:
+        all_runs = {}
+        for pair in pairs:
+            all_runs[pair] = run_filter(*pair, args.seed, args.runs, steps, args.particles, **job_kwargs)
+            for _ in range(args.runs):
+                progress.update(f"{pair[0]} {pair[1]}")
     for system in args.systems:
         per_filter: dict[str, dict[str, Any]] = {}
         traces[system] = {}
         for filt in args.filters:
-            runs = run_filter(system, filt, args.seed, args.runs, steps, args.particles, backend=args.backend,
-                              include_initial=not args.exclude_initial, pf_regularization=args.pf_regularization)
-            for _ in range(args.runs):
-                progress.update(f"{system} {filt}")
+            runs = all_runs[(system, filt)]
             traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
             diag = runs[0]["diagnostics"]
             per_filter[filt] = {
