@@ -1,21 +1,22 @@
 """Particle filter: the paper's bootstrap filter (Sec. III-B, eqs. 12-13), with a regulariser that
 keeps the posterior's first two moments.
 
-One step per copy, in one kernel (:func:`pf_kernel`), the paper's list with the weights in log space
-(the model, eq. 12, in the env's form ``x' = Phi_dt(x, u) + dt w``, ``y = h(x) + v``)::
+One step per copy, in one kernel (:func:`pf_kernel`), with the weights in log space (the model,
+eq. 12, in the env's form ``x' = Phi_dt(x, u) + dt w``, ``y = h(x) + v``)::
 
     prediction      x_j^- = Phi_dt(x_j^+, u) + dt w_j,   w_j ~ N(0, Sigma_w)                  eq. (13)
     dead particles  x_j^- non-finite or outside the escape box: weight 0, counted
-    update          log q_j = -1/2 |y - h(x_j^-)|^2_{R^{-1}}
+    update          log q_j = -1/2 |res_y(y, h(x_j^-))|^2_{R^{-1}}
     normalisation   log w_j <- log w_j + log q_j - max_i(...),  w_j = exp(log w_j) / sum_i exp(log w_i)
-    estimation      mean = sum_j w_j x_j^-,   cov = sum_j w_j (x_j^- - mean)(x_j^- - mean)'
+    estimation      mean = mean_x(x^-, w),   cov = sum_j w_j d_j d_j',  d_j = res_x(x_j^-, mean)
     ESS             1 / sum_j w_j^2
     resampling      systematic, one pass over the cumulative weights (when ESS < threshold * P)
     regularisation  x_j <- a x_j + (1 - a) mean + h' G z_j,  G G' = cov,  a = sqrt(1 - h^2)   (Liu-West)
 
-The estimate is the weighted mean and covariance *before* resampling: the same
-distribution as the resampled particles' (which the paper reports), without the
-extra resampling noise.
+Residuals and the mean are the model's (:func:`sdre_gym.kernels.residual_rows`: wrapped angles,
+a circular mean; the plain difference and weighted sum otherwise). The estimate is the weighted
+mean and covariance *before* resampling: the same distribution as the resampled particles'
+(which the paper reports), without the extra resampling noise.
 """
 
 from __future__ import annotations
@@ -28,19 +29,21 @@ import numpy as np
 from numba.typed import List as TypedList
 
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.kernels import ModelRows, chol_psd, flow_kernel, jit_if, kernel_factory, njit
+from sdre_gym.kernels import (
+    ModelRows,
+    chol_psd,
+    flow_kernel,
+    jit_if,
+    kernel_factory,
+    matmul,
+    njit,
+    quiet_if_python,
+    residual_rows,
+)
 from sdre_gym.models.base import SDCModel
 
-__all__ = [
-    "ParticleFilter",
-    "pf_kernel",
-    "heun_kernel",
-    "systematic_resample",
-    "kernel_bandwidth",
-    "INTEGRATORS",
-    "LOG_WEIGHT_FLOOR",
-    "MAX_INFLATION",
-]
+__all__ = ["ParticleFilter", "pf_kernel", "heun_kernel", "systematic_resample", "kernel_bandwidth",
+           "INTEGRATORS", "LOG_WEIGHT_FLOOR", "MAX_INFLATION"]
 
 # counter columns (after the base class's "steps", "missing_measurements")
 _RESAMPLES, _DEAD, _SKIPPED, _RECOVERIES = 2, 3, 4, 5
@@ -48,6 +51,8 @@ _RESAMPLES, _DEAD, _SKIPPED, _RECOVERIES = 2, 3, 4, 5
 LOG_WEIGHT_FLOOR = -300.0
 #: the largest covariance inflation a recovery applies (see ``ParticleFilter``, "Lost track")
 MAX_INFLATION = 1e12
+#: the particle propagations ``ParticleFilter(integrator=...)`` offers
+INTEGRATORS = ("rk4", "heun")
 
 
 # ------------------------------------------------------------------- model-independent helpers
@@ -62,12 +67,10 @@ def kernel_bandwidth(n_particles: int, n_state: int) -> float:
 
 @njit
 def systematic_resample(w: np.ndarray, u0: float, idx: np.ndarray) -> None:  # pragma: no cover - compiled
-    """Systematic resampling: one pass over the cumulative weights.
-
-    ``idx[j]`` is the first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]`` (what
-    ``np.searchsorted(np.cumsum(w), positions, side="right")`` and filterpy's
-    ``systematic_resample`` give), never beyond the last particle of positive weight (so rounding in
-    the cumulative sum cannot select a dead particle).
+    """Systematic resampling: ``idx[j]`` is the first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]``
+    (as ``np.searchsorted(np.cumsum(w), positions, side="right")`` and filterpy's
+    ``systematic_resample``), never beyond the last particle of positive weight (so rounding in the
+    cumulative sum cannot select a dead particle).
 
     :param w: normalised weights ``(P,)``. :param u0: a uniform in ``[0, 1)``.
     :param idx: ``(P,)`` integer output.
@@ -89,9 +92,8 @@ def systematic_resample(w: np.ndarray, u0: float, idx: np.ndarray) -> None:  # p
 @njit
 def _draw_affine(mean: np.ndarray, L: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
     """``out[j] = mean + L z[j]`` for standard normals ``z (P, n)``, ``L`` lower triangular ``(n, n)``."""
-    n = mean.shape[0]
     for j in range(z.shape[0]):
-        for r in range(n):
+        for r in range(mean.shape[0]):
             s = mean[r]
             for c in range(r + 1):
                 s += L[r, c] * z[j, c]
@@ -99,43 +101,11 @@ def _draw_affine(mean: np.ndarray, L: np.ndarray, z: np.ndarray, out: np.ndarray
 
 
 @njit
-def _moments(X: np.ndarray, w: np.ndarray, mean: np.ndarray, cov: np.ndarray) -> float:  # pragma: no cover
-    """Weighted mean ``(n,)`` and covariance ``(n, n)`` of ``X (P, n)`` (particles of weight 0 are
-    skipped, whatever their value), into ``mean`` and ``cov``; returns the ESS ``1 / sum w^2``."""
-    P, n = X.shape
-    for r in range(n):
-        mean[r] = 0.0
-        for c in range(n):
-            cov[r, c] = 0.0
-    s2 = 0.0
-    for j in range(P):
-        wj = w[j]
-        if wj > 0.0:
-            s2 += wj * wj
-            for r in range(n):
-                mean[r] += wj * X[j, r]
-    for j in range(P):
-        wj = w[j]
-        if wj > 0.0:
-            for r in range(n):
-                dr = X[j, r] - mean[r]
-                for c in range(r + 1):
-                    cov[r, c] += wj * dr * (X[j, c] - mean[c])
-    for r in range(n):
-        for c in range(r):
-            cov[c, r] = cov[r, c]
-    return 1.0 / s2
-
-
-@njit
 def _normalise(lw: np.ndarray, w: np.ndarray) -> None:  # pragma: no cover
-    """Normalisation in log space: ``lw <- lw - max(lw)`` (a maximum of 0, so the weights cannot all
-    underflow) and ``w = exp(lw) / sum(exp(lw))``; ``lw`` must have a finite maximum.
-
-    A particle below :data:`LOG_WEIGHT_FLOOR` relative to the best gets weight 0 (its log-weight is
-    kept, so later measurements can revive it): below ``e^-300`` its share is nil, and its square
-    and products would underflow into subnormal numbers, whose arithmetic is slow.
-    """
+    """``lw <- lw - max(lw)`` (a maximum of 0, so the weights cannot all underflow) and
+    ``w = exp(lw) / sum(exp(lw))``; ``lw`` must have a finite maximum. A particle below
+    :data:`LOG_WEIGHT_FLOOR` relative to the best gets weight 0 (its log-weight is kept, so later
+    measurements can revive it): its share is nil, and its products would be slow subnormals."""
     mx = -math.inf
     for j in range(lw.shape[0]):
         if lw[j] > mx:
@@ -151,26 +121,12 @@ def _normalise(lw: np.ndarray, w: np.ndarray) -> None:  # pragma: no cover
 
 
 @njit
-def _finite_rows(a: np.ndarray, B: np.ndarray) -> bool:  # pragma: no cover
-    """Every entry of ``a (n,)`` and ``B (n, n)`` is finite."""
-    for r in range(a.shape[0]):
-        if not math.isfinite(a[r]):
-            return False
-        for c in range(B.shape[1]):
-            if not math.isfinite(B[r, c]):
-                return False
-    return True
-
-
-@njit
 def _factor(cov: np.ndarray, L: np.ndarray) -> None:  # pragma: no cover
     """A lower factor ``L L' = cov`` of a PSD ``cov``; if rounding made it indefinite, the square
     roots of the clipped diagonal (a covariance computed as a weighted sum is PSD up to rounding)."""
     if not chol_psd(cov, L):
-        n = cov.shape[0]
-        for r in range(n):
-            for c in range(n):
-                L[r, c] = 0.0
+        L[:] = 0.0
+        for r in range(cov.shape[0]):
             L[r, r] = math.sqrt(max(cov[r, r], 0.0))
 
 
@@ -194,37 +150,33 @@ def _spd_solve(A: np.ndarray, B: np.ndarray, L: np.ndarray, out: np.ndarray) -> 
 
 
 @njit
-def _inflated_nis(lam: float, Sh: np.ndarray, R: np.ndarray, r: np.ndarray, A: np.ndarray, L: np.ndarray,
-                  v: np.ndarray) -> float:  # pragma: no cover
-    """The innovation's squared Mahalanobis distance ``r' (lam Sh + R)^{-1} r``."""
-    p = r.shape[0]
-    for a in range(p):
-        for b in range(p):
-            A[a, b] = lam * Sh[a, b] + R[a, b]
-        v[a, 0] = r[a]
-    _spd_solve(A, v.copy(), L, v)
-    s = 0.0
-    for a in range(p):
-        s += r[a] * v[a, 0]
-    return s
-
-
-@njit
 def _inflation(Sh: np.ndarray, R: np.ndarray, r: np.ndarray) -> float:  # pragma: no cover
     """The factor ``lam >= 1`` on the predicted covariance that makes the innovation ``r (p,)``
     consistent: ``r' (lam Sh + R)^{-1} r = p`` (``Sh = H S H'``), found by bisection on ``log lam``;
     1 when the innovation is consistent already, :data:`MAX_INFLATION` at most."""
     p = r.shape[0]
     A, L, v = np.empty((p, p)), np.empty((p, p)), np.empty((p, 1))
-    if _inflated_nis(1.0, Sh, R, r, A, L, v) <= p:
+
+    def nis(lam: float) -> float:  # r' (lam Sh + R)^{-1} r
+        for a in range(p):
+            for b in range(p):
+                A[a, b] = lam * Sh[a, b] + R[a, b]
+            v[a, 0] = r[a]
+        _spd_solve(A, v.copy(), L, v)
+        s = 0.0
+        for a in range(p):
+            s += r[a] * v[a, 0]
+        return s
+
+    if nis(1.0) <= p:
         return 1.0
     hi = math.log(MAX_INFLATION)
-    if _inflated_nis(MAX_INFLATION, Sh, R, r, A, L, v) >= p:
+    if nis(MAX_INFLATION) >= p:
         return MAX_INFLATION
     lo = 0.0
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if _inflated_nis(math.exp(mid), Sh, R, r, A, L, v) > p:
+        if nis(math.exp(mid)) > p:
             lo = mid
         else:
             hi = mid
@@ -237,29 +189,15 @@ def _reseed_gaussian(m: np.ndarray, S: np.ndarray, H: np.ndarray, R: np.ndarray,
     """The inflated Kalman update of a lost cloud: ``lam`` from :func:`_inflation`, ``S_l = lam S``,
     ``K = S_l H' (H S_l H' + R)^{-1}``, ``ma = m + K r``, ``Sa = S_l - K H S_l`` (symmetrised)."""
     n, p = m.shape[0], r.shape[0]
-    HS = np.zeros((p, n))
+    HS, Sh = np.empty((p, n)), np.empty((p, p))
+    matmul(H, S, HS)
+    matmul(HS, H, Sh, True)
     for a in range(p):
-        for b in range(n):
-            s = 0.0
-            for q in range(n):
-                s += H[a, q] * S[q, b]
-            HS[a, b] = s
-    Sh = np.zeros((p, p))
-    for a in range(p):
-        for b in range(a + 1):
-            s = 0.0
-            for q in range(n):
-                s += HS[a, q] * H[b, q]
-            Sh[a, b] = Sh[b, a] = s
+        for b in range(a):
+            Sh[b, a] = Sh[a, b]
     lam = _inflation(Sh, R, r)
-    A = np.empty((p, p))
-    for a in range(p):
-        for b in range(p):
-            A[a, b] = lam * Sh[a, b] + R[a, b]
-    HSl = np.empty((p, n))
-    for a in range(p):
-        for b in range(n):
-            HSl[a, b] = lam * HS[a, b]
+    A = lam * Sh + R
+    HSl = lam * HS
     Kt = np.empty((p, n))  # K' = A^{-1} H S_l
     _spd_solve(A, HSl, np.empty((p, p)), Kt)
     for a in range(n):
@@ -267,7 +205,6 @@ def _reseed_gaussian(m: np.ndarray, S: np.ndarray, H: np.ndarray, R: np.ndarray,
         for b in range(p):
             s += Kt[b, a] * r[b]
         ma[a] = s
-    for a in range(n):
         for b in range(n):
             s = lam * S[a, b]
             for q in range(p):
@@ -279,10 +216,6 @@ def _reseed_gaussian(m: np.ndarray, S: np.ndarray, H: np.ndarray, R: np.ndarray,
 
 
 # ---------------------------------------------------------------------------------- the kernel
-#: the particle propagations ``ParticleFilter(integrator=...)`` offers
-INTEGRATORS = ("rk4", "heun")
-
-
 @kernel_factory
 def heun_kernel(rows: ModelRows) -> Callable[..., None]:
     """Heun's method (the explicit trapezoid, 2nd order) on one state, in place: ``k`` steps of
@@ -308,14 +241,44 @@ def heun_kernel(rows: ModelRows) -> Callable[..., None]:
 
 
 @kernel_factory
+def moments_kernel(rows: ModelRows) -> Callable[..., float]:
+    """The weighted moments of a particle cloud, through the model's ``mean_x`` and ``res_x``.
+
+    ``moments(X (P, n), w (P,), p, mean (n,), cov (n, n), d (n,)) -> ESS``: ``mean = mean_x(X, w)``,
+    ``cov = sum_j w_j d_j d_j'`` with ``d_j = res_x(X_j, mean)`` over the particles of positive
+    weight (exactly symmetric), and the ESS ``1 / sum w^2``; ``d`` is scratch. Every particle must
+    be finite (a dead one keeps its last live state).
+    """
+    _, res_x, mean_x = residual_rows(rows)
+
+    def moments(X, w, p, mean, cov, d):  # pragma: no cover - compiled or run as is
+        P, n = X.shape
+        mean_x(X, w, p, mean)
+        s2 = 0.0
+        for r in range(n):
+            for c in range(n):
+                cov[r, c] = 0.0
+        for j in range(P):
+            wj = w[j]
+            if wj > 0.0:
+                s2 += wj * wj
+                res_x(X[j], mean, p, d)
+                for r in range(n):
+                    for c in range(r + 1):
+                        cov[r, c] += wj * d[r] * d[c]
+        for r in range(n):
+            for c in range(r):
+                cov[c, r] = cov[r, c]
+        return 1.0 / s2
+
+    return jit_if(moments, rows.jit, inline=True)
+
+
+@kernel_factory
 def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
     """The particle filter's step for a batch of copies, on ``rows`` (compiled when they are).
 
-    Per active copy, the module docstring's list (see :class:`ParticleFilter` for each rule):
-    prediction with the process noise and the dead-particle test, the log-likelihoods, the
-    degenerate-correction rule (skip, or re-seed around the measurement), normalisation in log
-    space, the weighted moments and the ESS, then systematic resampling and the Liu-West kernel.
-
+    Per active copy, the module docstring's list (see :class:`ParticleFilter` for each rule).
     ``step(X, LW, W, U, Y, miss, active, P, gens, cfg, Lq, Qd, G, R, box, counts, streak, M, C, ESS,
     buf) -> int``:
 
@@ -327,21 +290,21 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
     :param gens: the copies' ``numpy.random.Generator`` (a sequence of ``N``).
     :param cfg: ``(h_sub, substeps, resample_threshold, min_log_likelihood, a, h, recover_after)``
         (``h_sub`` the sub-step in s, ``a`` and ``h`` the Liu-West shrinkage and bandwidth).
-    :param Lq: lower factor ``(n, n)`` of the per-step process covariance ``Qd = dt^2 Sigma_w``;
-        :param Qd: that covariance ``(n, n)``.
+    :param Lq: lower factor ``(n, n)`` of the per-step process covariance ``Qd = dt^2 Sigma_w``.
     :param G: ``(p, p)`` with ``G' G = R^{-1}``; :param R: measurement covariance ``(p, p)``.
     :param box: ``(2, n)``: the escape box (a particle outside it, or non-finite, is dead).
-    :param counts: the filter's counters ``(N, C)``; :param streak: ``(N,)`` consecutive degenerate
-        corrections per copy. :param M, C, ESS: the estimate ``(N, n)``, ``(N, n, n)``, ``(N,)``.
+    :param counts: the counters ``(N, C)``; :param streak: ``(N,)`` consecutive degenerate
+        corrections. :param M, C, ESS: the estimate ``(N, n)``, ``(N, n, n)``, ``(N,)``.
     :param buf: scratch ``(P, n)``.
-    :param integrator: the propagation, one of :data:`INTEGRATORS` (a factory option).
+    :param integrator: one of :data:`INTEGRATORS` (a factory option; a discrete model's map is
+        applied as it is).
     :returns: ``-1``, or the first copy whose particles all died (its state is then undefined).
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-    use_heun = integrator == "heun"
-    rk4 = flow_kernel(rows)
-    heun = heun_kernel(rows)
+    use_heun = integrator == "heun" and not rows.discrete
+    rk4, heun, moments = flow_kernel(rows), heun_kernel(rows), moments_kernel(rows)
+    res_y, res_x, _ = residual_rows(rows)
     hrow, jac = rows.h, rows.jac
     n_const, p_const = (rows.dims[0], rows.dims[2]) if rows.dims is not None else (0, 0)
 
@@ -354,7 +317,7 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
         a_shrink, bw, patience = cfg[4], cfg[5], int(cfg[6])
         lo, hi = box[0], box[1]
         work = np.empty((5, n))
-        x, k1, k2, z = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        x, k1, k2, z, d = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
         yv, res = np.empty(p), np.empty(p)
         ll = np.empty(Pn)
         live = np.empty(Pn, dtype=np.bool_)
@@ -370,8 +333,8 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
             prow = P[min(i, P.shape[0] - 1)]
             Xi, lw, w, u = X[i], LW[i], W[i], U[i]
             has_y = not miss[i]
-            # -- prediction, eq. (13): x_j^- = Phi_dt(x_j^+, u) + dt w_j (dead: non-finite or escaped),
-            #    and the update: log q_j = -1/2 |G (y - h(x_j^-))|^2 (-inf when dead or NaN)
+            # -- prediction, eq. (13), with the dead-particle test (a dead one keeps its last state),
+            #    and the update: log q_j = -1/2 |G res_y(y, h(x_j^-))|^2 (-inf when dead or NaN)
             n_dead = 0
             ll_max = -math.inf
             for j in range(Pn):
@@ -389,36 +352,36 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
                     for c in range(r + 1):
                         s += Lq[r, c] * z[c]
                     x[r] = s
-                    Xi[j, r] = s
                     if not (math.isfinite(s) and lo[r] <= s <= hi[r]):
                         ok = False
                 live[j] = ok
                 v = -math.inf
                 if not ok:
                     n_dead += 1
-                elif has_y:
-                    hrow(x, prow, yv)
-                    for r in range(p):
-                        res[r] = Y[i, r] - yv[r]
-                    q = 0.0
-                    for r in range(p):
-                        s = 0.0
-                        for c in range(r + 1):
-                            s += G[r, c] * res[c]
-                        q += s * s
-                    v = -0.5 * q
-                    if not v == v:  # h gave NaN: no likelihood
-                        v = -math.inf
-                    if v > ll_max:
-                        ll_max = v
+                else:
+                    for r in range(n):
+                        Xi[j, r] = x[r]
+                    if has_y:
+                        hrow(x, prow, yv)
+                        res_y(Y[i], yv, prow, res)
+                        q = 0.0
+                        for r in range(p):
+                            s = 0.0
+                            for c in range(r + 1):
+                                s += G[r, c] * res[c]
+                            q += s * s
+                        v = -0.5 * q
+                        if not v == v:  # h gave NaN: no likelihood
+                            v = -math.inf
+                        if v > ll_max:
+                            ll_max = v
                 ll[j] = v
             if n_dead == Pn:
                 if failed < 0:
                     failed = i
                 continue
             counts[i, _DEAD] += n_dead
-            corrected = False
-            recover = False
+            corrected = recover = False
             if has_y:
                 if ll_max >= min_ll and ll_max > -math.inf:
                     streak[i] = 0
@@ -437,39 +400,34 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
                     if not live[j]:
                         lw[j] = -math.inf
             changed = corrected or n_dead > 0
-            # -- normalisation in log space (a maximum of 0: the weights cannot all underflow)
             if changed:
                 _normalise(lw, w)
             if recover:
                 # re-seed around the measurement: the inflated Kalman update of the predicted cloud
                 # (prior weights, live particles) plus the per-step process covariance
-                _moments(Xi, w, m0, S0)
+                moments(Xi, w, prow, m0, S0, d)
                 for r in range(n):
                     for c in range(n):
                         S0[r, c] += Qd[r, c]
                 jac(m0, u, prow, Fx, Fu, Hm)
                 hrow(m0, prow, yv)
-                for r in range(p):
-                    res[r] = Y[i, r] - yv[r]
+                res_y(Y[i], yv, prow, res)
                 _reseed_gaussian(m0, S0, Hm, R, res, ma, Sa)
-                if _finite_rows(ma, Sa):
+                if np.all(np.isfinite(ma)) and np.all(np.isfinite(Sa)):
                     counts[i, _RECOVERIES] += 1
                     _factor(Sa, L)
                     for j in range(Pn):
                         for r in range(n):
-                            z[r] = g.standard_normal()
-                        for r in range(n):
-                            s = ma[r]
-                            for c in range(r + 1):
-                                s += L[r, c] * z[c]
-                            Xi[j, r] = s
+                            buf[j, r] = g.standard_normal()
+                    _draw_affine(ma, L, buf, Xi)
+                    for j in range(Pn):
                         lw[j] = 0.0
                         w[j] = 1.0 / Pn
-                    ESS[i] = _moments(Xi, w, M[i], C[i])
+                    ESS[i] = moments(Xi, w, prow, M[i], C[i], d)
                     continue
                 counts[i, _SKIPPED] += 1  # no finite re-seed (h or its Jacobian not finite): skip
             # -- estimation: weighted moments before resampling, and the ESS
-            ess = _moments(Xi, w, M[i], C[i])
+            ess = moments(Xi, w, prow, M[i], C[i], d)
             ESS[i] = ess
             # -- systematic resampling, then the Liu-West kernel (mean and covariance kept)
             if changed and (n_dead > 0 or thr >= 1.0 or ess < thr * Pn):
@@ -478,44 +436,40 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
                 for j in range(Pn):
                     for r in range(n):
                         buf[j, r] = Xi[idx[j], r]
+                # the jitter's scale: bandwidth plus the weighted covariance's small-sample deficit
+                kappa = (1.0 - 1.0 / Pn) * ess / (ess - 1.0) if ess > 1.0 else 1.0
+                bwe = math.sqrt(bw * bw + max(kappa - 1.0, 0.0))
                 if bw > 0.0:
-                    # the jitter's scale: bandwidth plus the weighted covariance's small-sample deficit
-                    kappa = (1.0 - 1.0 / Pn) * ess / (ess - 1.0) if ess > 1.0 else 1.0
-                    bwe = math.sqrt(bw * bw + max(kappa - 1.0, 0.0))
                     _factor(C[i], L)
-                    mean = M[i]
-                    for j in range(Pn):
+                mean = M[i]
+                for j in range(Pn):
+                    if bw > 0.0:
                         for r in range(n):
                             z[r] = g.standard_normal()
+                        # the shrinkage's centre: the mean on the particle's branch, moved by the
+                        # plain difference less the model's residual (whole turns of an angle, else 0)
+                        res_x(buf[j], mean, prow, d)
                         for r in range(n):
                             s = 0.0
                             for c in range(r + 1):
                                 s += L[r, c] * z[c]
-                            Xi[j, r] = a_shrink * buf[j, r] + (1.0 - a_shrink) * mean[r] + bwe * s
-                else:
-                    for j in range(Pn):
+                            centre = mean[r] + ((buf[j, r] - mean[r]) - d[r])
+                            Xi[j, r] = a_shrink * buf[j, r] + (1.0 - a_shrink) * centre + bwe * s
+                    else:
                         for r in range(n):
                             Xi[j, r] = buf[j, r]
-                for j in range(Pn):
                     lw[j] = 0.0
                     w[j] = 1.0 / Pn
         return failed
 
-    if rows.jit:
-        return jit_if(step, True)
-
-    def quiet(*args: Any) -> int:  # run as Python: overflow is detected and counted, not warned about
-        with np.errstate(all="ignore"):
-            return step(*args)
-
-    return quiet
+    return quiet_if_python(step, rows.jit)  # as Python: overflow is detected and counted, not warned about
 
 
 # ------------------------------------------------------------------------------------ the filter
 def _as_float(value: Any, name: str) -> float:
-    if isinstance(value, bool | np.bool_) or isinstance(value, str):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
     try:
+        if isinstance(value, bool | np.bool_ | str):
+            raise TypeError
         return float(value)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a real number, got {value!r}") from exc
@@ -531,118 +485,85 @@ def _as_int(value: Any, name: str, low: int) -> int:
     return int(value)
 
 
+def _check(ok: bool, name: str, bound: str, value: Any) -> None:
+    if not ok:
+        raise ValueError(f"{name} must be in {bound}, got {value!r}")
+
+
 class ParticleFilter(Estimator):
     """Bootstrap particle filter (paper Sec. III-B) with moment-preserving regularisation.
 
-    One filter or a batch of ``N`` independent ones, decided by the prior given
-    to :meth:`reset` (see :class:`~sdre_gym.estimators.base.Estimator`); each
-    copy carries ``P = n_particles`` particles. The step is :func:`pf_kernel`,
-    compiled for models with compiled row functions (both paper systems) and
-    run as Python for any other model (an :class:`~sdre_gym.models.ODEModel`:
-    the same arithmetic, slower).
+    One filter or a batch of ``N`` independent ones, decided by the prior given to :meth:`reset`
+    (see :class:`~sdre_gym.estimators.base.Estimator`); each copy carries ``P = n_particles``
+    particles. The step is :func:`pf_kernel`, compiled for models with compiled row functions (both
+    paper systems) and run as Python for any other model (the same arithmetic, slower).
 
-    **Propagation.** Each particle moves over the sample interval by the
-    filter's ``integrator`` plus the per-step increment ``dt w``, ``w ~ N(0,
-    process_cov)``: per-step covariance ``process_cov * dt**2``, the env's
-    convention. ``"heun"`` (the default) is Heun's method, the explicit
-    trapezoid (:func:`heun_kernel`, on the model's ``substeps``): two
-    evaluations of ``f`` per step instead of RK4's four. Over one 0.01 s
-    interval of the paper systems it stays within 3e-5 of the RK4 flow, far
-    below the per-step process noise (``dt sqrt(Sigma_w) = 1e-3``). ``"rk4"`` is
-    the model's own RK4 flow, the env's discretisation
-    (:func:`sdre_gym.kernels.flow_kernel`).
+    **Propagation.** Each particle moves over the sample interval by the ``integrator`` plus the
+    per-step increment ``dt w``, ``w ~ N(0, process_cov)`` (per-step covariance
+    ``process_cov * dt**2``, the env's convention; for a
+    :class:`~sdre_gym.models.DiscreteModel` that is its ``step_cov``). ``"heun"`` (the default) is
+    Heun's method (:func:`heun_kernel`, on the model's ``substeps``): two evaluations of ``f`` per
+    step instead of RK4's four, with an error far below the per-step process noise of the paper
+    systems. ``"rk4"`` is the model's own flow (:func:`sdre_gym.kernels.flow_kernel`), the env's
+    discretisation. A discrete model's map is applied as it is, whatever the ``integrator``.
 
-    **Weights** live in log space, shifted to a maximum of 0 before they are
-    exponentiated and normalised, so they cannot all underflow (a particle more
-    than ``e^300`` below the best gets weight 0). The estimate is the weighted
-    mean and covariance before resampling.
+    **Weights** live in log space, shifted to a maximum of 0 before they are exponentiated, so
+    they cannot all underflow. **Resampling** is systematic, with one uniform from the copy's own
+    generator, when ``ESS = 1 / sum w^2`` falls below ``resample_threshold * P`` (``1.0``: at every
+    corrected step, the paper's list) or a particle died.
 
-    **Resampling** is systematic: one pass over the cumulative weights with one
-    uniform from the copy's own :class:`numpy.random.Generator`, when the
-    effective sample size ``ESS = 1 / sum w^2`` falls below
-    ``resample_threshold * P`` (``1.0``: at every corrected step, the paper's
-    list) or a particle died.
-
-    **Regularisation** (``regularization``, default 1). After each resampling
-    the particles are moved by the Liu-West kernel (Liu and West, 2001)::
+    **Regularisation** (``regularization``). After each resampling the Liu-West kernel (Liu and
+    West, 2001) moves the particles::
 
         x_j <- a x_j + (1 - a) mean + h' G z_j,   G G' = cov,   a = sqrt(1 - h^2),   z_j ~ N(0, I)
 
-    with ``mean``, ``cov`` the weighted moments just before resampling, the
-    bandwidth ``h = regularization * (4 / (P (n + 2)))^(1 / (n + 4))`` (the
-    optimal Gaussian-kernel bandwidth, :func:`kernel_bandwidth`: 0.355 for 500
-    particles and 2 states) and ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P)
-    ESS / (ESS - 1)``. Resampling duplicates particles; the jitter makes them
-    distinct again, which the small process noise of the paper systems cannot.
-    The shrinkage toward the mean keeps the cloud's mean and covariance
-    (``a^2 + h^2 = 1``), where a jitter alone widens the cloud by ``h^2 cov`` at
-    every resampling and biases the posterior. ``kappa`` undoes the small-sample
-    shrinkage of a weighted covariance (its expectation is ``(1 - 1/ESS)`` of the
-    posterior's, that of ``P`` equally weighted draws ``(1 - 1/P)``), which
-    would otherwise accumulate over resamplings. Against an exact grid filter
-    (tests/test_particle_filter.py) the default filter's seed-averaged mean and
-    variance match the exact posterior's. ``regularization=0`` is the paper's
-    plain bootstrap filter (no jitter, no correction).
+    with the weighted moments just before resampling, ``h = regularization *``
+    :func:`kernel_bandwidth` and ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P) ESS / (ESS - 1)``.
+    The jitter makes resampled duplicates distinct again (the small process noise of the paper
+    systems cannot); the shrinkage keeps the cloud's mean and covariance (``a^2 + h^2 = 1``), and
+    ``kappa`` undoes the small-sample shrinkage of a weighted covariance (``1 - 1/ESS`` of the
+    posterior's, against ``1 - 1/P`` for equal weights). For an angle state the mean is taken on
+    each particle's branch. ``regularization=0`` is the paper's plain bootstrap filter.
 
-    **Dead particles.** A particle whose propagated state is non-finite or
-    leaves the *escape box* gets weight 0, is counted in ``dead_particles``,
-    and is replaced at the resampling that its death forces; the moments (and so
-    the regulariser's covariance) come from live particles only. The escape box
-    is the model's safe region scaled about the target by ``escape_factor``
-    (default 10): ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)``.
-    The env terminates an episode where the state leaves the safe region, so a
-    particle far outside it describes no state the filter can be asked about.
-    When every particle of a copy dies the filter raises
-    :class:`FloatingPointError` naming it (the prior or the noise is then far
-    outside the model's region; reset it).
+    **Dead particles.** A particle whose propagated state is non-finite or leaves the *escape box*
+    (the model's safe region scaled about the target by ``escape_factor``:
+    ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)``) gets weight 0, is counted in
+    ``dead_particles`` and is replaced at the resampling its death forces; the moments come from
+    live particles only. When every particle of a copy dies the filter raises
+    :class:`FloatingPointError` naming it.
 
-    **Lost track.** A correction is *degenerate* when no live particle has a
-    finite log-likelihood or the largest one is below ``min_log_likelihood``
-    (default -500: every residual beyond 31.6 measurement standard deviations,
-    an impossible measurement for every particle). An isolated degenerate
-    measurement (an outlier) is skipped: the step is a prediction only,
-    counted in ``skipped_corrections``. At the ``recover_after``-th consecutive
-    degenerate correction (default 3) the filter has lost track and re-seeds
-    around the measurement, counted in ``recoveries``: with the predicted
-    cloud's mean ``m`` and covariance ``S`` (plus the per-step process
-    covariance), ``H = dh/dx(m)`` and the innovation ``r = y - h(m)``, the
-    covariance is inflated by the smallest ``lam >= 1`` that makes ``r``
-    consistent (``r' (lam H S H' + R)^{-1} r = p``), and the particles are drawn
-    afresh from the Kalman update ``N(m + K r, (I - K H) lam S)``,
-    ``K = lam S H' (lam H S H' + R)^{-1}`` (``lam`` at most ``MAX_INFLATION``),
-    with uniform weights. The filter then goes on tracking from there. Where
-    ``h`` or its Jacobian give no finite re-seed, the correction is skipped and
-    counted instead.
+    **Lost track.** A correction is *degenerate* when no live particle has a finite
+    log-likelihood or the largest is below ``min_log_likelihood``. An isolated one (an outlier) is
+    skipped (``skipped_corrections``). At the ``recover_after``-th in a row the filter re-seeds
+    around the measurement (``recoveries``): with the predicted cloud's mean ``m`` and covariance
+    ``S`` (plus the per-step process covariance), ``H = dh/dx(m)`` and ``r = res_y(y, h(m))``, the
+    covariance is inflated by the smallest ``lam >= 1`` with ``r' (lam H S H' + R)^{-1} r = p``
+    (at most :data:`MAX_INFLATION`), and the particles are drawn afresh, with uniform weights,
+    from the Kalman update ``N(m + K r, (I - K H) lam S)``, ``K = lam S H' (lam H S H' + R)^{-1}``.
+    Where that is not finite, the correction is skipped and counted instead.
 
-    **Random numbers.** Each copy owns a :class:`numpy.random.Generator`. At
-    :meth:`reset` a copy draws its ``P x n`` prior normals; per step it draws
-    ``P x n`` process normals (particle by particle), and, when it resamples, one
-    uniform and then, with regularisation, ``P x n`` jitter normals (a recovery
-    draws ``P x n`` normals instead). The same seed gives the same trajectory
-    bit for bit; a pickled or copied filter continues bit-identically; the
-    global numpy RNG is never touched. Seeds (``seed`` of the constructor, used
-    at the first reset, or of :meth:`reset`, which wins):
+    **Random numbers.** Each copy owns a :class:`numpy.random.Generator`: at :meth:`reset` it draws
+    its ``P x n`` prior normals; per step ``P x n`` process normals and, when it resamples, one
+    uniform and (with regularisation) ``P x n`` jitter normals, or ``P x n`` normals for a
+    recovery. The same seed gives the same trajectory bit for bit, a pickled or copied filter
+    continues bit-identically, and the global numpy RNG is never touched. Seeds (``seed`` of the
+    constructor, used at the first reset, or of :meth:`reset`, which wins):
 
-    - one filter: an int, a :class:`numpy.random.SeedSequence` (``default_rng(seed)``) or a
-      :class:`numpy.random.Generator` (used as it is);
-    - a batch of ``N``: an int ``s`` gives copy ``i`` the generator of ``s + i``
-      (Gymnasium's vector-env convention: copy ``i`` equals a single filter seeded
-      ``s + i``, bit for bit); a SeedSequence gives copy ``i`` its ``i``-th
-      spawned child; a sequence of ``N`` seeds (or, with ``mask``, one per reset
-      copy) seeds each copy as a single filter. A single Generator cannot feed
-      several copies.
-    - ``None`` keeps the copies' current generators (the first reset, or one
-      that changes ``N``, seeds from the constructor's seed).
+    - one filter: an int, a :class:`numpy.random.SeedSequence` or a Generator (used as it is);
+    - a batch of ``N``: an int ``s`` gives copy ``i`` the generator of ``s + i`` (Gymnasium's
+      vector-env convention: copy ``i`` equals a single filter seeded ``s + i``); a SeedSequence
+      gives copy ``i`` its ``i``-th spawned child; a sequence of ``N`` seeds (or, with ``mask``,
+      one per reset copy) seeds each copy as a single filter. A Generator cannot feed several copies.
+    - ``None`` keeps the copies' current generators (the first reset, or one that changes ``N``,
+      seeds from the constructor's seed).
 
-    **diagnostics**: ``steps``, ``missing_measurements``, ``resamples``,
-    ``dead_particles`` (particles killed, summed over steps),
-    ``skipped_corrections``, ``recoveries``, and ``ess`` (the effective sample
-    size of the last step, not a counter).
+    **diagnostics**: ``steps``, ``missing_measurements``, ``resamples``, ``dead_particles``,
+    ``skipped_corrections``, ``recoveries``, and ``ess`` (the last step's effective sample size).
 
     :param model: the SDC model.
     :param n_particles: ``P``, an integer ``>= 2`` (paper: 500).
-    :param process_cov: ``Sigma_w`` of the filter ``(n, n)`` (noise on the derivative; per-step
-        covariance ``process_cov * dt**2``), default ``process_inflation * model.process_cov``.
+    :param process_cov: ``Sigma_w`` of the filter ``(n, n)``, default
+        ``process_inflation * model.process_cov``.
     :param meas_cov: measurement covariance ``R`` ``(p, p)``, default ``model.meas_cov``.
     :param resample_threshold: resample when ``ESS < resample_threshold * P``, in ``(0, 1]``.
     :param seed: the generators' seed (see "Random numbers").
@@ -653,9 +574,9 @@ class ParticleFilter(Estimator):
     :param min_log_likelihood: degeneracy threshold on the largest log-likelihood
         (``-1/2`` the squared Mahalanobis distance), in ``[-inf, 0)``.
     :param recover_after: consecutive degenerate corrections that trigger a re-seed, an integer
-        ``>= 1`` (1: re-seed at once).
+        ``>= 1``.
     :param escape_factor: scale of the escape box about the target, in ``[1, inf]``.
-    :param integrator: the propagation, ``"heun"`` or ``"rk4"`` (see "Propagation").
+    :param integrator: ``"heun"`` or ``"rk4"`` (see "Propagation").
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     """
 
@@ -681,39 +602,28 @@ class ParticleFilter(Estimator):
         integrator: str = "heun",
         nan_policy: str = "skip",
     ) -> None:
-        P = _as_int(n_particles, "n_particles", 2)
+        P = self.n_particles = _as_int(n_particles, "n_particles", 2)
         super().__init__(model, nan_policy=nan_policy)
         n, p = self.n_state, self.n_obs
-        self.n_particles = P
-        inflation = _as_float(process_inflation, "process_inflation")
-        if not (math.isfinite(inflation) and inflation >= 1.0):
-            raise ValueError(f"process_inflation must be in [1, inf), got {process_inflation!r}")
-        self.process_inflation = inflation
+        self.process_inflation = inflation = _as_float(process_inflation, "process_inflation")
+        _check(math.isfinite(inflation) and inflation >= 1.0, "process_inflation", "[1, inf)", process_inflation)
         self.process_cov = self._validated_noise(process_cov, inflation * model.process_cov, "process_cov", n,
                                                  definite=False)
         self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
-        thr = _as_float(resample_threshold, "resample_threshold")
-        if not 0.0 < thr <= 1.0:
-            raise ValueError(f"resample_threshold must be in (0, 1], got {resample_threshold!r}")
-        self.resample_threshold = thr
+        self.resample_threshold = thr = _as_float(resample_threshold, "resample_threshold")
+        _check(0.0 < thr <= 1.0, "resample_threshold", "(0, 1]", resample_threshold)
         h_opt = kernel_bandwidth(P, n)
-        reg = _as_float(regularization, "regularization")
-        if not (0.0 <= reg < 1.0 / h_opt):
-            raise ValueError(f"regularization must be in [0, {1.0 / h_opt:.6g}) (bandwidth h = "
-                             f"regularization * {h_opt:.6g} below 1), got {regularization!r}")
-        self.regularization = reg
+        self.regularization = reg = _as_float(regularization, "regularization")
+        _check(0.0 <= reg < 1.0 / h_opt, "regularization",
+               f"[0, {1.0 / h_opt:.6g}) (bandwidth h = regularization * {h_opt:.6g} below 1)", regularization)
         #: the Liu-West bandwidth ``h`` and shrinkage ``a = sqrt(1 - h^2)``
         self.bandwidth = reg * h_opt
         self.shrinkage = math.sqrt(1.0 - self.bandwidth**2)
-        mll = _as_float(min_log_likelihood, "min_log_likelihood")
-        if not mll < 0.0:  # NaN fails too
-            raise ValueError(f"min_log_likelihood must be in [-inf, 0), got {min_log_likelihood!r}")
-        self.min_log_likelihood = mll
+        self.min_log_likelihood = mll = _as_float(min_log_likelihood, "min_log_likelihood")
+        _check(mll < 0.0, "min_log_likelihood", "[-inf, 0)", min_log_likelihood)  # NaN fails too
         self.recover_after = _as_int(recover_after, "recover_after", 1)
-        esc = _as_float(escape_factor, "escape_factor")
-        if not esc >= 1.0:
-            raise ValueError(f"escape_factor must be in [1, inf], got {escape_factor!r}")
-        self.escape_factor = esc
+        self.escape_factor = esc = _as_float(escape_factor, "escape_factor")
+        _check(esc >= 1.0, "escape_factor", "[1, inf]", escape_factor)
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
         self.integrator = integrator
@@ -724,8 +634,7 @@ class ParticleFilter(Estimator):
                              dtype=np.float64)
         self._Qd = np.ascontiguousarray(self.process_cov * self.dt**2)
         self._Lq = np.zeros((n, n))
-        if not chol_psd(self._Qd, self._Lq):  # validated PSD: rounding only
-            self._Lq = np.diag(np.sqrt(np.clip(np.diag(self._Qd), 0.0, None)))
+        _factor(self._Qd, self._Lq)  # validated PSD: a failure is rounding only
         self._G = np.ascontiguousarray(np.linalg.inv(np.linalg.cholesky(self.meas_cov)))  # G' G = R^-1
         self._R = np.ascontiguousarray(self.meas_cov)
         xt = np.asarray(model.x_target, dtype=np.float64)
@@ -735,15 +644,12 @@ class ParticleFilter(Estimator):
         self._box = np.ascontiguousarray(np.stack([np.where(np.isnan(low), -np.inf, low),
                                                    np.where(np.isnan(high), np.inf, high)]))
         self._gens: list[np.random.Generator] | None = None
-        self._Xp: np.ndarray | None = None  # particles (N, P, n)
-        self._LW: np.ndarray | None = None  # log-weights (N, P), maximum 0
-        self._W: np.ndarray | None = None  # weights (N, P)
-        self._C: np.ndarray | None = None  # covariances (N, n, n)
-        self._ess: np.ndarray | None = None  # (N,)
-        self._streak: np.ndarray | None = None  # consecutive degenerate corrections (N,)
+        # particles (N, P, n), log-weights (N, P) with maximum 0, weights (N, P), covariances
+        # (N, n, n), ESS (N,) and consecutive degenerate corrections (N,): allocated at reset
+        self._Xp = self._LW = self._W = self._C = self._ess = self._streak = None
         self._buf = np.empty((P, n))
 
-    # ------------------------------------------------------------------ kernel
+    # ------------------------------------------------------------------ kernel and seeding
     def _build_kernel(self) -> Any:
         return pf_kernel(self.rows, self.integrator)
 
@@ -751,8 +657,7 @@ class ParticleFilter(Estimator):
         """The generators as the kernel takes them (a typed list for compiled kernels)."""
         g = self.__dict__.get("_gen_cache")
         if g is None:
-            g = TypedList(self._gens) if self.rows.jit else list(self._gens)
-            self.__dict__["_gen_cache"] = g
+            g = self.__dict__["_gen_cache"] = TypedList(self._gens) if self.rows.jit else list(self._gens)
         return g
 
     def __getstate__(self) -> dict[str, Any]:
@@ -760,7 +665,6 @@ class ParticleFilter(Estimator):
         state.pop("_gen_cache", None)  # rebuilt on demand, around the same Generator objects
         return state
 
-    # ------------------------------------------------------------------ seeding
     def _generator(self, seed: Any, copy: int | None) -> np.random.Generator:
         """The generator for one copy: ``copy`` is its index in a batch (``None``: one filter)."""
         if isinstance(seed, np.random.Generator):
@@ -768,11 +672,10 @@ class ParticleFilter(Estimator):
                 raise ValueError("a single Generator cannot seed several copies; pass a sequence of N seeds")
             return seed
         if isinstance(seed, np.random.SeedSequence):
-            if copy is None:
-                return np.random.default_rng(seed)
-            child = np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, copy),
-                                           pool_size=seed.pool_size)
-            return np.random.default_rng(child)
+            if copy is not None:
+                seed = np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, copy),
+                                              pool_size=seed.pool_size)
+            return np.random.default_rng(seed)
         if seed is None:
             return np.random.default_rng()
         if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer):
@@ -795,12 +698,9 @@ class ParticleFilter(Estimator):
         if seed is None:
             return
         if isinstance(seed, list | tuple | np.ndarray):
-            if len(seed) == N:
-                seeds = [seed[i] for i in idx.tolist()]
-            elif len(seed) == len(idx):
-                seeds = list(seed)
-            else:
+            if len(seed) not in (N, len(idx)):
                 raise ValueError(f"seed must be a sequence of {N} seeds (or one per reset copy), got {len(seed)}")
+            seeds = [seed[i] for i in idx.tolist()] if len(seed) == N else list(seed)
             new = [self._generator(s, None) for s in seeds]
         else:
             new = [self._generator(seed, copy_of(i)) for i in idx.tolist()]
@@ -814,22 +714,19 @@ class ParticleFilter(Estimator):
     def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
         N, P, n = self.num_envs, self.n_particles, self.n_state
         if self._Xp is None or self._Xp.shape[0] != N:
-            self._Xp = np.zeros((N, P, n))
-            self._LW = np.zeros((N, P))
-            self._W = np.full((N, P), 1.0 / P)
-            self._C = np.zeros((N, n, n))
-            self._ess = np.full(N, float(P))
-            self._streak = np.zeros(N, dtype=np.int64)
+            self._Xp, self._LW, self._W = np.zeros((N, P, n)), np.zeros((N, P)), np.full((N, P), 1.0 / P)
+            self._C, self._ess, self._streak = np.zeros((N, n, n)), np.full(N, float(P)), np.zeros(N, dtype=np.int64)
         self._seed_copies(idx, seed)
-        L = np.empty((n, n))
-        z = np.empty((P, n))
+        moments = moments_kernel(self.rows)
+        L, z, d = np.empty((n, n)), np.empty((P, n)), np.empty(n)
+        prow = self._params[0]
         for j, i in enumerate(idx.tolist()):
             _factor(np.ascontiguousarray(cov[j]), L)
             self._gens[i].standard_normal(out=z)
             _draw_affine(mean[j], L, z, self._Xp[i])
             self._LW[i] = 0.0
             self._W[i] = 1.0 / P
-            self._ess[i] = _moments(self._Xp[i], self._W[i], self._X[i], self._C[i])
+            self._ess[i] = moments(self._Xp[i], self._W[i], prow, self._X[i], self._C[i], d)
             self._streak[i] = 0
 
     def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
@@ -845,25 +742,25 @@ class ParticleFilter(Estimator):
                 f"{self._box.tolist()}); the prior or the noise is far outside the model's region: reset it"
             )
 
+    def _read(self, a: np.ndarray | None) -> np.ndarray:
+        if a is None:
+            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
+        return a.copy() if self.batched else a[0].copy()
+
     def _cov(self) -> np.ndarray:
         if self._C is None:
             raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
         return self._C
 
-    # ------------------------------------------------------------------ read-outs
     @property
     def particles(self) -> np.ndarray:
         """The particles ``(P, n)`` or ``(N, P, n)`` (a copy; after the last resampling)."""
-        if self._Xp is None:
-            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
-        return self._Xp.copy() if self.batched else self._Xp[0].copy()
+        return self._read(self._Xp)
 
     @property
     def weights(self) -> np.ndarray:
         """The normalised weights ``(P,)`` or ``(N, P)`` (a copy)."""
-        if self._W is None:
-            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
-        return self._W.copy() if self.batched else self._W[0].copy()
+        return self._read(self._W)
 
     @property
     def diagnostics(self) -> dict[str, Any]:

@@ -55,7 +55,7 @@ import numpy as np
 
 from sdre_gym._validation import as_finite_array
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, njit
+from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
 from sdre_gym.models.base import SDCModel
 
 __all__ = [
@@ -64,7 +64,7 @@ __all__ = [
     "merwe_weights",
     "chol_jitter",
     "sigma_points",
-    "unscented_moments",
+    "weighted_outer",
     "resolved",
     "all_finite",
     "ukf_kernel",
@@ -239,23 +239,18 @@ def all_finite(x: np.ndarray, P: np.ndarray) -> bool:  # pragma: no cover - comp
 
 
 @njit
-def unscented_moments(sig: np.ndarray, Wm: np.ndarray, Wc: np.ndarray, noise: np.ndarray,
-                      mean: np.ndarray, cov: np.ndarray) -> None:  # pragma: no cover - compiled
-    """Unscented transform of ``sig (2n+1, d)``: ``mean (d,) = sum_s Wm_s sig_s`` and
-    ``cov (d, d) = sum_s Wc_s (sig_s - mean)(sig_s - mean)' + noise``, exactly symmetric."""
-    ns, d = sig.shape
-    for a in range(d):
-        acc = 0.0
-        for s in range(ns):
-            acc += Wm[s] * sig[s, a]
-        mean[a] = acc
-    for a in range(d):
-        for b in range(a, d):
+def weighted_outer(D: np.ndarray, E: np.ndarray, Wc: np.ndarray, noise: np.ndarray, out: np.ndarray,
+                   sym: bool) -> None:  # pragma: no cover - compiled
+    """``out (d, e) = sum_s Wc_s D_s E_s' + noise`` for deviations ``D (2n+1, d)``, ``E (2n+1, e)``;
+    with ``sym`` (``E`` is ``D``) the upper triangle is computed and mirrored (exactly symmetric)."""
+    for a in range(D.shape[1]):
+        for b in range(a if sym else 0, E.shape[1]):
             acc = 0.0
-            for s in range(ns):
-                acc += Wc[s] * (sig[s, a] - mean[a]) * (sig[s, b] - mean[b])
-            cov[a, b] = acc + noise[a, b]
-            cov[b, a] = cov[a, b]
+            for s in range(D.shape[0]):
+                acc += Wc[s] * D[s, a] * E[s, b]
+            out[a, b] = acc + noise[a, b]
+            if sym:
+                out[b, a] = out[a, b]
 
 
 # failure codes written by the kernel into status[i]: 4 * stage + kind
@@ -285,6 +280,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
     """
     flow = flow_kernel(rows)
     hrow = rows.h
+    res_y, res_x, mean_x = residual_rows(rows)
 
     def ukf(X, P, U, Y, miss, active, params, counts, W, spread, Qd, R, h, k, status):  # pragma: no cover
         N, n = X.shape
@@ -306,6 +302,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
         xn = np.empty(n)
         Pn = np.empty((n, n))
         work = np.empty((5, n))
+        D, Dz, r, nz = np.empty((ns, n)), np.empty((ns, p)), np.empty(p), np.zeros((n, p))
         failed = 0
         for i in range(N):
             status[i] = 0
@@ -327,7 +324,10 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             sigma_points(x, L, sig)
             for s in range(ns):
                 flow(sig[s], u, pr, h, k, sig[s], work)
-            unscented_moments(sig, Wm, Wc, Qd, xp, Pp)
+            mean_x(sig, Wm, pr, xp)
+            for s in range(ns):
+                res_x(sig[s], xp, pr, D[s])
+            weighted_outer(D, D, Wc, Qd, Pp, True)
             if miss[i]:  # no measurement: the prediction is the estimate
                 kind = 0
                 if not all_finite(xp, Pp):
@@ -360,13 +360,23 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             sigma_points(xp, L, sig)
             for s in range(ns):
                 hrow(sig[s], pr, sigh[s])
-            unscented_moments(sigh, Wm, Wc, R, zp, S)
-            for a in range(n):
+            # z = sum_s Wm_s Z_s with each Z_s moved onto Z_0's branch (by the plain difference less
+            # res_y: whole turns for an angle output, 0 otherwise); deviations and innovation by res_y
+            for c in range(p):
+                acc = 0.0
+                for s in range(ns):
+                    acc += Wm[s] * sigh[s, c]
+                zp[c] = acc
+            for s in range(ns):
+                res_y(sigh[s], sigh[0], pr, r)
                 for c in range(p):
-                    acc = 0.0
-                    for s in range(ns):
-                        acc += Wc[s] * (sig[s, a] - xp[a]) * (sigh[s, c] - zp[c])
-                    Pxz[a, c] = acc
+                    zp[c] -= Wm[s] * ((sigh[s, c] - sigh[0, c]) - r[c])
+            for s in range(ns):
+                res_y(sigh[s], zp, pr, Dz[s])
+                res_x(sig[s], xp, pr, D[s])
+            weighted_outer(Dz, Dz, Wc, R, S, True)
+            weighted_outer(D, Dz, Wc, nz, Pxz, False)
+            res_y(Y[i], zp, pr, r)
             code = chol_jitter(S, Ls)
             if code >= 2:
                 status[i] = 4 * _INNOVATION + code - 1
@@ -388,7 +398,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             for a in range(n):
                 acc = xp[a]
                 for c in range(p):
-                    acc += K[a, c] * (Y[i, c] - zp[c])
+                    acc += K[a, c] * r[c]
                 xn[a] = acc
             for a in range(n):
                 for b in range(a, n):
