@@ -12,6 +12,13 @@ the SDRE kernel is compiled and solves each state's Riccati equation in closed f
 (:func:`sdre_gym.riccati.companion_care_row`); for any other model the same kernel
 runs as Python and solves it with :func:`sdre_gym.riccati.lqr_gain`.
 
+**Discrete-time models** (a :class:`~sdre_gym.models.DiscreteModel`, ``x_{k+1} = F(x_k, u_k)``
+with ``F(x, u) - x* = A(x)(x - x*) + B(x) u``): the policies are the discrete SDRE and the
+discrete LQR, ``u = -K (x - x*)`` with ``K = (R + B'PB)^{-1} B'PA`` and ``P`` the stabilising
+solution of the discrete algebraic Riccati equation (:func:`sdre_gym.riccati.dlqr_gain`), at
+the state's ``A(x), B(x)`` (SDRE) or at the map's Jacobians at the target (LQR and the
+fallback gain). The same kernel runs, as Python.
+
 Numerical trouble is handled on purpose and counted in ``diagnostics``:
 
 ``fallback_steps`` (SDRE)
@@ -41,7 +48,7 @@ import numpy as np
 from sdre_gym._validation import check_covariance
 from sdre_gym.kernels import ModelRows, jit_if, kernel_factory, njit
 from sdre_gym.models import SDCModel
-from sdre_gym.riccati import RiccatiError, companion_care_row, lqr_gain
+from sdre_gym.riccati import RiccatiError, companion_care_row, dlqr_gain, lqr_gain
 
 __all__ = ["SDREAgent", "LQRAgent", "sdre_policy_kernel", "linear_policy", "feedback_row"]
 
@@ -176,6 +183,25 @@ def _general_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, K:
     return True
 
 
+def _discrete_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, K: np.ndarray) -> bool:
+    """Discrete SDRE gain ``K = (R + B'PB)^{-1} B'PA`` of a map's SDC matrices by
+    :func:`~sdre_gym.riccati.dlqr_gain` (Python).
+
+    :returns: ``False`` where the SDC matrices are not finite or the discrete Riccati equation
+        has no stabilising solution (``K`` then untouched).
+    """
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        return False
+    try:
+        gain, _ = dlqr_gain(A, B, Q, R, validate=False)
+    except (RiccatiError, ValueError):
+        return False
+    if not np.all(np.isfinite(gain)):
+        return False
+    K[:, :] = gain
+    return True
+
+
 @kernel_factory
 def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[..., int]:
     """The SDRE policy over a batch, for a model's rows.
@@ -191,11 +217,18 @@ def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[
     (nothing written, nothing counted), else 0.
 
     Compiled for compiled companion-form rows (closed form :func:`_companion_gain`); plain
-    Python otherwise (:func:`_general_gain`, which can call scipy). The model's dimensions
+    Python otherwise (:func:`_general_gain`, which can call scipy). For a discrete-time model
+    (``rows.discrete``) the discrete SDRE: ``P`` solves the discrete algebraic Riccati
+    equation at ``A(x), B(x)`` and ``U[i] = -(R + B'PB)^{-1} B'PA (x - xt)``
+    (:func:`_discrete_gain`, Python). The model's dimensions
     ``n``, ``m``, ``n_obs`` are options of the factory: compile-time constants of the kernel.
     """
     sdc = rows.sdc
-    gain = _companion_gain if rows.companion else _general_gain
+    compiled = rows.jit and rows.companion and not rows.discrete
+    if rows.discrete:
+        gain = _discrete_gain
+    else:
+        gain = _companion_gain if rows.companion else _general_gain
 
     def policy(X, P, Q, R, xt, Kfb, lo, hi, clip, U, Kout, counts):  # pragma: no cover - compiled or run as is
         N = X.shape[0]
@@ -220,7 +253,7 @@ def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[
                 counts[1] += 1
         return 0
 
-    return jit_if(policy, rows.jit and rows.companion)
+    return jit_if(policy, compiled)
 
 
 # ------------------------------------------------------------------------------ the policies
@@ -232,13 +265,15 @@ def _model_of(env: gym.Env) -> SDCModel:
 
 
 def _target_lqr(model: SDCModel, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LQR gain and Riccati solution of the linearisation ``(df/dx, df/du)`` at ``(x*, 0)``.
+    """LQR gain and Riccati solution of the linearisation ``(df/dx, df/du)`` at ``(x*, 0)``; for a
+    discrete-time model the discrete LQR of the map's Jacobians ``(dF/dx, dF/du)`` there.
 
     :raises RiccatiError: when that linearisation is not stabilisable.
     """
     u0 = np.zeros(model.n_action)
     x0 = model.x_target
-    return lqr_gain(model.jac_x(x0, u0), model.jac_u(x0, u0), Q, R)
+    solve = dlqr_gain if model.rows().discrete else lqr_gain
+    return solve(model.jac_x(x0, u0), model.jac_u(x0, u0), Q, R)
 
 
 class _ModelPolicy:
@@ -355,7 +390,9 @@ class SDREAgent(_ModelPolicy):
     ``P(x_hat)`` is the stabilising solution of the state-dependent Riccati equation
     ``A'P + PA - P B R^{-1} B' P + Q = 0`` (paper eq. 4) with the model's SDC matrices at
     the estimate: in closed form for the companion-form paper systems (compiled), by
-    :func:`sdre_gym.riccati.lqr_gain` for any other model.
+    :func:`sdre_gym.riccati.lqr_gain` for any other model. For a discrete-time model the
+    discrete SDRE, ``K = (R + B'PB)^{-1} B'PA`` with ``P`` from the discrete algebraic Riccati
+    equation at ``A(x), B(x)`` (:func:`sdre_gym.riccati.dlqr_gain`).
 
     **Uncontrollable states.** Where ``(A(x), B(x))`` loses controllability but stays
     stabilisable (Van der Pol at ``x1 = 0`` with ``mu > 0``: ``B = 0``, ``A`` Hurwitz) the
@@ -428,8 +465,9 @@ class LQRAgent(_ModelPolicy):
     """Fixed-gain LQR ``u = -K0 (x_hat - x*)`` from the linearisation at the target: the linear baseline.
 
     ``K0`` solves the Riccati equation with the Jacobians ``df/dx``, ``df/du`` at
-    ``(x*, 0)``. Parameters as :class:`SDREAgent`; overflowed feedback counts in
-    ``diagnostics["overflow_steps"]``.
+    ``(x*, 0)`` (for a discrete-time model the discrete one, :func:`sdre_gym.riccati.dlqr_gain`,
+    with the map's Jacobians: ``K0 = (R + B'PB)^{-1} B'PA``). Parameters as :class:`SDREAgent`;
+    overflowed feedback counts in ``diagnostics["overflow_steps"]``.
 
     :raises RiccatiError: when the linearisation at the target is not stabilisable.
     """

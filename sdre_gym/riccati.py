@@ -28,6 +28,12 @@ closed form
 ``"scipy"``
     ``scipy.linalg.solve_continuous_are``, the general path.
 
+Discrete-time maps ``x_{k+1} = A x_k + B u_k`` (discrete SDRE control and the discrete
+SDRE-KF of a :class:`~sdre_gym.models.DiscreteModel`) solve the discrete algebraic Riccati
+equation instead, through :func:`solve_dare` (:func:`dlqr_gain`, :func:`discrete_kalman_gain`):
+
+    P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q,     K = (R + B'PB)^{-1} B'PA.
+
 Every solution is checked: an equation with no stabilising solution raises
 :class:`RiccatiError` (a subclass of ``numpy.linalg.LinAlgError``); no other
 ``LinAlgError`` escapes, and no NaN is returned.
@@ -48,6 +54,9 @@ __all__ = [
     "solve_care",
     "lqr_gain",
     "kalman_gain",
+    "solve_dare",
+    "dlqr_gain",
+    "discrete_kalman_gain",
     "companion_care",
     "observer_companion_care",
     "companion_care_row",
@@ -489,6 +498,88 @@ def kalman_gain(
     else:
         S = solve_care(A.T, C.T, W, V, method=method, validate=False)
     return np.linalg.solve(V, C @ S).T, S
+
+
+# ---------------------------------------------------------------------------------------------
+# discrete-time algebraic Riccati equation
+def _dlqr_from(A: np.ndarray, B: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``K = (R + B'PB)^{-1} B'PA``."""
+    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+
+
+def solve_dare(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> np.ndarray:
+    """Stabilising solution ``P`` of ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q`` (discrete time).
+
+    Solved by ``scipy.linalg.solve_discrete_are`` and checked: the closed loop ``A - B K``,
+    ``K = (R + B'PB)^{-1} B'PA``, must have spectral radius below 1.
+
+    :param A: ``(n, n)`` state-transition matrix of the map.
+    :param B: ``(n, m)`` input matrix.
+    :param Q: ``(n, n)`` symmetric PSD weight (scalar/vector: diagonal).
+    :param R: ``(m, m)`` symmetric PD weight (scalar/vector: diagonal).
+    :param validate: check shapes, finiteness and definiteness (skip only in hot loops).
+    :returns: ``P``, ``(n, n)`` symmetric PSD.
+    :raises RiccatiError: when no stabilising solution exists (``(A, B)`` not stabilisable,
+        or an eigenvalue of the closed loop would sit on the unit circle).
+    :raises ValueError: on bad input (shapes, NaN/inf, non-PSD ``Q``, non-PD ``R``).
+    """
+    import warnings
+
+    from scipy.linalg import solve_discrete_are
+
+    if validate:
+        A, B, Q, R = _validate(A, B, Q, R)
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            P = solve_discrete_are(A, B, Q, R)
+            P = 0.5 * (P + P.T)
+            ok = bool(np.all(np.isfinite(P)))
+            if ok:
+                Acl = A - B @ _dlqr_from(A, B, R, P)
+                ok = bool(np.all(np.isfinite(Acl)))
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise RiccatiError(f"no stabilising solution of the discrete Riccati equation: {exc}") from None
+    if not ok:
+        raise RiccatiError("no stabilising solution of the discrete Riccati equation: the solution is not finite")
+    rho = float(np.max(np.abs(np.linalg.eigvals(Acl))))
+    if not rho < 1.0:
+        raise RiccatiError(f"no stabilising solution of the discrete Riccati equation: the closed loop's "
+                           f"spectral radius {rho:.6g} is not below 1")
+    return P
+
+
+def dlqr_gain(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete LQR gain ``K = (R + B'PB)^{-1} B'PA`` and ``P`` (:func:`solve_dare`); ``u = -K (x - x*)``.
+
+    :param A, B, Q, R, validate: as :func:`solve_dare`.
+    :returns: ``(K (m, n), P (n, n))``.
+    :raises RiccatiError: when ``(A, B)`` is not stabilisable.
+    """
+    if validate:
+        A, B, Q, R = _validate(A, B, Q, R)
+    P = solve_dare(A, B, Q, R, validate=False)
+    return _dlqr_from(A, B, R, P), P
+
+
+def discrete_kalman_gain(A: Any, C: Any, Q: Any, R: Any, *, validate: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Steady-state discrete Kalman gain ``K = P C' (C P C' + R)^{-1}`` and the predicted covariance ``P``.
+
+    ``P`` solves the filter's discrete Riccati equation, :func:`solve_dare` with ``(A', C')``:
+    the steady state of ``P^- = A (P^- - K C P^-) A' + Q``. The correction of a prediction
+    ``x^-`` is ``x^+ = x^- + K (y - h(x^-))``. ``(A, C)`` need only be detectable.
+
+    :param A: ``(n, n)`` state-transition matrix. :param C: ``(p, n)``.
+    :param Q: ``(n, n)`` per-step process covariance (PSD).
+    :param R: ``(p, p)`` measurement covariance (PD).
+    :param validate: check the inputs (skip only in hot loops with known-good inputs).
+    :returns: ``(K (n, p), P (n, n))``.
+    :raises RiccatiError: when ``(A, C)`` is not detectable.
+    """
+    if validate:
+        A, C, Q, R = _validate_filter(A, C, Q, R)
+    P = solve_dare(A.T, C.T, Q, R, validate=False)
+    return np.linalg.solve(C @ P @ C.T + R, C @ P).T, P
 
 
 # ------------------------------------------------------------------ compiled closed forms

@@ -10,6 +10,7 @@ observability demand, overflow in the closed form).
 from __future__ import annotations
 
 import copy
+import math
 import pickle
 from collections.abc import Callable
 from typing import Any
@@ -794,3 +795,20 @@ def test_bad_options_and_inputs_raise_clear_errors(name: str) -> None:
     strict.reset([np.pi, 0.0], np.eye(2))
     with pytest.raises(ValueError, match="nan_policy='raise'"):
         strict.update(np.zeros(1), [np.nan])
+
+
+@pytest.mark.parametrize("cls", [SDREKalmanFilter, ExtendedKalmanFilter])
+def test_angle_output_innovation_is_wrapped(cls: type) -> None:
+    """A user model with an angle output: an estimate just below +pi and a measurement just above
+    -pi differ by 0.02 rad, and the correction is that small, not a jump of 2 pi."""
+    model = ODEModel(lambda x, u: np.array([x[1], -math.sin(x[0]) + u[0]]),
+                     lambda x: np.array([math.remainder(x[0], 2 * math.pi)]), n_state=2, n_action=1, n_obs=1,
+                     x_target=(math.pi, 0.0), dt=0.05, meas_cov=0.01, angle_outputs=(0,))
+    est = cls(model)
+    x0 = np.array([math.pi - 0.01, 0.0])
+    est.reset(x0, 0.01 * np.eye(2))
+    x_pred = model.flow(x0, np.zeros(1))
+    y = np.array([math.remainder(x_pred[0] + 0.02, 2 * math.pi)])
+    assert y[0] < 0.0
+    x = est.update(np.zeros(1), y)
+    assert abs(x[0] - x_pred[0]) < 0.02

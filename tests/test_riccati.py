@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.linalg import solve_continuous_are
+from scipy.linalg import solve_continuous_are, solve_discrete_are
 
 from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel
 from sdre_gym.riccati import (
@@ -15,6 +15,8 @@ from sdre_gym.riccati import (
     care_residual,
     companion_care,
     companion_care_row,
+    discrete_kalman_gain,
+    dlqr_gain,
     is_controllable,
     is_observable,
     kalman_gain,
@@ -23,6 +25,7 @@ from sdre_gym.riccati import (
     observer_companion_care_row,
     scaled_care_residual,
     solve_care,
+    solve_dare,
 )
 
 N_CASES = 1000
@@ -420,3 +423,51 @@ def test_closed_form_is_a_stabilising_solution_property(a, c, b, q1, q2, r):
     assert np.abs(care_residual(A, B, Q, R, P)).max() <= 1e-9 * max(1.0, np.abs(P).max())
     assert is_stabilising(A, B, R, P)
     assert np.all(np.linalg.eigvalsh(P) >= -1e-9 * np.abs(P).max())
+
+
+# ------------------------------------------------------------------ discrete-time Riccati
+def test_solve_dare_matches_scipy_and_python_control() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        n, m = int(rng.integers(1, 5)), int(rng.integers(1, 3))
+        A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+        M = rng.normal(size=(n, n))
+        Q, R = M @ M.T + 0.1 * np.eye(n), np.diag(rng.uniform(0.1, 2.0, m))
+        P = solve_dare(A, B, Q, R)
+        np.testing.assert_allclose(P, solve_discrete_are(A, B, Q, R), rtol=1e-9, atol=1e-12)
+        K, P2 = dlqr_gain(A, B, Q, R)
+        K_ref, P_ref, _ = control.dlqr(A, B, Q, R)
+        np.testing.assert_allclose(K, K_ref, rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(P2, P_ref, rtol=1e-7, atol=1e-10)
+        assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0
+
+
+def test_discrete_kalman_gain_is_the_dual_dare() -> None:
+    A, C = np.array([[1.0, 0.1], [0.3, 1.0]]), np.array([[1.0, 0.0]])
+    Q, R = np.diag([1e-4, 1e-3]), np.array([[0.01]])
+    K, P = discrete_kalman_gain(A, C, Q, R)
+    P_ref = solve_discrete_are(A.T, C.T, Q, R)
+    np.testing.assert_allclose(P, P_ref, rtol=1e-10)
+    np.testing.assert_allclose(K, P_ref @ C.T @ np.linalg.inv(C @ P_ref @ C.T + R), rtol=1e-10)
+
+
+def test_solve_dare_raises_without_a_stabilising_solution() -> None:
+    A, B = np.diag([2.0, 0.5]), np.array([[0.0], [1.0]])  # the mode at 2 is unstable and not controllable
+    with pytest.raises(RiccatiError, match="discrete Riccati"):
+        solve_dare(A, B, np.eye(2), 1.0)
+    with pytest.raises(RiccatiError):
+        dlqr_gain(A, B, np.eye(2), 1.0)
+    with pytest.raises(RiccatiError):
+        discrete_kalman_gain(A.T, B.T, np.eye(2), 1.0)
+
+
+@pytest.mark.parametrize(("args", "name"), [
+    ((np.ones((2, 3)), np.ones((2, 1)), np.eye(2), 1.0), "A"),
+    ((np.eye(2), np.ones((3, 1)), np.eye(2), 1.0), "B"),
+    ((np.eye(2), np.ones((2, 1)), -np.eye(2), 1.0), "Q"),
+    ((np.eye(2), np.ones((2, 1)), np.eye(2), 0.0), "R"),
+    ((np.full((2, 2), np.nan), np.ones((2, 1)), np.eye(2), 1.0), "A"),
+])
+def test_solve_dare_validates(args: tuple, name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        solve_dare(*args)

@@ -3,7 +3,9 @@
 A continuous-time filter reads ``process_cov`` as the process-noise intensity ``W`` and
 the sampled-measurement covariance ``R`` as the intensity ``R_c = R dt`` (see
 :mod:`sdre_gym.estimators`); each sample interval is integrated in ``substeps`` equal
-sub-steps of ``dt / substeps`` seconds.
+sub-steps of ``dt / substeps`` seconds. These options apply to continuous-time models; on a
+:class:`~sdre_gym.models.DiscreteModel` the SDRE-KF reads its noise as the discrete filters do
+(see :mod:`sdre_gym.estimators.sdre_kf`) and the continuous EKF refuses the model.
 """
 
 from __future__ import annotations

@@ -23,7 +23,13 @@ stable), and with one sub-step and the default noise (``W h = Sigma_w dt^2``, ``
 R``) the update is the exact discrete Kalman filter of a linear model, up to RK4's error.
 
 **Discrete-time EKF** (:class:`DiscreteExtendedKalmanFilter`): the same kernel with one step
-of ``dt``, ``Q_d = process_cov dt^2`` and ``meas_cov``; a paper-independent cross-check.
+of ``dt``, ``Q_d = process_cov dt^2`` and ``meas_cov``; a paper-independent cross-check. On a
+discrete-time model (:class:`~sdre_gym.models.DiscreteModel`) it is the EKF of the map:
+predict with ``F(x, u)`` and its Jacobian ``dF/dx`` (the model's ``jac`` row).
+
+Every innovation ``y - h(x^-)`` is the model's measurement residual
+(:func:`sdre_gym.kernels.residual_rows`: angle outputs wrapped). The continuous EKF refuses
+a discrete-time model.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import numpy as np
 
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.estimators.continuous import check_substeps, continuous_noise
-from sdre_gym.kernels import ModelRows, jit_if, kernel_factory, matmul, njit, quiet_if_python
+from sdre_gym.kernels import ModelRows, jit_if, kernel_factory, matmul, njit, quiet_if_python, residual_rows
 from sdre_gym.models.base import SDCModel
 
 __all__ = ["ExtendedKalmanFilter", "DiscreteExtendedKalmanFilter", "flow_jacobian_kernel", "predict_covariance",
@@ -65,8 +71,21 @@ def flow_jacobian_kernel(rows: ModelRows) -> Any:
     differentiated with the model's ``jac`` row, ``F = prod_j (I + h/6 (D1 + 2 D2 + 2 D3 + D4))``
     with ``D1 = J(x)``, ``D2 = J(x2)(I + h/2 D1)``, ``D3 = J(x3)(I + h/2 D2)``,
     ``D4 = J(x4)(I + h D3)``. ``work``, ``D``, ``Fu``, ``H`` are scratch; ``out`` may be ``x``.
+    For a discrete-time model (``rows.step``) ``out`` is the map ``F(x, u)`` applied once and
+    ``F`` its Jacobian ``dF/dx`` from the ``jac`` row (``h`` and ``k`` ignored, as
+    :func:`sdre_gym.kernels.flow_kernel` does).
     """
     f, jac = rows.f, rows.jac
+    if rows.step is not None:
+        step = rows.step
+
+        def flowjac_map(x, u, p, h, k, out, F, work, D, Fu, H):  # pragma: no cover - run as is
+            jac(x, u, p, F, Fu, H)  # dF/dx at x, before out (possibly x itself) is written
+            step(x, u, p, work[4])
+            for j in range(x.shape[0]):
+                out[j] = work[4, j]
+
+        return jit_if(flowjac_map, rows.jit, inline=True)
     n_c = rows.dims[0] if rows.dims is not None else 0
 
     def flowjac(x, u, p, h, k, out, F, work, D, Fu, H):  # pragma: no cover - compiled or run as is
@@ -211,6 +230,7 @@ def ekf_kernel(rows: ModelRows) -> Any:
     the base class reports.
     """
     hrow, jac = rows.h, rows.jac
+    res_y = residual_rows(rows)[0]
     flowjac = flow_jacobian_kernel(rows)
     n_c, m_c, p_c = rows.dims or (0, 0, 0)  # constants where declared: the compiled loops unroll
 
@@ -241,8 +261,7 @@ def ekf_kernel(rows: ModelRows) -> Any:
                 if not miss[i]:
                     hrow(x, prm, hx)
                     jac(x, u, prm, D[4], Fu, H)  # C = dh/dx at x^-
-                    for j in range(p):
-                        e[j] = Y[i, j] - hx[j]
+                    res_y(Y[i], hx, prm, e)  # the innovation y - h(x^-)
                     if not joseph_update(x, Pi, e, H, R, PHt, Sm, Lc, K, T1, T2):
                         for a in range(n):
                             x[a] = np.nan
@@ -294,7 +313,8 @@ class ExtendedKalmanFilter(_JosephKalmanFilter):
     :param process_cov, meas_cov, substeps, nan_policy: as for
         :class:`~sdre_gym.estimators.sdre_kf.SDREKalmanFilter` (intensity ``W``, default
         ``model.process_cov * dt``; ``R``, used as ``R_c = R * dt``; sub-steps per interval).
-    :raises ValueError: on a bad option (naming it and its range).
+    :raises ValueError: on a bad option (naming it and its range), or for a discrete-time
+        model (use ``"dekf"``, ``"ukf"``, ``"pf"`` or ``"sdre-kf"`` there).
     """
 
     name = "ekf"
@@ -304,6 +324,9 @@ class ExtendedKalmanFilter(_JosephKalmanFilter):
     def __init__(self, model: SDCModel, process_cov: Any = None, meas_cov: Any = None, *, substeps: int = 1,
                  nan_policy: str = "skip") -> None:
         super().__init__(model, nan_policy=nan_policy)
+        if self.rows.discrete:
+            raise ValueError(f"ExtendedKalmanFilter is a continuous-time filter; use 'dekf', 'ukf', 'pf' or "
+                             f"'sdre-kf' for a DiscreteModel (got {model!r})")
         self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
         self.substeps = check_substeps(substeps)
         h = self.dt / self.substeps
@@ -312,6 +335,9 @@ class ExtendedKalmanFilter(_JosephKalmanFilter):
 
 class DiscreteExtendedKalmanFilter(_JosephKalmanFilter):
     """Discrete-time EKF on the RK4 flow: a paper-independent cross-check of the continuous EKF.
+
+    On a discrete-time model the prediction is the map ``F(x, u)`` and ``F = dF/dx``; with the
+    default noise ``Q_d`` is the model's ``step_cov``.
 
     Predict ``x^- = Phi_dt(x_hat, u)``, ``P^- = F P F' + Q_d`` (``F`` the flow's exact
     Jacobian, ``Q_d = process_cov dt^2``), then the Joseph update with ``C = dh/dx(x^-)`` and

@@ -29,7 +29,23 @@ cut into many sub-steps, and its truncation error biases a driven mean at the pa
 ``dt``; the splitting is as accurate as the exact discrete Kalman filter on a linear model.
 
 Noise: ``W = process_cov`` is the process-noise *intensity*; ``meas_cov = R`` is the
-sampled-measurement covariance, of intensity ``R_c = R dt``.
+sampled-measurement covariance, of intensity ``R_c = R dt``. Every innovation
+``y - h(x^-)`` is the model's measurement residual (:func:`sdre_gym.kernels.residual_rows`:
+angle outputs wrapped).
+
+**Discrete-time models.** For a :class:`~sdre_gym.models.DiscreteModel` (``x_{k+1} =
+F(x_k, u_k) + w_k``) the filter is the discrete SDRE-KF, one step per sample:
+
+1. *predict*: ``x^- = F(x_hat, u)`` (the model's flow is its map);
+2. *gain*: with the SDC matrices ``A(x^-)``, ``C(x^-)`` of the map, ``P`` the stabilising
+   solution of the filter's discrete algebraic Riccati equation
+   ``P = A P A' - A P C' (C P C' + R)^{-1} C P A' + Q_d`` (the steady-state predicted
+   covariance, :func:`sdre_gym.riccati.discrete_kalman_gain`), ``K = P C' (C P C' + R)^{-1}``;
+3. *correct*: ``x^+ = x^- + K (y - h(x^-))``.
+
+Noise for a discrete model is read as by the discrete filters: ``process_cov`` is
+``Sigma_w`` (default ``model.process_cov``) and ``Q_d = process_cov dt^2`` the per-step
+covariance (the model's ``step_cov`` by default); ``meas_cov = R`` is used as is.
 """
 
 from __future__ import annotations
@@ -41,12 +57,22 @@ import numpy as np
 
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.estimators.continuous import check_substeps, continuous_noise
-from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, matmul, njit, quiet_if_python
+from sdre_gym.kernels import (
+    ModelRows,
+    flow_kernel,
+    jit_if,
+    kernel_factory,
+    matmul,
+    njit,
+    quiet_if_python,
+    residual_rows,
+)
 from sdre_gym.models.base import SDCModel
-from sdre_gym.riccati import RiccatiError, kalman_gain, observer_companion_care_row
+from sdre_gym.riccati import RiccatiError, discrete_kalman_gain, kalman_gain, observer_companion_care_row
 
 __all__ = ["SDREKalmanFilter", "filter_gain", "companion_filter_are", "general_filter_are", "phi_correction_scalar",
-           "phi_correction", "pack_constants", "sdre_kf_kernels"]
+           "phi_correction", "pack_constants", "sdre_kf_kernels", "discrete_filter_are", "discrete_filter_gain",
+           "discrete_correction"]
 
 # counter columns (after the base class's "steps", "missing_measurements")
 _SUBSTEPS, _HELD, _FAILURES, _AT_TARGET = 2, 3, 4, 5
@@ -90,6 +116,38 @@ def general_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarr
         return False
     S[...] = sol
     return True
+
+
+def discrete_filter_are(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
+    """The discrete SDRE-KF's filter DARE (module docstring, step 2) for the map's ``A (n, n)``,
+    ``C (p, n)``, per-step ``Q_d (n, n)`` and ``R (p, p)``: the steady-state predicted covariance
+    into ``S (n, n)`` (:func:`sdre_gym.riccati.discrete_kalman_gain`) and ``True``; ``False``,
+    never an exception, where ``(A, C)`` is not detectable or the inputs are not finite."""
+    if not (np.isfinite(A).all() and np.isfinite(C).all()):
+        return False
+    try:
+        _, sol = discrete_kalman_gain(A, C, Q, R, validate=False)
+    except _ARE_ERRORS:
+        return False
+    if not np.isfinite(sol).all():
+        return False
+    S[...] = sol
+    return True
+
+
+def discrete_filter_gain(S: np.ndarray, C: np.ndarray, R: np.ndarray, L: np.ndarray, SCt: np.ndarray) -> None:
+    """The discrete SDRE-KF's gain ``L (n, p) = S C' (C S C' + R)^{-1}`` from the predicted
+    covariance ``S (n, n)``, ``C (p, n)`` and ``R (p, p)``; ``SCt (n, p)`` is scratch."""
+    SCt[...] = S @ C.T
+    L[...] = np.linalg.solve(C @ SCt + R, SCt.T).T
+
+
+def discrete_correction(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarray, G: np.ndarray,
+                        Gi: np.ndarray, e: np.ndarray, h: float) -> None:
+    """The discrete SDRE-KF's correction ``x += L e`` of the prediction ``x (n,)`` with the
+    innovation ``e (p,)`` (the arguments of :func:`phi_correction`; ``S``, ``C``, ``G``,
+    ``Gi``, ``h`` are unused)."""
+    x += L @ e
 
 
 @njit(inline="always")
@@ -155,7 +213,10 @@ def pack_constants(W: np.ndarray, Rc: np.ndarray) -> np.ndarray:
 @kernel_factory
 def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
     """The SDRE-KF's update and gain kernels: compiled for compiled rows in companion form
-    (:func:`companion_filter_are`), else Python (:func:`general_filter_are`).
+    (:func:`companion_filter_are`), else Python (:func:`general_filter_are`); for a
+    discrete-time model (``rows.discrete``) the discrete SDRE-KF in Python
+    (:func:`discrete_filter_are`, :func:`discrete_filter_gain`, :func:`discrete_correction`:
+    ``consts`` then hold ``Q_d`` and ``R``, and ``h``, ``ms`` are not used).
 
     ``update(X (N, n), S (N, n, n), L (N, n, p), U (N, m), Y (N, p), miss (N,), active (N,),
     P (Np, k), consts, h, k, ms, counts (N, C))``: ``k`` sub-steps of ``h`` s, each predicting
@@ -166,14 +227,20 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
     """
     sdc, hrow = rows.sdc, rows.h
     flow = flow_kernel(rows)
-    compiled = rows.jit and rows.companion
-    are = companion_filter_are if compiled else general_filter_are
-    correct = phi_correction_scalar if compiled else phi_correction
+    res_y = residual_rows(rows)[0]
+    discrete = rows.discrete
+    compiled = rows.jit and rows.companion and not discrete
+    if discrete:
+        are, gain_of, correct, gslot = discrete_filter_are, discrete_filter_gain, discrete_correction, 1
+    else:
+        are = companion_filter_are if compiled else general_filter_are
+        correct = phi_correction_scalar if compiled else phi_correction
+        gain_of, gslot = filter_gain, 2  # L = S C' R_c^{-1}
     n_c, m_c, p_c = rows.dims or (0, 0, 0)  # constants where declared: the compiled loops unroll
 
     def gain(X, S, L, Y, miss, active, P, consts, h, held, m):  # pragma: no cover
         N, n, p = X.shape[0], n_c or X.shape[1], p_c or Y.shape[1]
-        W, Rc, Rc_inv = consts[0, :n, :n], consts[1, :p, :p], consts[2, :p, :p]
+        W, Rc, Rg = consts[0, :n, :n], consts[1, :p, :p], consts[gslot, :p, :p]
         G, Gi = consts[3, :p, :p], consts[4, :p, :p]
         A, B, C = np.zeros((n, n)), np.zeros((n, m)), np.zeros((p, n))
         x, Si, Li, SCt = np.empty(n), np.empty((n, n)), np.empty((n, p)), np.empty((n, p))
@@ -192,11 +259,10 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
             sdc(x, prm, A, B, C)
             if not are(A, C, W, Rc, Si):  # eq. (15), line 3
                 held[i] += 1
-            filter_gain(Si, C, Rc_inv, Li, SCt)  # eq. (15), line 2
+            gain_of(Si, C, Rg, Li, SCt)  # eq. (15), line 2
             if not miss[i]:  # the correction part of eq. (15), line 1, solved exactly
                 hrow(x, prm, hx)
-                for j in range(p):
-                    e[j] = Y[i, j] - hx[j]
+                res_y(Y[i], hx, prm, e)  # the innovation y - h(x^-)
                 correct(x, Si, C, Li, G, Gi, e, h)
             for a in range(n):
                 X[i, a] = x[a]
@@ -257,13 +323,21 @@ class SDREKalmanFilter(Estimator):
     **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``, ``held_gain_steps``,
     ``riccati_failures``, ``reset_gain_at_target``.
 
+    **Discrete-time models** (a :class:`~sdre_gym.models.DiscreteModel`): the discrete SDRE-KF
+    of the module docstring; ``cov`` is then the DARE's steady-state predicted covariance at
+    the prediction, and the same fallback rules apply.
+
     :param model: the SDC model.
     :param process_cov: process-noise intensity ``W (n, n)``; default ``model.process_cov * dt``
         (matched to the env); paper tuning ``0.1 I`` (:func:`~sdre_gym.estimators.paper_tuning`).
+        For a discrete model: ``Sigma_w``, as for the discrete filters (per-step covariance
+        ``Q_d = process_cov * dt**2``; default ``model.process_cov``, so ``Q_d`` is the
+        model's ``step_cov``).
     :param meas_cov: sampled-measurement covariance ``R (p, p)``, used as ``R_c = R * dt``;
-        default ``model.meas_cov``; paper tuning ``0.1``.
+        default ``model.meas_cov``; paper tuning ``0.1``. For a discrete model: ``R`` as is.
     :param substeps: sub-steps per interval, an integer in ``[1, MAX_SUBSTEPS]`` (default 1:
-        each part of the splitting is exact, more only refine their coupling).
+        each part of the splitting is exact, more only refine their coupling); must be 1 for
+        a discrete model (a map has one step).
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     :raises ValueError: on a bad option (naming it and its range).
     """
@@ -275,9 +349,19 @@ class SDREKalmanFilter(Estimator):
     def __init__(self, model: SDCModel, process_cov: Any = None, meas_cov: Any = None, *, substeps: int = 1,
                  nan_policy: str = "skip") -> None:
         super().__init__(model, nan_policy=nan_policy)
-        self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
         self.substeps = check_substeps(substeps)
-        self._consts = pack_constants(self.process_cov, self.meas_intensity)
+        if self.rows.discrete:
+            if self.substeps != 1:
+                raise ValueError(f"substeps must be 1 for a discrete-time model ({model!r}), got {substeps!r}")
+            n, p = self.n_state, self.n_obs
+            self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
+            self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
+            #: the measurement covariance the gain uses (``R`` itself for a discrete model)
+            self.meas_intensity = self.meas_cov
+            self._consts = pack_constants(self.process_cov * self.dt**2, self.meas_cov)  # Q_d, R
+        else:
+            self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
+            self._consts = pack_constants(self.process_cov, self.meas_intensity)
         self._h = self.dt / self.substeps
         self._ms = model.substeps
         self._L: np.ndarray | None = None
@@ -287,7 +371,8 @@ class SDREKalmanFilter(Estimator):
 
     @property
     def gain(self) -> np.ndarray:
-        """The filter gain ``L = S C' R_c^{-1}`` in use, ``(n, p)`` or ``(N, n, p)`` (a copy)."""
+        """The filter gain ``L = S C' R_c^{-1}`` in use (a discrete model's ``S C' (C S C' + R)^{-1}``),
+        ``(n, p)`` or ``(N, n, p)`` (a copy)."""
         if self._X is None or self._L is None:
             raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
         return self._L.copy() if self.batched else self._L[0].copy()
