@@ -257,10 +257,23 @@ def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[
 
 
 # ------------------------------------------------------------------------------ the policies
-def _model_of(env: gym.Env) -> SDCModel:
-    model = getattr(env.unwrapped, "model", None)
+def _model_of(env: Any) -> SDCModel:
+    """The model of ``env``: ``env.unwrapped.model``, else the model of an estimator wrapper on it
+    (``EstimatedObservation(env, "ukf", model=m)``, ``sdre_gym.make_estimated``), also through an SB3
+    VecEnv's first env."""
+    model = getattr(getattr(env, "unwrapped", None), "model", None)
+    if isinstance(model, SDCModel):
+        return model
+    estimator = getattr(env, "estimator", None)
+    if estimator is None and hasattr(env, "get_wrapper_attr"):
+        try:
+            estimator = env.get_wrapper_attr("estimator")
+        except AttributeError:
+            estimator = None
+    model = getattr(estimator, "model", None)
     if not isinstance(model, SDCModel):
-        raise ValueError("env.unwrapped has no SDCModel 'model' attribute; pass model=... explicitly")
+        raise ValueError("env has no SDCModel: neither env.unwrapped.model nor an estimator wrapper's model; "
+                         "pass model=... explicitly")
     return model
 
 

@@ -1,10 +1,15 @@
-"""Wrap an env that sdre-gym did not write with each of its four estimators.
+"""Wrap envs that sdre-gym did not write: a user's ODE, and Gymnasium's own Pendulum-v1.
 
-The env below is a noisy Duffing oscillator that knows nothing of sdre-gym: it
-has no ``.model`` and reports no applied action. All a user provides is the
+The first env below is a noisy Duffing oscillator that knows nothing of sdre-gym:
+it has no ``.model`` and reports no applied action. All a user provides is the
 drift ``f`` and the measurement ``h``; :class:`sdre_gym.models.ODEModel` turns
 them into an SDC model (``A(x)`` by the integral factorisation, Jacobians by
 complex-step differentiation), and every estimator runs on that model.
+
+The second is ``gym.make("Pendulum-v1")``, a discrete-time map with a wrapping
+angle: :func:`sdre_gym.make_estimated` observes only its angle with noise, filters it
+with the matching :class:`~sdre_gym.models.DiscreteModel`, and SDRE control on the
+estimate holds it upright within the env's own ±2 N m.
 
 Run: ``python scripts/wrap_any_env.py``.
 """
@@ -16,6 +21,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+import sdre_gym
+from agents import SDREAgent
 from sdre_gym.estimators import (
     ExtendedKalmanFilter,
     ParticleFilter,
@@ -94,5 +101,23 @@ def main(steps: int = 1000, seed: int = 0) -> dict[str, Any]:
     return results
 
 
+def pendulum_v1(seeds: int = 10, estimator: str = "sdre-kf") -> list[float]:
+    """Gymnasium's Pendulum-v1, only its angle observed (noise 0.05 rad), SDRE control on the estimate
+    from a start within 0.3 rad of upright; returns the final |angle| of each seeded episode (rad)."""
+    env = sdre_gym.make_estimated("Pendulum-v1", observe="angle", noise_std=0.05, estimator=estimator)
+    agent = SDREAgent.for_env(env)  # the model comes from the estimator; the bounds are the env's ±2 N m
+    final = []
+    for seed in range(seeds):
+        obs, info = env.reset(seed=seed, options={"x_init": 0.3, "y_init": 0.0})
+        for _ in range(200):  # 10 s
+            action, _ = agent.predict(obs)
+            obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
+        final.append(abs(float(np.remainder(env.unwrapped.state[0] + np.pi, 2 * np.pi) - np.pi)))
+    print(f"Pendulum-v1, {estimator} + SDRE: final |angle| below 0.1 rad in "
+          f"{sum(a < 0.1 for a in final)} of {seeds} episodes")
+    return final
+
+
 if __name__ == "__main__":
     main()
+    pendulum_v1()

@@ -44,3 +44,11 @@ def test_readme_shows_the_script_verbatim() -> None:
     code = block.split("```python\n")[1].split("```")[0]
     body = SCRIPT.read_text().split('"""', 2)[2].replace("from __future__ import annotations\n\n", "").strip()
     assert code.strip() == body
+
+
+def test_the_pendulum_v1_recipe_holds_gymnasiums_pendulum_upright(capsys: pytest.CaptureFixture) -> None:
+    """Gymnasium's own Pendulum-v1, only a noisy wrapped angle observed, SDRE on the SDRE-KF estimate
+    within the env's ±2 N m: no episode falls (the final angle stays within 0.3 rad of upright)."""
+    final = load_script().pendulum_v1(seeds=6)
+    assert max(final) < 0.3, final
+    assert "Pendulum-v1" in capsys.readouterr().out
