@@ -45,10 +45,10 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from sdre_gym._validation import check_covariance
 from sdre_gym.kernels import ModelRows, jit_if, kernel_factory, njit
 from sdre_gym.models import SDCModel
 from sdre_gym.riccati import RiccatiError, companion_care_row, dlqr_gain, lqr_gain
+from sdre_gym.validation import check_covariance
 
 __all__ = ["SDREAgent", "LQRAgent", "sdre_policy_kernel", "linear_policy", "feedback_row"]
 

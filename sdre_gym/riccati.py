@@ -46,8 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.kernels import njit
+from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = [
     "RiccatiError",

@@ -23,9 +23,9 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
-from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array, check_covariance
 from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY, check_flag
 
 __all__ = ["EstimatedVectorObservation"]

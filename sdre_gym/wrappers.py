@@ -24,9 +24,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = [
     "EstimatedObservation",

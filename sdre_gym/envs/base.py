@@ -39,9 +39,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.kernels import ModelRows, flow_kernel, kernel_factory, quiet_if_python
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = ["SDREEnv", "SimConfig", "sim_config", "simulator_kernel", "observation_bounds", "psd_factor",
            "check_int", "check_state", "check_actions", "initial_states", "TERMINATION_REASONS", "MAX_SUBSTEPS",

@@ -35,9 +35,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array, check_covariance
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = ["Estimator", "SeedLike", "scan_inputs", "all_finite"]
 

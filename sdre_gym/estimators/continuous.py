@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import check_covariance
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import check_covariance
 
 __all__ = ["MAX_SUBSTEPS", "check_substeps", "continuous_noise"]
 

@@ -53,10 +53,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array
 
 __all__ = [
     "UnscentedKalmanFilter",

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array, check_covariance, check_positive
 from sdre_gym.kernels import ModelRows, model_params, rows_kernels
+from sdre_gym.validation import as_finite_array, check_covariance, check_positive
 
 __all__ = ["SDCModel", "wrap_angles"]
 

@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array, check_covariance, check_positive
 from sdre_gym.models.generic import ODEModel
+from sdre_gym.validation import as_finite_array, check_covariance, check_positive
 
 __all__ = ["DiscreteModel"]
 

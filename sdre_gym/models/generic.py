@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import as_finite_array
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array
 
 __all__ = ["ODEModel", "ConvexCombinationModel", "numerical_jacobian"]
 

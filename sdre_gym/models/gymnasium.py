@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import check_positive
 from sdre_gym.models.discrete import DiscreteModel
+from sdre_gym.validation import check_positive
 
 __all__ = ["pendulum_v1", "mountain_car_continuous", "angle_of_pendulum_v1"]
 

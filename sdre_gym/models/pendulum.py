@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym._validation import check_positive
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import check_positive
 
 __all__ = ["PendulumModel"]
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from sdre_gym._validation import check_positive
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import check_positive
 
 __all__ = ["VanDerPolModel"]
 
