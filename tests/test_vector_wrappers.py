@@ -119,3 +119,21 @@ def test_wrapper_options_and_errors() -> None:
         gym.make_vec("SDREPendulum-v0", num_envs=2, estimator_kwargs={"substeps": 2})
     with pytest.raises(ValueError, match="unknown estimator"):
         gym.make_vec("SDREPendulum-v0", num_envs=2, estimator="kf")
+
+
+@pytest.mark.parametrize("name", ["sdre-kf", "pf"])
+def test_vector_env_with_estimator_and_agent_pickle_and_continue_bit_for_bit(name: str) -> None:
+    import pickle
+
+    venv = gym.make_vec("SDREPendulum-v0", num_envs=2, estimator=name, rng="per-env",
+                        estimator_kwargs={"n_particles": 50} if name == "pf" else None)
+    agent = SDREAgent.for_env(venv)
+    obs, _ = venv.reset(seed=0)
+    for _ in range(5):
+        obs = venv.step(agent.predict(obs)[0])[0]
+    venv2, agent2 = pickle.loads(pickle.dumps((venv, agent)))
+    a, b = obs, obs.copy()
+    for _ in range(20):
+        a = venv.step(agent.predict(a)[0])[0]
+        b = venv2.step(agent2.predict(b)[0])[0]
+    np.testing.assert_array_equal(a, b)
