@@ -39,7 +39,7 @@ class SDREPendulumEnv(SDREEnv):
     variances, even the optimal filter on the linearised upright pendulum could
     not reach the paper's reported angle-error variance (0.0041 against
     0.00048); read as standard deviations, the paper's pendulum figures are
-    reproduced within 1.4x (see DESIGN.md, "Reading the paper's numbers").
+    reproduced within 1.4x (see docs/design.md, "Reading the paper's numbers").
 
     The estimator's prior, stored as `env.unwrapped.prior_mean` and
     `env.unwrapped.prior_cov`, is the paper's: the true initial state with

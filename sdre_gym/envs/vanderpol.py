@@ -30,7 +30,7 @@ class SDREVanDerPolEnv(SDREEnv):
     *y<sub>k</sub> = x1<sub>k</sub> + v<sub>k</sub>, v<sub>k</sub> ~ N(0, Sigma<sub>v</sub>)*.
 
     **Noise.** The paper's "0.1" is read as a *standard deviation*:
-    `Sigma_w = 0.01 I` and `Sigma_v = 0.01` (see DESIGN.md, "Reading the paper's
+    `Sigma_w = 0.01 I` and `Sigma_v = 0.01` (see docs/design.md, "Reading the paper's
     numbers", where that reading reproduces the paper's figures and reading it
     as a variance does not).
 
