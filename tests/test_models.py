@@ -286,3 +286,13 @@ def test_a_nan_drift_at_the_target_is_an_error():
         ODEModel(lambda x, u: np.array([np.nan, 0.0]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
     with pytest.raises(ValueError, match="finite"):
         ODEModel(lambda x, u: np.zeros(2), lambda x: np.array([np.nan]), n_state=2, n_action=1, n_obs=1)
+
+
+def test_user_model_mistakes_name_the_argument():
+    with pytest.raises(ValueError, match=r"state_low must be a number or have shape \(2,\)"):
+        ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0]]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1,
+                 state_low=[0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="f must be control-affine"):
+        ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0] ** 2]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
+    with pytest.raises(ValueError, match=r"h\(x\) must return shape \(1,\)"):
+        ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0]]), lambda x: x, n_state=2, n_action=1, n_obs=1)

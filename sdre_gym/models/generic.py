@@ -165,10 +165,16 @@ class ODEModel(SDCModel):
         self._w = 0.5 * weights
         n, m, p = self.n_state, self.n_action, self.n_obs
         x_target = np.zeros(n) if x_target is None else x_target
-        state_low = np.where(np.isfinite(np.broadcast_to(state_low, (n,))), state_low, -1e300)
-        state_high = np.where(np.isfinite(np.broadcast_to(state_high, (n,))), state_high, 1e300)
-        action_low = np.where(np.isfinite(np.broadcast_to(action_low, (m,))), action_low, -1e300)
-        action_high = np.where(np.isfinite(np.broadcast_to(action_high, (m,))), action_high, 1e300)
+        bounds = {}
+        for name, value, size, fill in (("state_low", state_low, n, -1e300), ("state_high", state_high, n, 1e300),
+                                        ("action_low", action_low, m, -1e300), ("action_high", action_high, m, 1e300)):
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.ndim > 1 or arr.size not in (1, size):
+                raise ValueError(f"{name} must be a number or have shape ({size},), got shape {arr.shape}")
+            arr = np.broadcast_to(arr, (size,))
+            bounds[name] = np.where(np.isfinite(arr), arr, fill)
+        state_low, state_high = bounds["state_low"], bounds["state_high"]
+        action_low, action_high = bounds["action_low"], bounds["action_high"]
         super().__init__(
             dt=dt,
             process_cov=np.eye(n) * 0.01 if process_cov is None else process_cov,
@@ -194,8 +200,30 @@ class ODEModel(SDCModel):
             raise ValueError(f"h(x) must return shape ({p},), got {h0.shape}")
         if not (np.isfinite(f0).all() and np.isfinite(h0).all()):
             raise ValueError(f"f(x_target, 0) and h(x_target) must be finite, got {f0} and {h0}")
+        self._check_control_affine()
         self._h_target = h0
         self._set_angles(angle_states, angle_outputs)
+
+    def _check_control_affine(self) -> None:
+        """``f`` must be affine in ``u`` (the SDC form ``A(x)(x - x*) + B(x) u``): checked at a few
+        seeded points near the target with small actions (inside any clipping a map may do), as
+        ``f(x, 2u) - 2 f(x, u) + f(x, 0) = 0``.
+
+        :raises ValueError: naming ``f`` when it is not.
+        """
+        rng = np.random.default_rng(0)
+        n, m = self.n_state, self.n_action
+        for _ in range(3):
+            x = self.x_target + 0.01 * rng.standard_normal(n)
+            u = 0.05 * rng.standard_normal(m)
+            f0, f1, f2 = (np.asarray(self._f(x.copy(), c * u), dtype=np.float64) for c in (0.0, 1.0, 2.0))
+            second = f2 - 2.0 * f1 + f0
+            scale = 1e-7 * (1.0 + np.abs(f0).max() + np.abs(f1).max() + np.abs(f2).max())
+            if np.isfinite(second).all() and np.abs(second).max() > scale:
+                raise ValueError(
+                    "f must be control-affine, f(x, u) = a(x) + B(x) u, for the SDC form; "
+                    f"f(x, 2u) - 2 f(x, u) + f(x, 0) = {second} at x = {x}, u = {u}"
+                )
 
     # -- user functions, batched
     def f(self, x: Array, u: Array) -> Array:
