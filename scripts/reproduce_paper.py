@@ -178,6 +178,18 @@ def run_filter(
     return out
 
 
+def _register_self() -> None:
+    """Make this script's functions findable by module name in worker processes, also when it was
+    loaded from its file path (as the tests load it) rather than imported."""
+    name = run_filter.__module__
+    if name not in sys.modules:
+        import types
+
+        module = types.ModuleType(name)
+        module.__dict__.update(run_filter.__globals__)
+        sys.modules[name] = module
+
+
 def reference_trajectory(system: str, steps: int) -> np.ndarray:
     """Noise-free, full-state SDRE trajectory ``(steps + 1, n)`` from the paper's initial state."""
     env = gym.make(SYSTEMS[system], max_episode_steps=steps)
@@ -387,6 +399,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.jobs > 1 and len(pairs) > 1:
         from concurrent.futures import ProcessPoolExecutor
 
+        _register_self()
         with ProcessPoolExecutor(max_workers=min(args.jobs, len(pairs))) as pool:
             futures = {pair: pool.submit(run_filter, *pair, args.seed, args.runs, steps, args.particles,
                                          **job_kwargs) for pair in pairs}
