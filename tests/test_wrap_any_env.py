@@ -90,3 +90,50 @@ def test_every_estimator_tracks_pendulum_v1_from_a_noisy_angle() -> None:
     with pytest.raises(ValueError, match="observe must be one of"):
         sdre_gym.make_estimated("Pendulum-v1", observe="speed")
     assert isinstance(gym.make("Pendulum-v1"), gym.Env)
+
+
+def cart_pole_model():
+    """A cart-pole with a continuous force, written as a user would: x = (cart position, speed, pole angle
+    from upright, angular speed), u = (force in N,); the cart position and the angle are measured."""
+    import numpy as np
+
+    from sdre_gym.models import ODEModel
+
+    g, m_cart, m_pole, half = 9.8, 1.0, 0.1, 0.5
+    total = m_cart + m_pole
+
+    def f(x, u):
+        pos_dot, th, th_dot = x[1], x[2], x[3]
+        s, c = np.sin(th), np.cos(th)
+        tmp = (u[0] + m_pole * half * th_dot**2 * s) / total
+        th_acc = (g * s - c * tmp) / (half * (4.0 / 3.0 - m_pole * c**2 / total))
+        x_acc = tmp - m_pole * half * th_acc * c / total
+        return np.array([pos_dot, x_acc, th_dot, th_acc])
+
+    return ODEModel(f, lambda x: np.array([x[0], x[2]]), n_state=4, n_action=1, n_obs=2, dt=0.02,
+                    process_cov=1e-4 * np.eye(4), meas_cov=np.diag([1e-4, 1e-4]), Q=np.diag([1.0, 1.0, 10.0, 1.0]),
+                    R=0.1, action_low=-20.0, action_high=20.0)
+
+
+@pytest.mark.parametrize("name", ["sdre-kf", "ekf", "dekf", "ukf", "pf"])
+def test_a_user_cart_pole_balances_under_sdre_on_every_estimate(name: str) -> None:
+    """A 4-state cart-pole from f and h alone: every filter estimates it and SDRE control on the estimate
+    brings a 0.1 rad tilt back upright (simulated with the model's own flow and noise)."""
+    import numpy as np
+
+    from agents import SDREAgent
+    from sdre_gym.estimators import make_estimator
+
+    model = cart_pole_model()
+    est = make_estimator(name, model, **({"n_particles": 500} if name == "pf" else {}))
+    agent = SDREAgent(model)
+    rng = np.random.default_rng(0)
+    x = np.array([0.0, 0.0, 0.1, 0.0])
+    xhat = est.reset(np.zeros(4), np.diag([0.01, 0.01, 0.04, 0.01]), seed=0)
+    for _ in range(150):  # 3 s
+        u, _ = agent.predict(xhat)
+        x = model.flow(x, u) + model.dt * 1e-2 * rng.standard_normal(4)
+        y = model.h(x) + 1e-2 * rng.standard_normal(2)
+        xhat = est.update(u, y)
+    assert abs(x[2]) < 0.05 and abs(x[3]) < 0.2, (name, x)
+    assert np.abs(xhat - x).max() < 0.1, (name, xhat - x)
