@@ -54,8 +54,9 @@ class EpisodeMetrics:
         the episode (``nan`` when the env reports no ``estimation_error``).
     :ivar policy_time: mean wall time of one ``predict`` call, in s.
     :ivar trajectory: with ``evaluate(..., record=True)``: ``"t" (T+1,)`` in s, ``"x" (T+1, n)`` the true
-        state, ``"obs" (T+1, d)`` the observations (the estimates, under an estimator wrapper) and
-        ``"measurement" (T+1, p)`` where the env reports them; ``None`` otherwise.
+        state, ``"obs" (T+1, d)`` the observations (the estimates, under an estimator wrapper),
+        ``"measurement" (T+1, p)`` where the env reports them, and ``"action" (T, m)`` the applied
+        actions; ``None`` otherwise.
     """
 
     seed: int
@@ -248,7 +249,7 @@ def _metrics(env: Any, ep: _Episode, settle_tol: float, record: bool = False) ->
         policy_time=ep.policy_time / ep.steps,
         trajectory=None if not record else {
             "t": np.arange(len(ep.obs)) * dt, "x": np.array(ep.states), "obs": np.array(ep.obs),
-            "measurement": np.array(ep.meas)},
+            "measurement": np.array(ep.meas), "action": U},
     )
 
 

@@ -64,6 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
+from agents.evaluation import evaluate  # noqa: E402
 from sdre_gym.estimators import ESTIMATORS, make_estimator, paper_tuning  # noqa: E402
 from sdre_gym.riccati import companion_care, solve_care  # noqa: E402
 from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
@@ -123,23 +124,14 @@ def time_sync_pendulum_v1(steps: int, repeats: int, seed: int, num_envs: int = 1
 
 # ------------------------------------------------------------------------ single env
 def record_run(env_id: str, steps: int, seed: int) -> dict[str, list[np.ndarray]]:
-    """The paper's closed loop (SDRE on the SDRE-KF estimate, paper tuning): actions, measurements, estimates."""
+    """The paper's closed loop (SDRE on the SDRE-KF estimate, paper tuning), recorded by ``agents.evaluate``:
+    the applied actions, the measurements after them and the estimates the agent acted on."""
     system = env_id_system(env_id)
-    env = EstimatedObservation(gym.make(env_id, max_episode_steps=steps + 1), "sdre-kf",
+    env = EstimatedObservation(gym.make(env_id, max_episode_steps=steps), "sdre-kf",
                                estimator_kwargs=paper_tuning(system, "sdre-kf"))
-    agent = SDREAgent.for_env(env)
-    obs, info = env.reset(seed=seed)
-    out: dict[str, list[np.ndarray]] = {"u": [], "y": [], "obs": []}
-    for _ in range(steps):
-        out["obs"].append(obs)
-        action, _ = agent.predict(obs)
-        obs, _, terminated, _, info = env.step(action)
-        out["u"].append(info["action"])
-        out["y"].append(info["measurement"])
-        if terminated:
-            obs, info = env.reset()
+    tr = evaluate(SDREAgent.for_env(env), env, n_episodes=1, seed=seed, record=True)[0].trajectory
     env.close()
-    return out
+    return {"u": list(tr["action"]), "y": list(tr["measurement"][1:]), "obs": list(tr["obs"][:-1])}
 
 
 def env_id_system(env_id: str) -> str:
