@@ -257,7 +257,8 @@ def summarize(metrics: list[EpisodeMetrics]) -> dict[str, dict[str, Any]]:
     """Mean, standard error (``std / sqrt(n)``, ddof=1) and 95% normal interval of every metric.
 
     :returns: ``{metric: {"mean": ..., "se": ..., "ci95": (lo, hi), "n": ...}}``;
-        per-state metrics give lists. ``settling_time`` also reports the fraction settled.
+        per-state metrics give lists. ``settling_time`` also reports the fraction settled; it is
+        summarised over the settled episodes, and is ``inf`` (standard error NaN) when none settled.
     """
     if not metrics:
         raise ValueError("metrics must be a non-empty list")
@@ -271,7 +272,8 @@ def summarize(metrics: list[EpisodeMetrics]) -> dict[str, dict[str, Any]]:
             vals = vals[settled] if settled.any() else vals
         n = vals.shape[0]
         mean = vals.mean(axis=0)
-        se = vals.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full_like(mean, math.nan)
+        finite = bool(np.isfinite(vals).all())
+        se = vals.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 and finite else np.full_like(mean, math.nan)
         tolist = (lambda a: a.tolist()) if np.ndim(mean) else float
         ci = (tolist(mean - 1.96 * se), tolist(mean + 1.96 * se))
         out[key] = {"mean": tolist(mean), "se": tolist(se), "ci95": ci, "n": n}
