@@ -13,10 +13,8 @@ eq. 12, in the env's form ``x' = Phi_dt(x, u) + dt w``, ``y = h(x) + v``)::
     resampling      systematic, one pass over the cumulative weights (when ESS < threshold * P)
     regularisation  x_j <- a x_j + (1 - a) mean + h' G z_j,  G G' = cov,  a = sqrt(1 - h^2)   (Liu-West)
 
-Residuals and the mean are the model's (:func:`sdre_gym.kernels.residual_rows`: wrapped angles,
-a circular mean; the plain difference and weighted sum otherwise). The estimate is the weighted
-mean and covariance *before* resampling: the same distribution as the resampled particles'
-(which the paper reports), without the extra resampling noise.
+Residuals and the mean are the model's (:func:`sdre_gym.kernels.residual_rows`). The estimate is
+the weighted moments *before* resampling: the resampled particles' distribution, without the noise.
 """
 
 from __future__ import annotations
@@ -57,23 +55,18 @@ INTEGRATORS = ("rk4", "heun")
 
 # ------------------------------------------------------------------- model-independent helpers
 def kernel_bandwidth(n_particles: int, n_state: int) -> float:
-    """The optimal Gaussian-kernel bandwidth ``(4 / (P (n + 2)))^(1 / (n + 4))`` (Silverman's rule,
-    as in the regularised PF of Musso, Oudjane and Le Gland, 2001), in units of the cloud's spread.
-
-    :param n_particles: ``P``. :param n_state: ``n``.
-    """
+    """Silverman's optimal Gaussian-kernel bandwidth ``(4 / (P (n + 2)))^(1 / (n + 4))`` (Musso,
+    Oudjane and Le Gland, 2001), in units of the cloud's spread. :param n_particles: ``P``.
+    :param n_state: ``n``."""
     return (4.0 / (n_particles * (n_state + 2))) ** (1.0 / (n_state + 4))
 
 
 @njit
 def systematic_resample(w: np.ndarray, u0: float, idx: np.ndarray) -> None:  # pragma: no cover - compiled
-    """Systematic resampling: ``idx[j]`` is the first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]``
-    (as ``np.searchsorted(np.cumsum(w), positions, side="right")`` and filterpy's
-    ``systematic_resample``), never beyond the last particle of positive weight (so rounding in the
-    cumulative sum cannot select a dead particle).
-
-    :param w: normalised weights ``(P,)``. :param u0: a uniform in ``[0, 1)``.
-    :param idx: ``(P,)`` integer output.
+    """Systematic resampling (as ``np.searchsorted(np.cumsum(w), (u0 + j) / P, side="right")`` and
+    filterpy's): ``idx[j]`` is the first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]``, never beyond
+    the last particle of positive weight. :param w: weights ``(P,)``; :param u0: uniform in
+    ``[0, 1)``; :param idx: ``(P,)`` integer output.
     """
     P = w.shape[0]
     last = P - 1
@@ -102,10 +95,8 @@ def _draw_affine(mean: np.ndarray, L: np.ndarray, z: np.ndarray, out: np.ndarray
 
 @njit
 def _normalise(lw: np.ndarray, w: np.ndarray) -> None:  # pragma: no cover
-    """``lw <- lw - max(lw)`` (a maximum of 0, so the weights cannot all underflow) and
-    ``w = exp(lw) / sum(exp(lw))``; ``lw`` must have a finite maximum. A particle below
-    :data:`LOG_WEIGHT_FLOOR` relative to the best gets weight 0 (its log-weight is kept, so later
-    measurements can revive it): its share is nil, and its products would be slow subnormals."""
+    """``lw <- lw - max(lw)`` (finite maximum required) and ``w = exp(lw) / sum(exp(lw))``; a
+    particle below :data:`LOG_WEIGHT_FLOOR` gets weight 0 (its log-weight is kept)."""
     mx = -math.inf
     for j in range(lw.shape[0]):
         if lw[j] > mx:
@@ -122,8 +113,7 @@ def _normalise(lw: np.ndarray, w: np.ndarray) -> None:  # pragma: no cover
 
 @njit
 def _factor(cov: np.ndarray, L: np.ndarray) -> None:  # pragma: no cover
-    """A lower factor ``L L' = cov`` of a PSD ``cov``; if rounding made it indefinite, the square
-    roots of the clipped diagonal (a covariance computed as a weighted sum is PSD up to rounding)."""
+    """A lower factor ``L L' = cov`` of a PSD ``cov``; if rounding made it indefinite, the clipped diagonal's root."""
     if not chol_psd(cov, L):
         L[:] = 0.0
         for r in range(cov.shape[0]):
@@ -132,8 +122,7 @@ def _factor(cov: np.ndarray, L: np.ndarray) -> None:  # pragma: no cover
 
 @njit
 def _spd_solve(A: np.ndarray, B: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
-    """``out = A^{-1} B`` for a symmetric positive definite ``A (p, p)`` and ``B (p, k)``
-    (Cholesky factor into ``L``)."""
+    """``out = A^{-1} B`` for an SPD ``A (p, p)`` and ``B (p, k)`` (Cholesky factor into ``L``)."""
     p = A.shape[0]
     chol_psd(A, L)
     for c in range(B.shape[1]):
@@ -151,9 +140,8 @@ def _spd_solve(A: np.ndarray, B: np.ndarray, L: np.ndarray, out: np.ndarray) -> 
 
 @njit
 def _inflation(Sh: np.ndarray, R: np.ndarray, r: np.ndarray) -> float:  # pragma: no cover
-    """The factor ``lam >= 1`` on the predicted covariance that makes the innovation ``r (p,)``
-    consistent: ``r' (lam Sh + R)^{-1} r = p`` (``Sh = H S H'``), found by bisection on ``log lam``;
-    1 when the innovation is consistent already, :data:`MAX_INFLATION` at most."""
+    """The smallest ``lam`` in ``[1, MAX_INFLATION]`` with ``r' (lam Sh + R)^{-1} r <= p`` (``Sh = H S H'``),
+    by bisection on ``log lam``."""
     p = r.shape[0]
     A, L, v = np.empty((p, p)), np.empty((p, p)), np.empty((p, 1))
 
@@ -218,11 +206,8 @@ def _reseed_gaussian(m: np.ndarray, S: np.ndarray, H: np.ndarray, R: np.ndarray,
 # ---------------------------------------------------------------------------------- the kernel
 @kernel_factory
 def heun_kernel(rows: ModelRows) -> Callable[..., None]:
-    """Heun's method (the explicit trapezoid, 2nd order) on one state, in place: ``k`` steps of
-    ``h`` seconds, ``k1 = f(x)``, ``k2 = f(x + h k1)``, ``x <- x + h/2 (k1 + k2)``.
-
-    ``heun(x (n,), u (m,), p, h, k, k1 (n,), k2 (n,), z (n,))``; ``k1``, ``k2``, ``z`` are scratch.
-    """
+    """Heun's method in place: ``k`` steps of ``h`` s, ``x <- x + h/2 (f(x) + f(x + h f(x)))``.
+    ``heun(x (n,), u (m,), p, h, k, k1 (n,), k2 (n,), z (n,))``; ``k1``, ``k2``, ``z`` scratch."""
     f = rows.f
     n_const = rows.dims[0] if rows.dims is not None else 0
 
@@ -242,13 +227,9 @@ def heun_kernel(rows: ModelRows) -> Callable[..., None]:
 
 @kernel_factory
 def moments_kernel(rows: ModelRows) -> Callable[..., float]:
-    """The weighted moments of a particle cloud, through the model's ``mean_x`` and ``res_x``.
-
-    ``moments(X (P, n), w (P,), p, mean (n,), cov (n, n), d (n,)) -> ESS``: ``mean = mean_x(X, w)``,
-    ``cov = sum_j w_j d_j d_j'`` with ``d_j = res_x(X_j, mean)`` over the particles of positive
-    weight (exactly symmetric), and the ESS ``1 / sum w^2``; ``d`` is scratch. Every particle must
-    be finite (a dead one keeps its last live state).
-    """
+    """``moments(X (P, n), w (P,), p, mean (n,), cov (n, n), d (n,)) -> ESS``: ``mean = mean_x(X, w)``,
+    ``cov = sum_j w_j d_j d_j'``, ``d_j = res_x(X_j, mean)``, over particles of positive weight
+    (exactly symmetric), and ``1 / sum w^2``; ``d`` scratch, every particle finite."""
     _, res_x, mean_x = residual_rows(rows)
 
     def moments(X, w, p, mean, cov, d):  # pragma: no cover - compiled or run as is
@@ -276,29 +257,18 @@ def moments_kernel(rows: ModelRows) -> Callable[..., float]:
 
 @kernel_factory
 def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
-    """The particle filter's step for a batch of copies, on ``rows`` (compiled when they are).
+    """The particle filter's step for a batch of copies (the module docstring's list; the rules are
+    :class:`ParticleFilter`'s), on ``rows``, with ``integrator`` one of :data:`INTEGRATORS`.
 
-    Per active copy, the module docstring's list (see :class:`ParticleFilter` for each rule).
-    ``step(X, LW, W, U, Y, miss, active, P, gens, cfg, Lq, Qd, G, R, box, counts, streak, M, C, ESS,
-    buf) -> int``:
-
-    :param X: particles ``(N, P, n)``, updated in place.
-    :param LW: log-weights ``(N, P)``, shifted to a maximum of 0; :param W: weights ``(N, P)``.
-    :param U: actions ``(N, m)``. :param Y: measurements ``(N, p)`` (rows with ``miss`` unread).
-    :param miss, active: ``(N,)`` booleans: no measurement / step this copy.
-    :param P: parameter rows ``(Np, k)``, row ``min(i, Np - 1)`` for copy ``i``.
-    :param gens: the copies' ``numpy.random.Generator`` (a sequence of ``N``).
-    :param cfg: ``(h_sub, substeps, resample_threshold, min_log_likelihood, a, h, recover_after)``
-        (``h_sub`` the sub-step in s, ``a`` and ``h`` the Liu-West shrinkage and bandwidth).
-    :param Lq: lower factor ``(n, n)`` of the per-step process covariance ``Qd = dt^2 Sigma_w``.
-    :param G: ``(p, p)`` with ``G' G = R^{-1}``; :param R: measurement covariance ``(p, p)``.
-    :param box: ``(2, n)``: the escape box (a particle outside it, or non-finite, is dead).
-    :param counts: the counters ``(N, C)``; :param streak: ``(N,)`` consecutive degenerate
-        corrections. :param M, C, ESS: the estimate ``(N, n)``, ``(N, n, n)``, ``(N,)``.
-    :param buf: scratch ``(P, n)``.
-    :param integrator: one of :data:`INTEGRATORS` (a factory option; a discrete model's map is
-        applied as it is).
-    :returns: ``-1``, or the first copy whose particles all died (its state is then undefined).
+    ``step(X (N, P, n), LW (N, P), W (N, P), U (N, m), Y (N, p), miss (N,), active (N,),
+    P (Np, k), gens, cfg, Lq (n, n), Qd (n, n), G (p, p), R (p, p), box (2, n), counts (N, C),
+    streak (N,), M (N, n), C (N, n, n), ESS (N,), buf (P, n)) -> int``: particles ``X``,
+    log-weights ``LW`` (maximum 0) and weights ``W`` updated in place; ``Y`` rows with ``miss``
+    unread; copy ``i`` uses parameter row ``min(i, Np - 1)`` and generator ``gens[i]``;
+    ``cfg = (h_sub (s), substeps, resample_threshold, min_log_likelihood, a, h, recover_after)``;
+    ``Lq Lq' = Qd = dt^2 Sigma_w``; ``G' G = R^{-1}``; ``box`` the escape box; ``streak`` the
+    consecutive degenerate corrections; ``M``, ``C``, ``ESS`` the estimate; ``buf`` scratch.
+    Returns ``-1``, or the first copy whose particles all died (its state is then undefined).
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -316,13 +286,9 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
         h_sub, k_sub, thr, min_ll = cfg[0], int(cfg[1]), cfg[2], cfg[3]
         a_shrink, bw, patience = cfg[4], cfg[5], int(cfg[6])
         lo, hi = box[0], box[1]
-        work = np.empty((5, n))
+        work, L, idx = np.empty((5, n)), np.empty((n, n)), np.empty(Pn, dtype=np.int64)
         x, k1, k2, z, d = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-        yv, res = np.empty(p), np.empty(p)
-        ll = np.empty(Pn)
-        live = np.empty(Pn, dtype=np.bool_)
-        idx = np.empty(Pn, dtype=np.int64)
-        L = np.empty((n, n))
+        yv, res, ll, live = np.empty(p), np.empty(p), np.empty(Pn), np.empty(Pn, dtype=np.bool_)
         m0, ma, S0, Sa = np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
         Fx, Fu, Hm = np.empty((n, n)), np.empty((n, U.shape[1])), np.empty((p, n))
         failed = -1
@@ -493,90 +459,57 @@ def _check(ok: bool, name: str, bound: str, value: Any) -> None:
 class ParticleFilter(Estimator):
     """Bootstrap particle filter (paper Sec. III-B) with moment-preserving regularisation.
 
-    One filter or a batch of ``N`` independent ones, decided by the prior given to :meth:`reset`
-    (see :class:`~sdre_gym.estimators.base.Estimator`); each copy carries ``P = n_particles``
-    particles. The step is :func:`pf_kernel`, compiled for models with compiled row functions (both
-    paper systems) and run as Python for any other model (the same arithmetic, slower).
+    One filter or a batch of ``N`` copies (:class:`~sdre_gym.estimators.base.Estimator`), each with
+    ``P = n_particles`` particles; the step is :func:`pf_kernel` (compiled for compiled rows, else
+    run as Python, with the same arithmetic).
 
-    **Propagation.** Each particle moves over the sample interval by the ``integrator`` plus the
-    per-step increment ``dt w``, ``w ~ N(0, process_cov)`` (per-step covariance
-    ``process_cov * dt**2``, the env's convention; for a
-    :class:`~sdre_gym.models.DiscreteModel` that is its ``step_cov``). ``"heun"`` (the default) is
-    Heun's method (:func:`heun_kernel`, on the model's ``substeps``): two evaluations of ``f`` per
-    step instead of RK4's four, with an error far below the per-step process noise of the paper
-    systems. ``"rk4"`` is the model's own flow (:func:`sdre_gym.kernels.flow_kernel`), the env's
-    discretisation. A discrete model's map is applied as it is, whatever the ``integrator``.
+    **Propagation**: the ``integrator`` over the interval plus ``dt w``, ``w ~ N(0, process_cov)``
+    (per-step covariance ``process_cov * dt**2``; a :class:`~sdre_gym.models.DiscreteModel`'s
+    ``step_cov``). ``"heun"`` (:func:`heun_kernel` on the model's ``substeps``, two ``f`` calls per
+    step, error far below the paper systems' process noise) or ``"rk4"`` (the env's
+    :func:`sdre_gym.kernels.flow_kernel`); a discrete model's map is applied as it is.
+    **Resampling**: systematic, one uniform, when ``ESS < resample_threshold * P`` (``1.0``: every
+    corrected step, as in the paper) or a particle died. **Regularisation**: after each resampling
+    the Liu-West kernel (Liu and West, 2001) of the module docstring, with the moments before
+    resampling, ``h = regularization *`` :func:`kernel_bandwidth` and the jitter scale
+    ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P) ESS / (ESS - 1)`` (it undoes a weighted
+    covariance's small-sample shrinkage); ``a^2 + h^2 = 1`` keeps mean and covariance. For an angle
+    the mean is taken on each particle's branch. ``regularization=0``: the plain bootstrap filter.
 
-    **Weights** live in log space, shifted to a maximum of 0 before they are exponentiated, so
-    they cannot all underflow. **Resampling** is systematic, with one uniform from the copy's own
-    generator, when ``ESS = 1 / sum w^2`` falls below ``resample_threshold * P`` (``1.0``: at every
-    corrected step, the paper's list) or a particle died.
+    **Dead particles**: non-finite, or outside the escape box
+    ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)`` (``c = escape_factor``): weight 0,
+    counted, replaced at the resampling this forces. All dead: :class:`FloatingPointError`.
 
-    **Regularisation** (``regularization``). After each resampling the Liu-West kernel (Liu and
-    West, 2001) moves the particles::
+    **Lost track.** A correction is degenerate when no live particle's log-likelihood is finite
+    and ``>= min_log_likelihood``. An isolated one is skipped; the ``recover_after``-th in a row
+    re-seeds: with the predicted moments ``m``, ``S`` (plus ``Qd``), ``H = dh/dx(m)``,
+    ``r = res_y(y, h(m))`` and the smallest ``lam >= 1`` (at most :data:`MAX_INFLATION`) with
+    ``r' (lam H S H' + R)^{-1} r = p``, fresh particles with uniform weights from
+    ``N(m + K r, (I - K H) lam S)``, ``K = lam S H' (lam H S H' + R)^{-1}`` (not finite: skipped).
 
-        x_j <- a x_j + (1 - a) mean + h' G z_j,   G G' = cov,   a = sqrt(1 - h^2),   z_j ~ N(0, I)
-
-    with the weighted moments just before resampling, ``h = regularization *``
-    :func:`kernel_bandwidth` and ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P) ESS / (ESS - 1)``.
-    The jitter makes resampled duplicates distinct again (the small process noise of the paper
-    systems cannot); the shrinkage keeps the cloud's mean and covariance (``a^2 + h^2 = 1``), and
-    ``kappa`` undoes the small-sample shrinkage of a weighted covariance (``1 - 1/ESS`` of the
-    posterior's, against ``1 - 1/P`` for equal weights). For an angle state the mean is taken on
-    each particle's branch. ``regularization=0`` is the paper's plain bootstrap filter.
-
-    **Dead particles.** A particle whose propagated state is non-finite or leaves the *escape box*
-    (the model's safe region scaled about the target by ``escape_factor``:
-    ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)``) gets weight 0, is counted in
-    ``dead_particles`` and is replaced at the resampling its death forces; the moments come from
-    live particles only. When every particle of a copy dies the filter raises
-    :class:`FloatingPointError` naming it.
-
-    **Lost track.** A correction is *degenerate* when no live particle has a finite
-    log-likelihood or the largest is below ``min_log_likelihood``. An isolated one (an outlier) is
-    skipped (``skipped_corrections``). At the ``recover_after``-th in a row the filter re-seeds
-    around the measurement (``recoveries``): with the predicted cloud's mean ``m`` and covariance
-    ``S`` (plus the per-step process covariance), ``H = dh/dx(m)`` and ``r = res_y(y, h(m))``, the
-    covariance is inflated by the smallest ``lam >= 1`` with ``r' (lam H S H' + R)^{-1} r = p``
-    (at most :data:`MAX_INFLATION`), and the particles are drawn afresh, with uniform weights,
-    from the Kalman update ``N(m + K r, (I - K H) lam S)``, ``K = lam S H' (lam H S H' + R)^{-1}``.
-    Where that is not finite, the correction is skipped and counted instead.
-
-    **Random numbers.** Each copy owns a :class:`numpy.random.Generator`: at :meth:`reset` it draws
-    its ``P x n`` prior normals; per step ``P x n`` process normals and, when it resamples, one
-    uniform and (with regularisation) ``P x n`` jitter normals, or ``P x n`` normals for a
-    recovery. The same seed gives the same trajectory bit for bit, a pickled or copied filter
-    continues bit-identically, and the global numpy RNG is never touched. Seeds (``seed`` of the
-    constructor, used at the first reset, or of :meth:`reset`, which wins):
-
-    - one filter: an int, a :class:`numpy.random.SeedSequence` or a Generator (used as it is);
-    - a batch of ``N``: an int ``s`` gives copy ``i`` the generator of ``s + i`` (Gymnasium's
-      vector-env convention: copy ``i`` equals a single filter seeded ``s + i``); a SeedSequence
-      gives copy ``i`` its ``i``-th spawned child; a sequence of ``N`` seeds (or, with ``mask``,
-      one per reset copy) seeds each copy as a single filter. A Generator cannot feed several copies.
-    - ``None`` keeps the copies' current generators (the first reset, or one that changes ``N``,
-      seeds from the constructor's seed).
+    **Random numbers**: each copy owns a :class:`numpy.random.Generator` (the global RNG is never
+    used), so a seed, a pickle or a copy reproduces the run bit for bit. Seeds (the constructor's,
+    used at the first reset, or :meth:`reset`'s, which wins): an int, a
+    :class:`numpy.random.SeedSequence` or a Generator (one filter only); for a batch an int ``s``
+    seeds copy ``i`` with ``s + i`` (Gymnasium's convention), a SeedSequence with its ``i``-th
+    child, a sequence with one seed per copy (or per reset copy); ``None`` keeps the generators.
 
     **diagnostics**: ``steps``, ``missing_measurements``, ``resamples``, ``dead_particles``,
-    ``skipped_corrections``, ``recoveries``, and ``ess`` (the last step's effective sample size).
+    ``skipped_corrections``, ``recoveries``, ``ess`` (the last step's effective sample size).
 
     :param model: the SDC model.
     :param n_particles: ``P``, an integer ``>= 2`` (paper: 500).
-    :param process_cov: ``Sigma_w`` of the filter ``(n, n)``, default
-        ``process_inflation * model.process_cov``.
-    :param meas_cov: measurement covariance ``R`` ``(p, p)``, default ``model.meas_cov``.
+    :param process_cov: ``Sigma_w (n, n)``, default ``process_inflation * model.process_cov``.
+    :param meas_cov: measurement covariance ``R (p, p)``, default ``model.meas_cov``.
     :param resample_threshold: resample when ``ESS < resample_threshold * P``, in ``(0, 1]``.
     :param seed: the generators' seed (see "Random numbers").
-    :param process_inflation: factor on ``model.process_cov`` when ``process_cov`` is not
-        given, in ``[1, inf)``.
-    :param regularization: bandwidth factor of the Liu-West kernel, in ``[0, 1 / h_opt)`` with
-        ``h_opt`` = :func:`kernel_bandwidth` (so that ``h < 1``); 0: the plain bootstrap filter.
-    :param min_log_likelihood: degeneracy threshold on the largest log-likelihood
-        (``-1/2`` the squared Mahalanobis distance), in ``[-inf, 0)``.
-    :param recover_after: consecutive degenerate corrections that trigger a re-seed, an integer
-        ``>= 1``.
-    :param escape_factor: scale of the escape box about the target, in ``[1, inf]``.
-    :param integrator: ``"heun"`` or ``"rk4"`` (see "Propagation").
+    :param process_inflation: factor on ``model.process_cov``, in ``[1, inf)``.
+    :param regularization: Liu-West bandwidth factor, in ``[0, 1 / kernel_bandwidth)`` (``h < 1``).
+    :param min_log_likelihood: degeneracy threshold (``-1/2`` the squared Mahalanobis distance),
+        in ``[-inf, 0)``.
+    :param recover_after: degenerate corrections in a row that re-seed, an integer ``>= 1``.
+    :param escape_factor: scale of the escape box, in ``[1, inf]``.
+    :param integrator: ``"heun"`` or ``"rk4"``.
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     """
 
@@ -683,29 +616,23 @@ class ParticleFilter(Estimator):
                              f"those, got {seed!r}")
         return np.random.default_rng(int(seed) + (copy or 0))
 
-    def _seed_copies(self, idx: np.ndarray, seed: Any) -> None:
+    def _generators(self, seed: Any, idx: list[int]) -> list[np.random.Generator]:
+        """The generators of copies ``idx`` from ``seed`` (see "Random numbers")."""
         N = self.num_envs
-        copy_of = (lambda i: i) if self.batched else (lambda i: None)
-        if self._gens is None or len(self._gens) != N:
-            base = self.seed
-            if isinstance(base, list | tuple | np.ndarray):
-                if len(base) != N:
-                    raise ValueError(f"seed must be a sequence of {N} seeds for this batch, got {len(base)}")
-                self._gens = [self._generator(base[i], None) for i in range(N)]
-            else:
-                self._gens = [self._generator(base, copy_of(i)) for i in range(N)]
-            self.__dict__.pop("_gen_cache", None)
-        if seed is None:
-            return
         if isinstance(seed, list | tuple | np.ndarray):
             if len(seed) not in (N, len(idx)):
                 raise ValueError(f"seed must be a sequence of {N} seeds (or one per reset copy), got {len(seed)}")
-            seeds = [seed[i] for i in idx.tolist()] if len(seed) == N else list(seed)
-            new = [self._generator(s, None) for s in seeds]
-        else:
-            new = [self._generator(seed, copy_of(i)) for i in idx.tolist()]
+            return [self._generator(s, None) for s in ([seed[i] for i in idx] if len(seed) == N else seed)]
+        return [self._generator(seed, i if self.batched else None) for i in idx]
+
+    def _seed_copies(self, idx: np.ndarray, seed: Any) -> None:
+        if self._gens is None or len(self._gens) != self.num_envs:
+            self._gens = self._generators(self.seed, list(range(self.num_envs)))
+            self.__dict__.pop("_gen_cache", None)
+        if seed is None:
+            return
         cache = self.__dict__.get("_gen_cache")
-        for i, g in zip(idx.tolist(), new, strict=True):
+        for i, g in zip(idx.tolist(), self._generators(seed, idx.tolist()), strict=True):
             self._gens[i] = g
             if cache is not None:
                 cache[i] = g

@@ -1,11 +1,9 @@
 """Unscented Kalman filter with Merwe scaled sigma points on the model's RK4 flow (an extra baseline).
 
-The paper does not use a UKF; it is here as a second discrete-time reference
-beside the particle filter, on the paper's discrete-time model (eq. 12) in the
-env's convention ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``y_{k+1} =
-h(x_{k+1}) + v_{k+1}``. The equations are those of Wan and van der Merwe (2000)
-as filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` runs
-them (it is the reference of the tests); one interval, for each copy::
+Not in the paper: a second discrete-time reference beside the particle filter, on the model of
+eq. 12 in the env's form ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``y_{k+1} = h(x_{k+1}) + v_{k+1}``.
+The equations of Wan and van der Merwe (2000), as filterpy's ``UnscentedKalmanFilter`` with
+``MerweScaledSigmaPoints`` runs them (the tests' reference); one interval, for each copy::
 
     lambda = alpha^2 (n + kappa) - n
     Wm_0 = lambda / (n + lambda),  Wc_0 = Wm_0 + 1 - alpha^2 + beta,  Wm_j = Wc_j = 1 / (2 (n + lambda))
@@ -17,32 +15,19 @@ them (it is the reference of the tests); one interval, for each copy::
               P_xz = sum_s Wc_s (X_s - x-)(Z_s - z)',   K = P_xz S^{-1}
               x+ = x- + K (y - z),   P+ = P- - K P_xz'    (= P- - K S K')
 
-A missing measurement (a NaN row of ``y``) skips the correction. Every
-covariance is kept exactly symmetric (its upper triangle is computed and
-mirrored).
+A missing measurement (a NaN row of ``y``) skips the correction. Every covariance is exactly
+symmetric (upper triangle computed and mirrored).
 
-**Factorisations.** ``L`` (and the factor of ``S``) come from
-:func:`chol_jitter`: a plain Cholesky factorisation when every pivot is
-clearly positive; when a covariance has lost definiteness by rounding (a pivot
-at or below ``1e-14`` of its diagonal entry, or negative), the factorisation
-is repeated with a diagonal jitter ``r * trace / n``, ``r = 1e-12, 1e-9, ...,
-1`` until it succeeds, and the copy's ``cov_repairs`` counter counts the
-repair. An exact zero row (a state known exactly) needs no repair.
+**Factorisations** (:func:`chol_jitter`): plain Cholesky when every pivot is clearly positive; a
+covariance that lost definiteness by rounding is refactored with a diagonal jitter
+``r trace / n``, ``r`` from :data:`JITTERS`, and the copy's ``cov_repairs`` counts the repair.
 
-**Failure.** :meth:`UnscentedKalmanFilter.update` raises
-:class:`FloatingPointError` naming the filter, the copy, the step, the
-quantity and the cause when, for a copy, a covariance to factor or the
-updated estimate is not finite, a covariance cannot be factored even with the
-largest jitter, or an estimate has *lost its covariance to rounding*: a
-component's sigma-point offset ``sqrt((n + lambda) P_aa)`` vanishes in the
-rounding of its mean (``x_a + offset == x_a``), so that the unscented
-transform would return rounding noise (the squared rounding error of a mean of
-magnitude ``1e300`` overflows, that of ``1e150`` is a finite ``1e268``). The
-failed copy keeps its estimate from before the step, and the other copies of a
-batch are updated. So a finite but absurd measurement such as ``y = 1e300``,
-which would pull the estimate to ``~1e300``, raises at once and leaves the
-filter where it was; an infinite ``y`` is rejected with :class:`ValueError`
-before the step.
+**Failure.** :meth:`UnscentedKalmanFilter.update` raises :class:`FloatingPointError` (naming the
+copy, step, quantity and cause) when a covariance to factor or the updated estimate is not finite,
+cannot be factored even with the largest jitter, or has *lost its covariance to rounding*
+(``x_a + sqrt((n + lambda) P_aa) == x_a``: the unscented transform would return rounding noise,
+e.g. after a finite but absurd ``y = 1e300``). The failed copy keeps its estimate from before the
+step; the other copies are updated. An infinite ``y`` is a :class:`ValueError` before the step.
 """
 
 from __future__ import annotations
@@ -58,17 +43,8 @@ from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, nji
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array
 
-__all__ = [
-    "UnscentedKalmanFilter",
-    "sigma_point_parameters",
-    "merwe_weights",
-    "chol_jitter",
-    "sigma_points",
-    "weighted_outer",
-    "resolved",
-    "all_finite",
-    "ukf_kernel",
-]
+__all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "merwe_weights", "chol_jitter", "sigma_points",
+           "weighted_outer", "resolved", "all_finite", "ukf_kernel"]
 
 #: relative diagonal jitters tried, in order, by :func:`chol_jitter` (times ``trace / n``)
 JITTERS: tuple[float, ...] = (1e-12, 1e-9, 1e-6, 1e-3, 1.0)
@@ -79,17 +55,14 @@ PIVOT_RTOL = 1e-14
 
 # ----------------------------------------------------------------------------- parameters
 def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[float, float, float]:
-    """Validated Merwe sigma-point parameters for ``n`` states.
+    """Validated Merwe sigma-point parameters ``(alpha, beta, kappa)`` (floats) for ``n`` states.
 
     :param alpha: spread of the sigma points, in ``(0, 1]``.
-    :param beta: prior-knowledge weight of the central point, in ``[0, inf)`` (2 is optimal
-        for Gaussians).
-    :param kappa: secondary scaling, a real number in ``(-n, inf)``; ``None`` means
-        ``max(3 - n, 0)``.
+    :param beta: prior-knowledge weight of the central point, in ``[0, inf)`` (2: optimal for Gaussians).
+    :param kappa: secondary scaling, in ``(-n, inf)``; ``None`` means ``max(3 - n, 0)``.
     :param n: state dimension.
-    :returns: ``(alpha, beta, kappa)`` as floats.
-    :raises ValueError: naming the parameter and its range; also when
-        ``alpha**2 * (n + kappa)`` is not a positive normal number.
+    :raises ValueError: naming the parameter and its range, or if ``alpha**2 (n + kappa)`` is not
+        a positive normal number.
     """
     a = _real(alpha, "alpha")
     if not 0.0 < a <= 1.0:
@@ -102,10 +75,8 @@ def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[f
         raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
     spread = a**2 * (n + k)
     if not (math.isfinite(spread) and spread >= np.finfo(float).tiny and math.isfinite(0.5 / spread)):
-        raise ValueError(
-            f"alpha**2 * (n + kappa) must be a positive normal number, got {spread!r} "
-            f"(alpha={alpha!r}, kappa={kappa!r})"
-        )
+        raise ValueError(f"alpha**2 * (n + kappa) must be a positive normal number, got {spread!r} "
+                         f"(alpha={alpha!r}, kappa={kappa!r})")
     return a, b, k
 
 
@@ -116,15 +87,11 @@ def _real(value: Any, name: str) -> float:
 
 
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Mean and covariance weights of the ``2 n + 1`` Merwe scaled sigma points.
+    """Mean and covariance weights of the ``2 n + 1`` Merwe scaled sigma points, with the same
+    floating-point operations as filterpy's ``MerweScaledSigmaPoints``.
 
-    Computed with the same floating-point operations as filterpy's ``MerweScaledSigmaPoints``.
-
-    :param n: state dimension. :param alpha, beta, kappa: validated parameters
-        (:func:`sigma_point_parameters`).
-    :returns: ``(Wm (2n+1,), Wc (2n+1,), n + lambda)``; the sigma points of
-        ``N(x, P)`` are ``x`` and ``x +- L_j``, ``L_j`` the columns of the factor
-        of ``(n + lambda) P``.
+    :param n: state dimension. :param alpha, beta, kappa: from :func:`sigma_point_parameters`.
+    :returns: ``(Wm (2n+1,), Wc (2n+1,), n + lambda)``.
     """
     lam = alpha**2 * (n + kappa) - n
     c = 0.5 / (n + lam)
@@ -138,16 +105,11 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 # ------------------------------------------------------------------ model-independent helpers
 @njit
 def chol_jitter(M: np.ndarray, L: np.ndarray) -> int:  # pragma: no cover - compiled
-    """Lower factor ``L (n, n)`` with ``L L' = M`` of a symmetric ``M (n, n)``, repaired if need be.
+    """Lower factor ``L (n, n)``, ``L L' = M``, of a symmetric ``M (n, n)``: plain Cholesky when every
+    pivot exceeds :data:`PIVOT_RTOL` times its diagonal entry (an exactly zero row gives a zero
+    column), else of ``M + r (trace(M) / n) I`` for the first ``r`` of :data:`JITTERS` that works.
 
-    Plain Cholesky when every pivot exceeds :data:`PIVOT_RTOL` times its
-    (jittered) diagonal entry; a pivot that is exactly zero with an exactly zero
-    remaining column (a direction known exactly) gives a zero column. Otherwise
-    the factorisation is repeated for ``M + r (trace(M) / n) I`` with ``r`` from
-    :data:`JITTERS` until it succeeds.
-
-    :returns: 0 (factored as is), 1 (factored after a jitter: ``L L' = M + r (trace / n) I``),
-        2 (``M`` has a NaN or inf entry), 3 (not factorable with the largest jitter).
+    :returns: 0 (as is), 1 (jittered), 2 (``M`` not finite), 3 (not factorable).
     """
     n = M.shape[0]
     trace = 0.0
@@ -178,22 +140,17 @@ def _chol_shifted(M: np.ndarray, L: np.ndarray, shift: float) -> bool:  # pragma
             s -= L[j, k] * L[j, k]
         if s > PIVOT_RTOL * abs(djj) and s > 0.0:
             d = math.sqrt(s)
-            for i in range(j + 1, n):
-                t = M[i, j]
-                for k in range(j):
-                    t -= L[i, k] * L[j, k]
-                L[i, j] = t / d
         elif s == 0.0 and djj == 0.0:  # an exactly zero row: a direction known exactly
             d = 0.0
-            for i in range(j + 1, n):
-                t = M[i, j]
-                for k in range(j):
-                    t -= L[i, k] * L[j, k]
-                if t != 0.0:
-                    return False
-                L[i, j] = 0.0
         else:
             return False
+        for i in range(j + 1, n):
+            t = M[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            if d == 0.0 and t != 0.0:
+                return False
+            L[i, j] = t / d if d != 0.0 else 0.0
         L[j, j] = d
         for i in range(j):
             L[i, j] = 0.0
@@ -263,20 +220,52 @@ _KINDS = ("", "is not finite",
           "whose magnitude is too large for its variance)")
 
 
+@njit
+def _factor_scaled(Pm: np.ndarray, spread: float, M: np.ndarray, L: np.ndarray) -> int:  # pragma: no cover
+    """:func:`chol_jitter` of ``M = spread * Pm`` into ``L``; its code."""
+    for a in range(Pm.shape[0]):
+        for b in range(Pm.shape[1]):
+            M[a, b] = spread * Pm[a, b]
+    return chol_jitter(M, L)
+
+
+@njit
+def _estimate_kind(x: np.ndarray, P: np.ndarray, spread: float) -> int:  # pragma: no cover - compiled
+    """The failure kind of an estimate: 0 (none), ``_NOT_FINITE`` or ``_UNRESOLVED``."""
+    if not all_finite(x, P):
+        return _NOT_FINITE
+    return 0 if resolved(x, P, spread) else _UNRESOLVED
+
+
+@njit
+def _fail(status: np.ndarray, i: int, stage: int, kind: int) -> bool:  # pragma: no cover - compiled
+    """Record failure ``kind`` (0: none) at ``stage`` for copy ``i``; whether there was one."""
+    if kind:
+        status[i] = 4 * stage + kind
+    return kind != 0
+
+
+@njit
+def _store(xs: np.ndarray, Ps: np.ndarray, x: np.ndarray, P: np.ndarray) -> None:  # pragma: no cover
+    """``x[:] = xs``, ``P[:] = Ps``."""
+    for a in range(x.shape[0]):
+        x[a] = xs[a]
+        for b in range(x.shape[0]):
+            P[a, b] = Ps[a, b]
+
+
 # ------------------------------------------------------------------------------ the kernel
 @kernel_factory
 def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
     """The UKF's one interval for a batch (the module docstring's equations).
 
     ``ukf(X (N, n), P (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), params (Np, k),
-    counts (N, C), W (2, 2n+1), spread, Qd (n, n), R (p, p), h, k, status (N,)) -> int``
-
-    ``W`` holds the mean and covariance weights, ``spread = n + lambda``, ``Qd`` the per-step
-    process covariance, ``h`` and ``k`` the RK4 step (s) and steps per interval. Updates ``X``
-    and ``P`` in place for the active copies (a row with ``miss[i]`` only predicts), adds the
-    repaired factorisations to ``counts[i, 2]``, writes a failure code ``4 * stage + kind``
-    (0: none) into ``status[i]`` and returns the number of failed copies, whose ``X`` and ``P``
-    are left as they were.
+    counts (N, C), W (2, 2n+1), spread, Qd (n, n), R (p, p), h, k, status (N,)) -> int``:
+    ``W`` the weights ``(Wm, Wc)``, ``spread = n + lambda``, ``Qd`` the per-step process covariance,
+    ``h`` (s) and ``k`` the RK4 step and steps per interval. Updates ``X``, ``P`` of the active
+    copies in place (``miss[i]``: predict only), adds repairs to ``counts[i, 2]``, writes
+    ``4 * stage + kind`` (0: none) into ``status[i]``; returns the number of failed copies (left as
+    they were).
     """
     flow = flow_kernel(rows)
     hrow = rows.h
@@ -288,21 +277,11 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
         ns = 2 * n + 1
         last = params.shape[0] - 1
         Wm, Wc = W[0], W[1]
-        sig = np.empty((ns, n))
-        sigh = np.empty((ns, p))
-        M = np.empty((n, n))
-        L = np.empty((n, n))
-        xp = np.empty(n)
-        Pp = np.empty((n, n))
-        zp = np.empty(p)
-        S = np.empty((p, p))
-        Ls = np.empty((p, p))
-        Pxz = np.empty((n, p))
-        K = np.empty((n, p))
-        xn = np.empty(n)
-        Pn = np.empty((n, n))
+        sig, sigh, D, Dz = np.empty((ns, n)), np.empty((ns, p)), np.empty((ns, n)), np.empty((ns, p))
+        M, L, Pp, Pn = np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
+        S, Ls, Pxz, K = np.empty((p, p)), np.empty((p, p)), np.empty((n, p)), np.empty((n, p))
+        xp, xn, zp, r, nz = np.empty(n), np.empty(n), np.empty(p), np.empty(p), np.zeros((n, p))
         work = np.empty((5, n))
-        D, Dz, r, nz = np.empty((ns, n)), np.empty((ns, p)), np.empty(p), np.zeros((n, p))
         failed = 0
         for i in range(N):
             status[i] = 0
@@ -310,14 +289,9 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
                 continue
             x, Pi, u, pr = X[i], P[i], U[i], params[min(i, last)]
             # ---- predict: sigma points of N(x, P) through the RK4 flow, unscented transform + Qd
-            for a in range(n):
-                for b in range(n):
-                    M[a, b] = spread * Pi[a, b]
-            code = chol_jitter(M, L)
-            if code < 2 and not resolved(x, Pi, spread):
-                code = 1 + _UNRESOLVED
-            if code >= 2:
-                status[i] = 4 * _PRIOR + code - 1
+            code = _factor_scaled(Pi, spread, M, L)
+            kind = (0 if resolved(x, Pi, spread) else _UNRESOLVED) if code < 2 else code - 1
+            if _fail(status, i, _PRIOR, kind):
                 failed += 1
                 continue
             counts[i, 2] += code
@@ -329,31 +303,15 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
                 res_x(sig[s], xp, pr, D[s])
             weighted_outer(D, D, Wc, Qd, Pp, True)
             if miss[i]:  # no measurement: the prediction is the estimate
-                kind = 0
-                if not all_finite(xp, Pp):
-                    kind = _NOT_FINITE
-                elif not resolved(xp, Pp, spread):
-                    kind = _UNRESOLVED
-                if kind:
-                    status[i] = 4 * _PREDICTED + kind
+                if _fail(status, i, _PREDICTED, _estimate_kind(xp, Pp, spread)):
                     failed += 1
-                    continue
-                for a in range(n):
-                    x[a] = xp[a]
-                    for b in range(n):
-                        Pi[a, b] = Pp[a, b]
+                else:
+                    _store(xp, Pp, x, Pi)
                 continue
             # ---- correct: sigma points of N(x-, P-) (regenerated) through h
-            for a in range(n):
-                for b in range(n):
-                    M[a, b] = spread * Pp[a, b]
-            code = chol_jitter(M, L)
-            if code < 2 and not all_finite(xp, Pp):
-                code = 1 + _NOT_FINITE
-            elif code < 2 and not resolved(xp, Pp, spread):
-                code = 1 + _UNRESOLVED
-            if code >= 2:
-                status[i] = 4 * _PREDICTED + code - 1
+            code = _factor_scaled(Pp, spread, M, L)
+            kind = _estimate_kind(xp, Pp, spread) if code < 2 else code - 1
+            if _fail(status, i, _PREDICTED, kind):
                 failed += 1
                 continue
             counts[i, 2] += code
@@ -378,8 +336,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             weighted_outer(D, Dz, Wc, nz, Pxz, False)
             res_y(Y[i], zp, pr, r)
             code = chol_jitter(S, Ls)
-            if code >= 2:
-                status[i] = 4 * _INNOVATION + code - 1
+            if _fail(status, i, _INNOVATION, code - 1 if code >= 2 else 0):
                 failed += 1
                 continue
             counts[i, 2] += code
@@ -407,19 +364,10 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
                         acc += K[a, c] * Pxz[b, c]
                     Pn[a, b] = Pp[a, b] - acc
                     Pn[b, a] = Pn[a, b]
-            kind = 0
-            if not all_finite(xn, Pn):
-                kind = _NOT_FINITE
-            elif not resolved(xn, Pn, spread):
-                kind = _UNRESOLVED
-            if kind:
-                status[i] = 4 * _UPDATED + kind
+            if _fail(status, i, _UPDATED, _estimate_kind(xn, Pn, spread)):
                 failed += 1
-                continue
-            for a in range(n):
-                x[a] = xn[a]
-                for b in range(n):
-                    Pi[a, b] = Pn[a, b]
+            else:
+                _store(xn, Pn, x, Pi)
         return failed
 
     return jit_if(ukf, rows.jit)
@@ -429,33 +377,22 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
 class UnscentedKalmanFilter(Estimator):
     """Unscented Kalman filter (Merwe scaled sigma points) on the model's RK4 flow and measurement.
 
-    One filter or a batch of independent copies, decided by the prior's shape
-    (:class:`~sdre_gym.estimators.base.Estimator`); the equations are in the
-    module docstring and run in one kernel, compiled for models with compiled
-    rows (both paper systems) and as Python for any other model (a user's
-    :class:`~sdre_gym.models.ODEModel`). Means and covariances equal filterpy's
-    ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(n, alpha, beta,
-    kappa)``, ``fx = model.flow``, ``hx = model.h``, ``Q = process_cov * dt**2``
-    and ``R = meas_cov`` up to rounding (tested). No random numbers are drawn.
-
-    **diagnostics**: ``steps``, ``missing_measurements``, ``cov_repairs`` (factorisations,
-    up to three per step, that needed a diagonal jitter: see the module docstring).
-
-    A failure (module docstring, "Failure") raises :class:`FloatingPointError`; the failed
-    copies keep their estimate from before the step.
+    One filter or a batch of copies (:class:`~sdre_gym.estimators.base.Estimator`); the module
+    docstring's equations in one kernel, compiled for compiled rows, else run as Python. Matches
+    filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(n, alpha, beta, kappa)``,
+    ``fx = model.flow``, ``hx = model.h``, ``Q = process_cov * dt**2``, ``R = meas_cov`` up to
+    rounding. No random numbers are drawn. **diagnostics**: ``steps``, ``missing_measurements``,
+    ``cov_repairs`` (jittered factorisations, up to three per step).
 
     :param model: the SDC model.
-    :param process_cov: ``Sigma_w`` of the filter, covariance of the noise on
-        the derivative ``(n, n)`` (symmetric PSD, (state units / s)^2); per-step
-        covariance ``process_cov * dt**2``. Default ``model.process_cov`` (matched);
-        paper tuning ``0.1 I``.
-    :param meas_cov: measurement covariance ``R`` ``(p, p)``, symmetric positive
-        definite, default ``model.meas_cov``.
-    :param alpha: sigma-point spread, in ``(0, 1]`` (default 1: for ``n <= 3``, with the
-        default ``kappa = 3 - n``, the classic UKF whose points sit ``sqrt(3)`` standard
-        deviations out).
-    :param beta: prior-knowledge weight, in ``[0, inf)`` (2 is optimal for Gaussians).
-    :param kappa: secondary scaling, a real number in ``(-n, inf)``; default ``max(3 - n, 0)``.
+    :param process_cov: ``Sigma_w ((state units / s)^2, (n, n))``, symmetric PSD, the noise on the
+        derivative; per-step covariance ``process_cov * dt**2``. Default ``model.process_cov``
+        (paper tuning ``0.1 I``).
+    :param meas_cov: measurement covariance ``R (p, p)``, symmetric PD, default ``model.meas_cov``.
+    :param alpha: sigma-point spread, in ``(0, 1]`` (default 1: with ``kappa = 3 - n``, points
+        ``sqrt(3)`` standard deviations out).
+    :param beta: prior-knowledge weight, in ``[0, inf)``. :param kappa: secondary scaling, in
+        ``(-n, inf)``, default ``max(3 - n, 0)``.
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     :raises ValueError: naming the parameter and its range.
     """
