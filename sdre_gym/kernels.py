@@ -48,7 +48,7 @@ import numba
 import numpy as np
 
 __all__ = ["ModelRows", "jit_if", "quiet_if_python", "kernel_factory", "flow_kernel", "rows_kernels", "njit",
-           "chol_psd", "matmul", "model_params", "residual_rows"]
+           "chol_psd", "chol_solve_rows", "matmul", "model_params", "residual_rows"]
 
 #: numba's ``@njit`` with the project's settings (no fastmath: results are bit-reproducible)
 njit = functools.partial(numba.njit, cache=False, fastmath=False, nogil=True)
@@ -267,6 +267,25 @@ def residual_rows(rows: ModelRows) -> tuple[Callable[..., None], Callable[..., N
 
 
 # ----------------------------------------------------------------- model-independent helpers
+@njit(inline="always")
+def chol_solve_rows(L: np.ndarray, B: np.ndarray, K: np.ndarray) -> None:  # pragma: no cover - compiled
+    """``K = B S^{-1}`` for ``S = L L'`` (``L (p, p)`` lower Cholesky factor, ``B, K (n, p)``): each row
+    ``a`` solves ``S K[a]' = B[a]'`` by forward, then backward substitution (a Kalman gain from a
+    cross-covariance and a factored innovation covariance)."""
+    n, p = B.shape[0], L.shape[0]
+    for a in range(n):
+        for i in range(p):
+            s = B[a, i]
+            for q in range(i):
+                s -= L[i, q] * K[a, q]
+            K[a, i] = s / L[i, i]
+        for i in range(p - 1, -1, -1):
+            s = K[a, i]
+            for q in range(i + 1, p):
+                s -= L[q, i] * K[a, q]
+            K[a, i] = s / L[i, i]
+
+
 @njit
 def chol_psd(M: np.ndarray, L: np.ndarray) -> bool:  # pragma: no cover - compiled
     """Lower Cholesky factor of a symmetric PSD ``M (n, n)`` into ``L``; zero pivots allowed.

@@ -41,7 +41,16 @@ import numpy as np
 
 from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.estimators.continuous import check_substeps, continuous_noise
-from sdre_gym.kernels import ModelRows, jit_if, kernel_factory, matmul, njit, quiet_if_python, residual_rows
+from sdre_gym.kernels import (
+    ModelRows,
+    chol_solve_rows,
+    jit_if,
+    kernel_factory,
+    matmul,
+    njit,
+    quiet_if_python,
+    residual_rows,
+)
 from sdre_gym.models.base import SDCModel
 
 __all__ = ["ExtendedKalmanFilter", "DiscreteExtendedKalmanFilter", "flow_jacobian_kernel", "predict_covariance",
@@ -181,17 +190,7 @@ def joseph_update(  # pragma: no cover - compiled
             for q in range(j):
                 s -= Lc[i, q] * Lc[j, q]
             Lc[i, j] = s / d
-    for a in range(n):  # row a of K solves S k' = (P H')[a]' by forward, then backward substitution
-        for i in range(p):
-            s = PHt[a, i]
-            for q in range(i):
-                s -= Lc[i, q] * K[a, q]
-            K[a, i] = s / Lc[i, i]
-        for i in range(p - 1, -1, -1):
-            s = K[a, i]
-            for q in range(i + 1, p):
-                s -= Lc[q, i] * K[a, q]
-            K[a, i] = s / Lc[i, i]
+    chol_solve_rows(Lc, PHt, K)  # K = P H' S^{-1}
     for a in range(n):
         s = 0.0
         for j in range(p):

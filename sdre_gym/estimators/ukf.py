@@ -39,7 +39,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.kernels import ModelRows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
+from sdre_gym.kernels import ModelRows, chol_solve_rows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array
 
@@ -340,18 +340,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
                 failed += 1
                 continue
             counts[i, 2] += code
-            # K = P_xz S^{-1}: row a solves S K[a]' = P_xz[a]' with S = Ls Ls' (forward, then back)
-            for a in range(n):
-                for c in range(p):
-                    t = Pxz[a, c]
-                    for d in range(c):
-                        t -= Ls[c, d] * K[a, d]
-                    K[a, c] = t / Ls[c, c]
-                for c in range(p - 1, -1, -1):
-                    t = K[a, c]
-                    for d in range(c + 1, p):
-                        t -= Ls[d, c] * K[a, d]
-                    K[a, c] = t / Ls[c, c]
+            chol_solve_rows(Ls, Pxz, K)  # K = P_xz S^{-1}, S = Ls Ls'
             for a in range(n):
                 acc = xp[a]
                 for c in range(p):
