@@ -102,20 +102,26 @@ def companion_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.nda
     return True
 
 
-def general_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray, S: np.ndarray) -> bool:
-    """Filter ARE, paper eq. (15), line 3, for any ``(A, C)`` (:func:`sdre_gym.riccati.kalman_gain`);
-    as :func:`companion_filter_are` for any ``n``, ``p``: ``False``, never an exception, where there
-    is no stabilising solution (detectability is enough) or the inputs are not finite."""
+def _solved_into(solve: Any, A: np.ndarray, C: np.ndarray, W: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
+    """``S[...] = solve(A, C, W, R)[1]`` and ``True``; ``False``, never an exception, where the inputs
+    or the solution are not finite or the solver finds no stabilising solution."""
     if not (np.isfinite(A).all() and np.isfinite(C).all()):
         return False
     try:
-        _, sol = kalman_gain(A, C, W, Rc, validate=False)
+        _, sol = solve(A, C, W, R, validate=False)
     except _ARE_ERRORS:
         return False
     if not np.isfinite(sol).all():
         return False
     S[...] = sol
     return True
+
+
+def general_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray, S: np.ndarray) -> bool:
+    """Filter ARE, paper eq. (15), line 3, for any ``(A, C)`` (:func:`sdre_gym.riccati.kalman_gain`);
+    as :func:`companion_filter_are` for any ``n``, ``p``: ``False``, never an exception, where there
+    is no stabilising solution (detectability is enough) or the inputs are not finite."""
+    return _solved_into(kalman_gain, A, C, W, Rc, S)
 
 
 def discrete_filter_are(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
@@ -123,16 +129,7 @@ def discrete_filter_are(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarr
     ``C (p, n)``, per-step ``Q_d (n, n)`` and ``R (p, p)``: the steady-state predicted covariance
     into ``S (n, n)`` (:func:`sdre_gym.riccati.discrete_kalman_gain`) and ``True``; ``False``,
     never an exception, where ``(A, C)`` is not detectable or the inputs are not finite."""
-    if not (np.isfinite(A).all() and np.isfinite(C).all()):
-        return False
-    try:
-        _, sol = discrete_kalman_gain(A, C, Q, R, validate=False)
-    except _ARE_ERRORS:
-        return False
-    if not np.isfinite(sol).all():
-        return False
-    S[...] = sol
-    return True
+    return _solved_into(discrete_kalman_gain, A, C, Q, R, S)
 
 
 def discrete_filter_gain(S: np.ndarray, C: np.ndarray, R: np.ndarray, L: np.ndarray, SCt: np.ndarray) -> None:
