@@ -24,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sdre_gym.envs.base import psd_factor
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
@@ -334,7 +335,7 @@ class NoisyObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             self._select = self._take
             p = idx.size
         self.noise_cov = check_covariance(noise_cov, "noise_cov", p)
-        self._factor = _psd_factor(self.noise_cov)
+        self._factor = psd_factor(self.noise_cov)
         try:
             self.dropout = float(dropout)
         except (TypeError, ValueError) as exc:
@@ -379,12 +380,6 @@ class NoisyObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         info["clean_observation"] = self._clean
         info["measurement_missing"] = self._missing
         return info
-
-
-def _psd_factor(cov: np.ndarray) -> np.ndarray:
-    """``F`` with ``F F' = cov`` for a PSD ``cov`` (eigen-decomposition: zero directions allowed)."""
-    w, V = np.linalg.eigh(cov)
-    return V * np.sqrt(np.clip(w, 0.0, None))
 
 
 #: the one-call recipes of :func:`make_estimated`: env id -> (model factory, {observe name: (measure, selector)},
