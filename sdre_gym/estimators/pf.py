@@ -30,6 +30,7 @@ from sdre_gym.estimators.base import Estimator, SeedLike
 from sdre_gym.kernels import (
     ModelRows,
     chol_psd,
+    chol_solve_rows,
     flow_kernel,
     jit_if,
     kernel_factory,
@@ -123,19 +124,8 @@ def _factor(cov: np.ndarray, L: np.ndarray) -> None:  # pragma: no cover
 @njit
 def _spd_solve(A: np.ndarray, B: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover
     """``out = A^{-1} B`` for an SPD ``A (p, p)`` and ``B (p, k)`` (Cholesky factor into ``L``)."""
-    p = A.shape[0]
     chol_psd(A, L)
-    for c in range(B.shape[1]):
-        for r in range(p):  # forward: L v = b
-            s = B[r, c]
-            for q in range(r):
-                s -= L[r, q] * out[q, c]
-            out[r, c] = s / L[r, r]
-        for r in range(p - 1, -1, -1):  # back: L' x = v
-            s = out[r, c]
-            for q in range(r + 1, p):
-                s -= L[q, r] * out[q, c]
-            out[r, c] = s / L[r, r]
+    chol_solve_rows(L, B.T, out.T)  # column c of out solves A x = B[:, c]
 
 
 @njit
