@@ -258,12 +258,15 @@ def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[
 
 # ------------------------------------------------------------------------------ the policies
 def _model_of(env: Any) -> SDCModel:
-    """The model of ``env``: ``env.unwrapped.model``, else the model of an estimator wrapper on it
-    (``EstimatedObservation(env, "ukf", model=m)``, ``sdre_gym.make_estimated``), also through an SB3
-    VecEnv's first env."""
-    model = getattr(getattr(env, "unwrapped", None), "model", None)
-    if isinstance(model, SDCModel):
-        return model
+    """The model of ``env`` that a controller may know: ``env.unwrapped.nominal_model`` (the sdre-gym
+    envs' nominal model, which is the truth unless ``nominal=`` was given), else ``env.unwrapped.model``,
+    else the model of an estimator wrapper on it (``EstimatedObservation(env, "ukf", model=m)``,
+    ``sdre_gym.make_estimated``), also through an SB3 VecEnv's first env."""
+    base = getattr(env, "unwrapped", None)
+    for name in ("nominal_model", "model"):
+        model = getattr(base, name, None)
+        if isinstance(model, SDCModel):
+            return model
     estimator = getattr(env, "estimator", None)
     if estimator is None and hasattr(env, "get_wrapper_attr"):
         try:
@@ -336,7 +339,7 @@ class _ModelPolicy:
 
     @classmethod
     def for_env(cls, env: gym.Env, **kwargs: Any) -> Any:
-        """Build the policy from ``env.unwrapped.model`` and the env's action space.
+        """Build the policy from the env's nominal model (``env.unwrapped.nominal_model``) and the env's action space.
 
         :param env: any env whose ``unwrapped`` carries an :class:`SDCModel` (wrappers
             allowed), or a vector env (its ``single_action_space`` gives one copy's bounds).
