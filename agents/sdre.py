@@ -257,6 +257,35 @@ def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[
 
 
 # ------------------------------------------------------------------------------ the policies
+def _is_sb3_vec_env(env: Any) -> bool:
+    """Whether ``env`` is a stable-baselines3 ``VecEnv`` (duck-typed: SB3 need not be installed)."""
+    return all(hasattr(env, name) for name in ("step_async", "step_wait", "get_attr", "env_method"))
+
+
+def _first_env(venv: Any) -> Any:
+    """What carries the model of an SB3 ``VecEnv``: its innermost vec env when that exposes ``model``
+    (:class:`agents.baselines.NativeVecEnv`), else its first env (``get_attr("unwrapped")``'s
+    first answer, with that env's estimator wrapper found through ``get_attr("estimator")``)."""
+    base = venv.unwrapped
+    if getattr(base, "nominal_model", None) is not None or getattr(base, "model", None) is not None:
+        return base
+    first = base.get_attr("unwrapped", [0])[0]
+    if isinstance(getattr(first, "model", None), SDCModel):
+        return first
+    try:
+        estimator = base.get_attr("estimator", [0])[0]
+    except AttributeError:
+        estimator = None
+    return _Holder(estimator)
+
+
+class _Holder:
+    """An object with an ``estimator`` attribute (for :func:`_model_of`)."""
+
+    def __init__(self, estimator: Any) -> None:
+        self.estimator = estimator
+
+
 def _model_of(env: Any) -> SDCModel:
     """The model of ``env`` that a controller may know: ``env.unwrapped.nominal_model`` (the sdre-gym
     envs' nominal model, which is the truth unless ``nominal=`` was given), else ``env.unwrapped.model``,
@@ -342,9 +371,14 @@ class _ModelPolicy:
         """Build the policy from the env's nominal model (``env.unwrapped.nominal_model``) and the env's action space.
 
         :param env: any env whose ``unwrapped`` carries an :class:`SDCModel` (wrappers
-            allowed), or a vector env (its ``single_action_space`` gives one copy's bounds).
+            allowed), a vector env (its ``single_action_space`` gives one copy's bounds), or a
+            stable-baselines3 ``VecEnv`` (e.g. ``DummyVecEnv``, ``VecNormalize``, or
+            :class:`agents.baselines.NativeVecEnv`; its ``action_space`` is one copy's, the model
+            is its first env's).
         :param kwargs: forwarded to the constructor (``Q``, ``R``, ``clip``, ``model``, ...).
         """
+        if kwargs.get("model") is None and _is_sb3_vec_env(env):
+            kwargs["model"] = _model_of(_first_env(env))
         model = kwargs.pop("model", None) or _model_of(env)
         space = getattr(env, "single_action_space", None)  # a vector env: one copy's bounds
         if space is None:

@@ -281,6 +281,76 @@ def riccati_rows(repeats: int, n: int = 2000) -> dict[str, Any]:
     }
 
 
+def ppo_throughput(env_id: str, num_envs: int, timesteps: int, seed: int) -> dict[str, Any]:
+    """PPO's training throughput on ``NativeVecEnv`` against ``DummyVecEnv``, same N, same run.
+
+    Both run stable-baselines3's PPO (``MlpPolicy``, its defaults but ``n_steps = timesteps //
+    (2 num_envs)``, so each ``learn`` is two rollouts and two updates) on the SDRE-KF estimate: one
+    :class:`agents.baselines.NativeVecEnv` over ``gym.make_vec(env_id, num_envs, estimator="sdre-kf")``
+    against a ``DummyVecEnv`` of ``num_envs`` ``RescaleAction(gym.make(env_id, estimator="sdre-kf"))``.
+    Each is timed twice (native, dummy, native, dummy; the faster pass of each counts), after one
+    untimed native pass (compilation).
+
+    :returns: env-steps/s of the whole ``learn`` and of its rollouts alone (collection incl. the
+        policy's forward pass), per vec env, and their ratios native / dummy.
+    """
+    import torch
+    from gymnasium.wrappers import RescaleAction
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.baselines.vec_env import NativeVecEnv
+
+    torch.set_num_threads(1)
+    n_steps = max(2, timesteps // (2 * num_envs))
+
+    class RolloutTimer(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.rollout_s, self._t0 = 0.0, 0.0
+
+        def _on_rollout_start(self) -> None:
+            self._t0 = time.perf_counter()
+
+        def _on_rollout_end(self) -> None:
+            self.rollout_s += time.perf_counter() - self._t0
+
+        def _on_step(self) -> bool:
+            return True
+
+    def make(kind: str) -> Any:
+        if kind == "native":
+            return NativeVecEnv(gym.make_vec(env_id, num_envs=num_envs, estimator="sdre-kf"))
+        return DummyVecEnv([lambda: RescaleAction(gym.make(env_id, estimator="sdre-kf"), -1.0, 1.0)
+                            for _ in range(num_envs)])
+
+    def one(kind: str) -> tuple[float, float]:
+        venv = make(kind)
+        model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=64, seed=seed, device="cpu")
+        timer = RolloutTimer()
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=n_steps * num_envs * 2, callback=timer)
+        learn_s = time.perf_counter() - t0
+        steps = model.num_timesteps
+        venv.close()
+        return steps / learn_s, steps / timer.rollout_s
+
+    one("native")
+    runs: dict[str, list[tuple[float, float]]] = {"native": [], "dummy": []}
+    for _ in range(2):
+        for kind in ("native", "dummy"):
+            runs[kind].append(one(kind))
+    out: dict[str, Any] = {"env_id": env_id, "num_envs": num_envs, "n_steps": n_steps,
+                           "timesteps_per_learn": n_steps * num_envs * 2}
+    for kind, rs in runs.items():
+        out[f"{kind}_learn_steps_per_s"] = max(r[0] for r in rs)
+        out[f"{kind}_rollout_steps_per_s"] = max(r[1] for r in rs)
+    out["learn_ratio"] = out["native_learn_steps_per_s"] / out["dummy_learn_steps_per_s"]
+    out["rollout_ratio"] = out["native_rollout_steps_per_s"] / out["dummy_rollout_steps_per_s"]
+    return out
+
+
 # ------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark, print the tables, write JSON; returns the results dict.
@@ -296,6 +366,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--vector-sizes", nargs="*", type=int, default=list(VECTOR_SIZES),
                         help="vector env sizes (default 1 16 256 1024; none: skip the vector section)")
     parser.add_argument("--vector-steps", type=int, default=300, help="steps per timed vector pass (default 300)")
+    parser.add_argument("--ppo-timesteps", type=int, default=4096,
+                        help="env steps per timed PPO learn, NativeVecEnv vs DummyVecEnv at N=64 (default 4096; "
+                             "0: skip)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/benchmark.json"))
     parser.add_argument("--docs", type=str, default="docs/benchmarks.md",
@@ -303,6 +376,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.steps < 1 or args.repeats < 1 or args.vector_steps < 1:
         parser.error("--steps, --vector-steps and --repeats must be >= 1")
+    if args.ppo_timesteps < 0:
+        parser.error(f"--ppo-timesteps must be >= 0, got {args.ppo_timesteps}")
 
     results: dict[str, Any] = {
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
@@ -389,6 +464,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                       f"{r['raw_ratio_to_sync16']:8.1f} {r['sdre_kf_sdre_steps_per_s']:16,.0f} "
                       f"{r['sdre_kf_sdre_ratio_to_sync16']:8.1f}")
             results["vector"][system] = rows
+
+    if args.ppo_timesteps:
+        ppo = ppo_throughput(SYSTEMS[args.systems[0]], 64, args.ppo_timesteps, args.seed)
+        results["ppo_throughput"] = ppo
+        print(f"\nPPO training on {ppo['env_id']} (sdre-kf), N=64, env-steps/s: NativeVecEnv "
+              f"{ppo['native_learn_steps_per_s']:,.0f} vs DummyVecEnv {ppo['dummy_learn_steps_per_s']:,.0f} "
+              f"(x{ppo['learn_ratio']:.2f}); rollouts alone {ppo['native_rollout_steps_per_s']:,.0f} vs "
+              f"{ppo['dummy_rollout_steps_per_s']:,.0f} (x{ppo['rollout_ratio']:.2f})")
 
     ric = riccati_rows(args.repeats, n=max(20, min(2000, args.steps)))
     results["riccati"] = ric
@@ -529,6 +612,17 @@ def markdown(results: dict[str, Any]) -> str:
         for r in rows:
             lines.append(f"| {r['num_envs']} | {r['raw_steps_per_s']:,.0f} | {r['raw_ratio_to_sync16']:.1f} | "
                          f"{r['sdre_kf_sdre_steps_per_s']:,.0f} | {r['sdre_kf_sdre_ratio_to_sync16']:.1f} |")
+    ppo = results.get("ppo_throughput")
+    if ppo is not None:
+        lines += ["", f"## PPO training throughput: {ppo['env_id']} (SDRE-KF estimate), N = {ppo['num_envs']}", "",
+                  f"stable-baselines3 PPO (`n_steps={ppo['n_steps']}`, otherwise its defaults), "
+                  f"`learn({ppo['timesteps_per_learn']})`, on `agents.baselines.NativeVecEnv` and on a `DummyVecEnv` "
+                  "of single envs, same run.", "",
+                  "| | NativeVecEnv env-steps/s | DummyVecEnv env-steps/s | native / dummy |", "|---|---|---|---|",
+                  f"| whole `learn` (rollouts + updates) | {ppo['native_learn_steps_per_s']:,.0f} | "
+                  f"{ppo['dummy_learn_steps_per_s']:,.0f} | {ppo['learn_ratio']:.2f} |",
+                  f"| rollouts alone (env + policy forward) | {ppo['native_rollout_steps_per_s']:,.0f} | "
+                  f"{ppo['dummy_rollout_steps_per_s']:,.0f} | {ppo['rollout_ratio']:.2f} |"]
     ric = results["riccati"]
     lines += ["", "## Riccati (pendulum SDC pair)", "", "| solver | µs per solve | speed-up over scipy |",
               "|---|---|---|",
