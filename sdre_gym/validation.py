@@ -7,12 +7,14 @@ This module imports nothing from the rest of the project.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
 __all__ = [
     "as_finite_array",
+    "check_int",
     "check_positive",
     "check_covariance",
     "check_square",
@@ -51,6 +53,21 @@ def check_positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         raise ValueError(f"{name} must be finite and in {bound}, got {value!r}")
     return v
+
+
+def check_int(value: Any, name: str, low: int = 1, high: int = 2**62) -> int:
+    """Return ``value`` as an ``int`` in ``[low, high]``: a Python or numpy integer, or a float with an
+    integral value (``2.0``).
+
+    :raises ValueError: naming ``name`` and the range for anything else: a string, ``None``, a bool, NaN,
+        inf, a fraction such as ``1.5``, or a value out of range (``1e300`` with the default ``high``).
+    """
+    ok = not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer | float | np.floating)
+    if ok and isinstance(value, float | np.floating):
+        ok = math.isfinite(value) and float(value).is_integer()
+    if ok and low <= int(value) <= high:
+        return int(value)
+    raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
 
 
 def check_square(value: Any, name: str, n: int | None = None) -> np.ndarray:

@@ -296,3 +296,93 @@ def test_user_model_mistakes_name_the_argument():
         ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0] ** 2]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1)
     with pytest.raises(ValueError, match=r"h\(x\) must return shape \(1,\)"):
         ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0]]), lambda x: x, n_state=2, n_action=1, n_obs=1)
+
+
+# ------------------------------------------------------- what a user passing bad numbers sees, through gym.make
+def make(env_id: str, **kwargs):
+    import gymnasium as gym
+
+    import sdre_gym  # noqa: F401  (registers the envs)
+
+    return gym.make(env_id, **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"m": 1e-300, "l": 1e-300}, ("m", "l")),  # 1/(m l^2) overflows: was ZeroDivisionError
+        ({"l": 1e-300}, ("m", "l")),
+        ({"m": 1e308}, ("m", "l")),  # m l^2 overflows: was OverflowError
+        ({"m": 1e308, "l": 1e308}, ("m", "l")),
+        ({"k": 1e308}, ("k", "m")),
+        ({"max_torque": 1e308}, ("max_torque",)),  # the action box's width overflows (was OverflowError on sample)
+    ],
+)
+def test_extreme_pendulum_parameters_are_value_errors_that_name_them(kwargs, named):
+    with pytest.raises(ValueError) as exc:
+        make("SDREPendulum-v0", **kwargs)
+    for name in named:
+        assert f"{name}=" in str(exc.value) or f"{name} must" in str(exc.value), str(exc.value)
+
+
+def test_a_tiny_max_angle_error_blames_itself_not_state_low():
+    with pytest.raises(ValueError, match="max_angle_error") as exc:
+        make("SDREPendulum-v0", max_angle_error=1e-300)
+    assert "state_low" not in str(exc.value)
+
+
+def test_the_largest_finite_parameters_that_make_sense_still_build():
+    env = make("SDREPendulum-v0", m=1e-300)  # 1/(m l^2) = 4e299 is finite: a valid (if extreme) model
+    assert env.unwrapped.model.m == 1e-300
+    env = make("SDREPendulum-v0", max_torque=1e300)
+    assert env.action_space.contains(env.action_space.sample())
+    env = make("SDREVanDerPol-v0", max_action=1e300)
+    assert env.action_space.contains(env.action_space.sample())
+
+
+@pytest.mark.parametrize("env_id", ["SDREPendulum-v0", "SDREVanDerPol-v0"])
+@pytest.mark.parametrize("value", ["a", "2", float("nan"), float("inf"), None, 1.5, 1e300, True, 0, -1, [2]])
+def test_an_integer_parameter_that_is_not_one_is_named(env_id, value):
+    """substeps as a string, NaN, inf, None, a fraction, a bool or out of range: a ValueError naming it
+    (``substeps=1e300`` was accepted as an integer and stalled ``step()``)."""
+    with pytest.raises(ValueError, match=r"substeps must be an integer in \[1, 1000000\]"):
+        make(env_id, substeps=value)
+    model_cls = PendulumModel if env_id == "SDREPendulum-v0" else VanDerPolModel
+    with pytest.raises(ValueError, match=r"substeps must be an integer in \[1, 1000000\]"):
+        model_cls(substeps=value)  # the model checks it too, for users who build models directly
+
+
+def test_integral_substeps_of_any_numeric_type_are_accepted():
+    for value in (3, 3.0, np.int64(3), np.float64(3.0)):
+        env = make("SDREPendulum-v0", substeps=value)
+        assert env.unwrapped.model.substeps == 3 and type(env.unwrapped.model.substeps) is int
+    model = PendulumModel()
+    with pytest.raises(ValueError, match="substeps must be an integer"):
+        model.flow(np.array([3.0, 0.0]), np.zeros(1), substeps=1e300)
+    with pytest.raises(ValueError, match="dt must be finite"):
+        model.flow(np.array([3.0, 0.0]), np.zeros(1), dt=float("nan"))
+    np.testing.assert_array_equal(model.flow(np.array([3.0, 0.0]), np.zeros(1), substeps=2.0),
+                                  model.flow(np.array([3.0, 0.0]), np.zeros(1), substeps=2))
+
+
+@pytest.mark.parametrize("value", ["a", float("nan"), float("inf"), None, 1.5, 1e300])
+def test_user_model_integer_arguments_are_named(value):
+    from sdre_gym.models import DiscreteModel
+
+    def f(x, u):
+        return np.array([x[1], -x[0] + u[0]])
+
+    def h(x):
+        return x[:1]
+
+    for name in ("n_state", "n_action", "n_obs", "n_quad"):
+        kwargs = {"n_state": 2, "n_action": 1, "n_obs": 1, name: value}
+        with pytest.raises(ValueError, match=f"{name} must be an integer in"):
+            ODEModel(f, h, **kwargs)
+    for name in ("n_state", "n_action", "n_obs"):
+        kwargs = {"n_state": 2, "n_action": 1, "n_obs": 1, name: value}
+        with pytest.raises(ValueError, match=f"{name} must be an integer in"):
+            DiscreteModel(lambda x, u: x + 0.1 * f(x, u), h, **kwargs)
+    with pytest.raises(ValueError, match="angle_states must be distinct integer indices"):
+        ODEModel(f, h, n_state=2, n_action=1, n_obs=1, angle_states=(value,))
+    assert ODEModel(f, h, n_state=2.0, n_action=1, n_obs=1, angle_states=(1.0,)).angle_states == (1,)

@@ -27,9 +27,14 @@ from typing import Any
 import numpy as np
 
 from sdre_gym.kernels import ModelRows, model_params, rows_kernels
-from sdre_gym.validation import as_finite_array, check_covariance, check_positive
+from sdre_gym.validation import as_finite_array, check_covariance, check_int, check_positive
 
-__all__ = ["SDCModel", "wrap_angles"]
+__all__ = ["MAX_SUBSTEPS", "SDCModel", "wrap_angles"]
+
+_DBL_MAX = float(np.finfo(np.float64).max)
+
+#: the most RK4 sub-steps per sample interval a model accepts (a larger count would stall every step)
+MAX_SUBSTEPS = 1_000_000
 
 
 class SDCModel:
@@ -48,7 +53,8 @@ class SDCModel:
     :param state_high: upper corner ``(n,)`` of the safe region (may be ``inf``).
     :param action_low: lower action bound ``(m,)``.
     :param action_high: upper action bound ``(m,)``.
-    :param substeps: RK4 sub-steps per sample interval, an integer >= 1.
+    :param substeps: RK4 sub-steps per sample interval, an integer in ``[1, MAX_SUBSTEPS]``.
+    :raises ValueError: naming the parameter that is out of its range.
     """
 
     n_state: int = 0
@@ -74,9 +80,7 @@ class SDCModel:
     ) -> None:
         n, m, p = self.n_state, self.n_action, self.n_obs
         self.dt = check_positive(dt, "dt")
-        if int(substeps) != substeps or substeps < 1:
-            raise ValueError(f"substeps must be an integer in [1, inf), got {substeps!r}")
-        self.substeps = int(substeps)
+        self.substeps = check_int(substeps, "substeps", 1, MAX_SUBSTEPS)
         self.process_cov = check_covariance(process_cov, "process_cov", n)
         self.meas_cov = check_covariance(meas_cov, "meas_cov", p, definite=True)
         self.Q = check_covariance(Q, "Q", n)
@@ -90,6 +94,12 @@ class SDCModel:
         self.action_high = as_finite_array(np.broadcast_to(action_high, (m,)), "action_high", (m,))
         if np.any(self.action_low >= self.action_high):
             raise ValueError("action_low must be below action_high in every component")
+        if not np.all(np.isfinite(self.action_high - self.action_low)):
+            raise ValueError(
+                "action_high - action_low must be finite in every component (an action box wider than "
+                f"{_DBL_MAX:.3g} cannot be sampled), got action_low={self.action_low.tolist()}, "
+                f"action_high={self.action_high.tolist()}"
+            )
         if np.any((self.x_target < self.state_low) | (self.x_target > self.state_high)):
             raise ValueError("x_target must lie inside [state_low, state_high]")
         self.u_target = np.zeros(m)
@@ -241,9 +251,13 @@ class SDCModel:
         """Validate and store the ``angle_states`` / ``angle_outputs`` shortcuts."""
         for name, value, size in (("angle_states", angle_states, self.n_state),
                                   ("angle_outputs", angle_outputs, self.n_obs)):
-            idx = tuple(int(i) for i in np.atleast_1d(np.asarray(value, dtype=np.int64))) if len(value) else ()
-            if any(i < 0 or i >= size for i in idx) or len(set(idx)) != len(idx):
-                raise ValueError(f"{name} must be distinct indices in [0, {size}), got {value!r}")
+            items = list(np.ravel(np.asarray(value, dtype=object))) if value is not None else [None]
+            try:
+                idx = tuple(check_int(i, name, 0, size - 1) for i in items)
+            except ValueError:
+                idx = ()
+            if len(idx) != len(items) or len(set(idx)) != len(idx):
+                raise ValueError(f"{name} must be distinct integer indices in [0, {size}), got {value!r}")
             setattr(self, name, idx)
 
     def residual_y(self, y: np.ndarray, y_hat: np.ndarray) -> np.ndarray:
@@ -286,11 +300,11 @@ class SDCModel:
         :param x: state ``(..., n)``.
         :param u: action ``(..., m)``, held constant over the interval.
         :param dt: interval in seconds (default: the model's ``dt``).
-        :param substeps: RK4 sub-steps (default: the model's ``substeps``).
+        :param substeps: RK4 sub-steps in ``[1, MAX_SUBSTEPS]`` (default: the model's ``substeps``).
         :returns: state after ``dt``, ``(..., n)``.
         """
-        dt = self.dt if dt is None else float(dt)
-        k = self.substeps if substeps is None else int(substeps)
+        dt = self.dt if dt is None else check_positive(dt, "dt")
+        k = self.substeps if substeps is None else check_int(substeps, "substeps", 1, MAX_SUBSTEPS)
         lead, X, U = self._batch(x, u)
         out = np.empty_like(X)
         rows = self.rows()

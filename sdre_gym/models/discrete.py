@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.models.generic import ODEModel
-from sdre_gym.validation import as_finite_array, check_covariance, check_positive
+from sdre_gym.models.generic import MAX_DIM, ODEModel
+from sdre_gym.validation import as_finite_array, check_covariance, check_int, check_positive
 
 __all__ = ["DiscreteModel"]
 
@@ -47,7 +47,7 @@ class DiscreteModel(ODEModel):
     :param F: ``F(x (n,), u (m,)) -> (n,)``, the next state; ``F(x_target, 0)`` must equal
         ``x_target``.
     :param h: ``h(x (n,)) -> (p,)``.
-    :param n_state, n_action, n_obs: dimensions.
+    :param n_state, n_action, n_obs: dimensions, integers in ``[1, MAX_DIM]``.
     :param x_target: the fixed point ``x* (n,)`` (default 0).
     :param dt: the step in seconds (default 1: a map without a physical step).
     :param process_cov: per-step covariance of ``w_k``, ``(n, n)`` PSD (default ``1e-4 I``).
@@ -82,12 +82,14 @@ class DiscreteModel(ODEModel):
         if not callable(F):
             raise ValueError(f"F must be a callable F(x, u) -> (n,), got {F!r}")
         dt = check_positive(dt, "dt")
-        n = int(n_state) if isinstance(n_state, int | np.integer) else n_state
+        n_state, n_action, n_obs = (check_int(v, k, 1, MAX_DIM) for v, k in
+                                    ((n_state, "n_state"), (n_action, "n_action"), (n_obs, "n_obs")))
+        n = n_state
         target = np.zeros(n) if x_target is None else as_finite_array(x_target, "x_target")
         if target.shape != (n,):
             raise ValueError(f"x_target must have shape ({n},), got {target.shape}")
         try:
-            F0 = np.asarray(F(target.copy(), np.zeros(int(n_action))), dtype=np.float64)
+            F0 = np.asarray(F(target.copy(), np.zeros(n_action)), dtype=np.float64)
         except Exception as exc:  # the user's function: report which argument failed
             raise ValueError(f"F(x_target, 0) failed: {exc!r}") from exc
         if F0.shape != (n,):

@@ -26,9 +26,14 @@ from typing import Any
 import numpy as np
 
 from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import as_finite_array
+from sdre_gym.validation import as_finite_array, check_int
 
-__all__ = ["ODEModel", "ConvexCombinationModel", "numerical_jacobian"]
+__all__ = ["ODEModel", "ConvexCombinationModel", "numerical_jacobian", "MAX_DIM", "MAX_QUAD"]
+
+#: the largest state, action or measurement dimension a user model accepts
+MAX_DIM = 10_000
+#: the most Gauss-Legendre nodes of the integral factorisation
+MAX_QUAD = 1_000
 
 Array = np.ndarray
 
@@ -101,10 +106,10 @@ class ODEModel(SDCModel):
         and satisfy ``f(x*, 0) = 0``. Vectorised ``f`` (any leading axes) is used
         directly when ``vectorized=True``.
     :param h: ``h(x (n,)) -> (p,)``, the noise-free measurement.
-    :param n_state, n_action, n_obs: dimensions ``n``, ``m``, ``p``.
+    :param n_state, n_action, n_obs: dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
     :param x_target: the equilibrium ``x* (n,)`` (default 0).
     :param jac_x, jac_u, jac_h: optional analytic Jacobians of one state.
-    :param n_quad: Gauss-Legendre nodes for the integral factorisation (>= 1).
+    :param n_quad: Gauss-Legendre nodes for the integral factorisation, in ``[1, MAX_QUAD]``.
     :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see
         :func:`numerical_jacobian`).
     :param vectorized: ``f`` and ``h`` accept batches ``(..., n)``.
@@ -145,14 +150,12 @@ class ODEModel(SDCModel):
         angle_states: Any = (),
         angle_outputs: Any = (),
     ) -> None:
-        for name, val in (("n_state", n_state), ("n_action", n_action), ("n_obs", n_obs)):
-            if int(val) != val or val < 1:
-                raise ValueError(f"{name} must be an integer in [1, inf), got {val!r}")
-        if int(n_quad) != n_quad or n_quad < 1:
-            raise ValueError(f"n_quad must be an integer in [1, inf), got {n_quad!r}")
+        n_state, n_action, n_obs = (check_int(v, k, 1, MAX_DIM) for v, k in
+                                    ((n_state, "n_state"), (n_action, "n_action"), (n_obs, "n_obs")))
+        n_quad = check_int(n_quad, "n_quad", 1, MAX_QUAD)
         if diff not in ("auto", "complex-step", "central"):
             raise ValueError(f"diff must be 'auto', 'complex-step' or 'central', got {diff!r}")
-        self.n_state, self.n_action, self.n_obs = int(n_state), int(n_action), int(n_obs)
+        self.n_state, self.n_action, self.n_obs = n_state, n_action, n_obs
         self.state_names = state_names or tuple(f"x{i + 1}" for i in range(self.n_state))
         self.action_names = tuple(f"u{i + 1}" for i in range(self.n_action))
         self._f, self._h = f, h

@@ -27,6 +27,8 @@ from sdre_gym.validation import check_positive
 
 __all__ = ["PendulumModel"]
 
+_DBL_MAX = float(np.finfo(np.float64).max)
+
 
 
 @njit
@@ -114,6 +116,8 @@ class PendulumModel(SDCModel):
         self.k = check_positive(k, "k", allow_zero=True)
         self.g = check_positive(g, "g", allow_zero=True)
         max_torque = check_positive(max_torque, "max_torque")
+        if not math.isfinite(2.0 * max_torque):  # the action box [-max_torque, max_torque] has a finite width
+            raise ValueError(f"max_torque must be in (0, {0.5 * _DBL_MAX:.3g}] N m, got {max_torque!r}")
         max_angle_error = check_positive(max_angle_error, "max_angle_error")
         max_speed = check_positive(max_speed, "max_speed")
         # the derived coefficients of the dynamics must be finite (and 1/(m l^2) positive)

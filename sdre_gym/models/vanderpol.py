@@ -12,13 +12,18 @@ there), so the Riccati solution stays finite and the gain goes smoothly to 0.
 
 from __future__ import annotations
 
+import math
 from typing import Any
+
+import numpy as np
 
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import check_positive
 
 __all__ = ["VanDerPolModel"]
+
+_DBL_MAX = float(np.finfo(np.float64).max)
 
 
 @njit
@@ -93,6 +98,8 @@ class VanDerPolModel(SDCModel):
     ) -> None:
         self.mu = check_positive(mu, "mu", allow_zero=True)
         max_action = check_positive(max_action, "max_action")
+        if not math.isfinite(2.0 * max_action):  # the action box [-max_action, max_action] has a finite width
+            raise ValueError(f"max_action must be in (0, {0.5 * _DBL_MAX:.3g}], got {max_action!r}")
         max_state = check_positive(max_state, "max_state")
         super().__init__(
             dt=dt,
