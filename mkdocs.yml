@@ -5,7 +5,7 @@ docs_dir: docs
 strict: true
 
 validation:
-  omitted_files: warn
+  omitted_files: info
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
