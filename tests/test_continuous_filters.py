@@ -20,7 +20,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm, solve_continuous_are, solve_discrete_are
 
-from sdre_gym.estimators.continuous import MAX_SUBSTEPS
+from sdre_gym.estimators.base import MAX_SUBSTEPS
 from sdre_gym.estimators.ekf import (
     DiscreteExtendedKalmanFilter,
     ExtendedKalmanFilter,

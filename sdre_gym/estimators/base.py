@@ -29,8 +29,11 @@ only predicts and the ``missing_measurements`` counter counts the step. With
 
 from __future__ import annotations
 
+import contextlib
 import math
+import operator
 import time
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -39,13 +42,104 @@ from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
 
-__all__ = ["Estimator", "SeedLike", "scan_inputs", "all_finite"]
+__all__ = ["Estimator", "SeedLike", "scan_inputs", "all_finite", "MAX_SUBSTEPS", "check_substeps", "check_real",
+           "check_integer", "continuous_noise", "discrete_noise"]
 
 #: what ``reset(..., seed=...)`` accepts: an int, a SeedSequence, a Generator or None
 SeedLike = int | np.random.SeedSequence | np.random.Generator | None
 
 _NAN_POLICIES = ("skip", "raise")
 _F64 = np.dtype(np.float64)
+#: the largest accepted ``substeps`` of a continuous filter: beyond it a sub-step is far below any
+#: time scale a model at a sample time of ``dt`` resolves, and an update would take seconds
+MAX_SUBSTEPS = 10_000
+
+
+# ------------------------------------------------------------------------ option checks
+def check_substeps(value: Any, name: str = "substeps") -> int:
+    """``value`` as an ``int`` in ``[1, MAX_SUBSTEPS]``: a Python or numpy integer.
+
+    :raises ValueError: naming ``name`` and the range for anything else (``bool``, floats
+        such as ``1.5`` or ``4.0``, NaN, inf, strings, ``None``, a value out of range).
+    """
+    if not isinstance(value, bool | np.bool_):
+        with contextlib.suppress(TypeError):
+            k = operator.index(value)
+            if 1 <= k <= MAX_SUBSTEPS:
+                return int(k)
+    raise ValueError(f"{name} must be an integer in [1, {MAX_SUBSTEPS}], got {value!r}")
+
+
+def check_real(value: Any, name: str, bound: str, ok: Callable[[float], bool], *, finite: bool = False) -> float:
+    """``value`` as a float for which ``ok(value)`` holds (NaN never passes a bound written as a comparison).
+
+    :param bound: the allowed range as the message states it, e.g. ``"[1, inf)"``.
+    :param finite: read ``value`` as :func:`~sdre_gym.validation.as_finite_array` does (NaN and inf
+        are rejected as not finite, complex numbers as not real).
+    :raises ValueError: naming ``name`` and ``bound``; ``bool`` and strings are no real numbers.
+    """
+    try:
+        if isinstance(value, bool | np.bool_ | str) or np.iscomplexobj(value):
+            raise TypeError
+        v = float(as_finite_array(value, name, ())) if finite else float(value)
+    except (TypeError, ValueError) as exc:
+        if finite and isinstance(exc, ValueError):
+            raise
+        raise ValueError(f"{name} must be a real number, got {value!r}") from exc
+    if not ok(v):
+        raise ValueError(f"{name} must be in {bound}, got {value!r}")
+    return v
+
+
+def check_integer(value: Any, name: str, low: int) -> int:
+    """``value`` as an ``int`` in ``[low, inf)``: an integer or an integral float, not a ``bool``.
+
+    :raises ValueError: naming ``name`` and the range.
+    """
+    bad = isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer | float | np.floating)
+    if not bad:
+        f = float(value)
+        bad = not (math.isfinite(f) and f == int(f) and f >= low)
+    if bad:
+        raise ValueError(f"{name} must be an integer in [{low}, inf), got {value!r}")
+    return int(value)
+
+
+def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated noise settings of a continuous-time filter (SDRE-KF, EKF) on ``model``.
+
+    :param process_cov: intensity ``W`` ``(n, n)`` in (state units)^2 / s, symmetric PSD (a
+        scalar or a vector means a diagonal); default ``model.process_cov * dt`` (matched to
+        the env's per-step noise ``dt w``, increment covariance ``Sigma_w dt^2``).
+    :param meas_cov: sampled-measurement covariance ``R`` ``(p, p)``, symmetric PD; default
+        ``model.meas_cov``.
+    :returns: ``(W, R, R_c)`` with ``R_c = R dt`` the measurement-noise intensity.
+    :raises ValueError: naming the bad parameter (wrong shape, NaN/inf, not PSD/PD).
+    """
+    W = check_covariance(model.process_cov * model.dt if process_cov is None else process_cov,
+                         "process_cov", model.n_state)
+    R = check_covariance(model.meas_cov if meas_cov is None else meas_cov, "meas_cov", model.n_obs, definite=True)
+    Rc = R * model.dt
+    if not np.all(np.isfinite(Rc)) or np.linalg.eigvalsh(Rc).min() <= 0.0:
+        raise ValueError(f"meas_cov * dt must be positive definite and finite, got {Rc.tolist()}")
+    return W, R, Rc
+
+
+def discrete_noise(model: SDCModel, process_cov: Any, meas_cov: Any, inflation: float = 1.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Validated noise settings of a discrete-time filter (PF, UKF, discrete EKF) on ``model``.
+
+    :param process_cov: ``Sigma_w`` ``(n, n)``, the covariance of the noise on the derivative
+        ((state units / s)^2; per-step covariance ``Sigma_w dt^2``), symmetric PSD; default
+        ``inflation * model.process_cov`` (matched where ``inflation`` is 1).
+    :param meas_cov: measurement covariance ``R`` ``(p, p)``, symmetric PD; default ``model.meas_cov``.
+    :returns: ``(Sigma_w, R)``.
+    :raises ValueError: naming the bad parameter (wrong shape, NaN/inf, not PSD/PD).
+    """
+    W = check_covariance(inflation * model.process_cov if process_cov is None else process_cov, "process_cov",
+                         model.n_state)
+    return W, check_covariance(model.meas_cov if meas_cov is None else meas_cov, "meas_cov", model.n_obs,
+                               definite=True)
 
 
 @njit
@@ -266,7 +360,7 @@ class Estimator:
                 f"{type(self).__name__} diverged in {where}: the estimate is no longer finite; "
                 "check the noise parameters and the prior"
             )
-        out = X.copy() if self.batched else X[0].copy()
+        out = self._view(X)
         if self.first_update_seconds is None:
             self.first_update_seconds = time.perf_counter() - t0
         else:
@@ -277,17 +371,12 @@ class Estimator:
     @property
     def mean(self) -> np.ndarray:
         """Current state estimate ``(n,)`` or ``(N, n)`` (a copy)."""
-        if self._X is None:
-            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._X.copy() if self.batched else self._X[0].copy()
+        return self._view(self._X)
 
     @property
     def cov(self) -> np.ndarray:
         """Current estimate covariance ``(n, n)`` or ``(N, n, n)`` (a copy); see each filter."""
-        if self._X is None:
-            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        P = self._cov()
-        return P.copy() if self.batched else P[0].copy()
+        return self._view(self._P)
 
     @property
     def diagnostics(self) -> dict[str, Any]:
@@ -311,13 +400,13 @@ class Estimator:
         (their ``Y`` holds NaN), ``active (N,)`` the copies to advance."""
         raise NotImplementedError
 
-    def _cov(self) -> np.ndarray:
-        """Covariances ``(N, n, n)`` (may be an internal array: the caller copies)."""
-        if self._P is None:
-            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._P
-
     # ------------------------------------------------------------------- helpers
+    def _view(self, a: np.ndarray | None) -> np.ndarray:
+        """A copy of the batch array ``a (N, ...)``, without the batch axis for one filter."""
+        if self._X is None or a is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
+        return a.copy() if self.batched else a[0].copy()
+
     def _as_batch(self, a: Any, k: int, name: str) -> np.ndarray:
         N = self.num_envs
         if type(a) is not np.ndarray or a.dtype is not _F64:
@@ -336,11 +425,6 @@ class Estimator:
         if a.shape != (k,):
             raise ValueError(f"{name} must have shape ({k},), got {a.shape}")
         return a.reshape(1, k)
-
-    @staticmethod
-    def _validated_noise(value: Any, default: np.ndarray, name: str, n: int, *, definite: bool) -> np.ndarray:
-        arr = default if value is None else value
-        return check_covariance(arr, name, n, definite=definite)
 
     def __repr__(self) -> str:
         shape = f", num_envs={self.num_envs}" if self.batched else ""

@@ -39,8 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.estimators.continuous import check_substeps, continuous_noise
+from sdre_gym.estimators.base import Estimator, SeedLike, check_substeps, continuous_noise, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     chol_solve_rows,
@@ -356,7 +355,5 @@ class DiscreteExtendedKalmanFilter(_JosephKalmanFilter):
         self, model: SDCModel, process_cov: Any = None, meas_cov: Any = None, *, nan_policy: str = "skip"
     ) -> None:
         super().__init__(model, nan_policy=nan_policy)
-        n, p = self.n_state, self.n_obs
-        self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
-        self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
+        self.process_cov, self.meas_cov = discrete_noise(model, process_cov, meas_cov)
         self._setup(self.process_cov * self.dt**2, self.meas_cov, self.dt, 1, -1)  # Q_d, R

@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numba.typed import List as TypedList
 
-from sdre_gym.estimators.base import Estimator, SeedLike
+from sdre_gym.estimators.base import Estimator, SeedLike, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     chol_psd,
@@ -527,12 +527,10 @@ class ParticleFilter(Estimator):
     ) -> None:
         P = self.n_particles = _as_int(n_particles, "n_particles", 2)
         super().__init__(model, nan_policy=nan_policy)
-        n, p = self.n_state, self.n_obs
+        n = self.n_state
         self.process_inflation = inflation = _as_float(process_inflation, "process_inflation")
         _check(math.isfinite(inflation) and inflation >= 1.0, "process_inflation", "[1, inf)", process_inflation)
-        self.process_cov = self._validated_noise(process_cov, inflation * model.process_cov, "process_cov", n,
-                                                 definite=False)
-        self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
+        self.process_cov, self.meas_cov = discrete_noise(model, process_cov, meas_cov, inflation)
         self.resample_threshold = thr = _as_float(resample_threshold, "resample_threshold")
         _check(0.0 < thr <= 1.0, "resample_threshold", "(0, 1]", resample_threshold)
         h_opt = kernel_bandwidth(P, n)
@@ -569,7 +567,7 @@ class ParticleFilter(Estimator):
         self._gens: list[np.random.Generator] | None = None
         # particles (N, P, n), log-weights (N, P) with maximum 0, weights (N, P), covariances
         # (N, n, n), ESS (N,) and consecutive degenerate corrections (N,): allocated at reset
-        self._Xp = self._LW = self._W = self._C = self._ess = self._streak = None
+        self._Xp = self._LW = self._W = self._P = self._ess = self._streak = None
         self._buf = np.empty((P, n))
 
     # ------------------------------------------------------------------ kernel and seeding
@@ -632,7 +630,7 @@ class ParticleFilter(Estimator):
         N, P, n = self.num_envs, self.n_particles, self.n_state
         if self._Xp is None or self._Xp.shape[0] != N:
             self._Xp, self._LW, self._W = np.zeros((N, P, n)), np.zeros((N, P)), np.full((N, P), 1.0 / P)
-            self._C, self._ess, self._streak = np.zeros((N, n, n)), np.full(N, float(P)), np.zeros(N, dtype=np.int64)
+            self._P, self._ess, self._streak = np.zeros((N, n, n)), np.full(N, float(P)), np.zeros(N, dtype=np.int64)
         self._seed_copies(idx, seed)
         moments = moments_kernel(self.rows)
         L, z, d = np.empty((n, n)), np.empty((P, n)), np.empty(n)
@@ -643,13 +641,13 @@ class ParticleFilter(Estimator):
             _draw_affine(mean[j], L, z, self._Xp[i])
             self._LW[i] = 0.0
             self._W[i] = 1.0 / P
-            self._ess[i] = moments(self._Xp[i], self._W[i], prow, self._X[i], self._C[i], d)
+            self._ess[i] = moments(self._Xp[i], self._W[i], prow, self._X[i], self._P[i], d)
             self._streak[i] = 0
 
     def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
         failed = self._kernel()(
             self._Xp, self._LW, self._W, U, Y, miss, active, self._params, self._gen_arg(), self._cfg,
-            self._Lq, self._Qd, self._G, self._R, self._box, self._counts, self._streak, self._X, self._C,
+            self._Lq, self._Qd, self._G, self._R, self._box, self._counts, self._streak, self._X, self._P,
             self._ess, self._buf,
         )
         if failed >= 0:
@@ -659,25 +657,15 @@ class ParticleFilter(Estimator):
                 f"{self._box.tolist()}); the prior or the noise is far outside the model's region: reset it"
             )
 
-    def _read(self, a: np.ndarray | None) -> np.ndarray:
-        if a is None:
-            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
-        return a.copy() if self.batched else a[0].copy()
-
-    def _cov(self) -> np.ndarray:
-        if self._C is None:
-            raise RuntimeError("ParticleFilter: call reset(mean, cov) first")
-        return self._C
-
     @property
     def particles(self) -> np.ndarray:
         """The particles ``(P, n)`` or ``(N, P, n)`` (a copy; after the last resampling)."""
-        return self._read(self._Xp)
+        return self._view(self._Xp)
 
     @property
     def weights(self) -> np.ndarray:
         """The normalised weights ``(P,)`` or ``(N, P)`` (a copy)."""
-        return self._read(self._W)
+        return self._view(self._W)
 
     @property
     def diagnostics(self) -> dict[str, Any]:

@@ -48,15 +48,16 @@ Noise for a discrete model is read as by the discrete filters: ``process_cov`` i
 covariance (the model's ``step_cov`` by default); ``meas_cov = R`` is used as is.
 """
 
+
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike
-from sdre_gym.estimators.continuous import check_substeps, continuous_noise
+from sdre_gym.estimators.base import Estimator, SeedLike, check_substeps, continuous_noise, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     flow_kernel,
@@ -70,9 +71,8 @@ from sdre_gym.kernels import (
 from sdre_gym.models.base import SDCModel
 from sdre_gym.riccati import RiccatiError, discrete_kalman_gain, kalman_gain, observer_companion_care_row
 
-__all__ = ["SDREKalmanFilter", "filter_gain", "companion_filter_are", "general_filter_are", "phi_correction_scalar",
-           "phi_correction", "pack_constants", "sdre_kf_kernels", "discrete_filter_are", "discrete_filter_gain",
-           "discrete_correction"]
+__all__ = ["SDREKalmanFilter", "filter_gain", "companion_filter_are", "solved_are", "phi_correction_scalar",
+           "phi_correction", "pack_constants", "sdre_kf_kernels", "discrete_filter_gain", "discrete_correction"]
 
 # counter columns (after the base class's "steps", "missing_measurements")
 _SUBSTEPS, _HELD, _FAILURES, _AT_TARGET = 2, 3, 4, 5
@@ -102,9 +102,15 @@ def companion_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.nda
     return True
 
 
-def _solved_into(solve: Any, A: np.ndarray, C: np.ndarray, W: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
-    """``S[...] = solve(A, C, W, R)[1]`` and ``True``; ``False``, never an exception, where the inputs
-    or the solution are not finite or the solver finds no stabilising solution."""
+def solved_are(solve: Any, A: np.ndarray, C: np.ndarray, W: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
+    """The filter ARE for any ``A (n, n)``, ``C (p, n)``: ``S[...] = solve(A, C, W, R)[1]`` and ``True``.
+
+    ``solve`` is :func:`sdre_gym.riccati.kalman_gain` (eq. 15, line 3, with ``W``, ``R_c``) or, for a
+    discrete model, :func:`sdre_gym.riccati.discrete_kalman_gain` (the DARE of the module docstring
+    with ``Q_d``, ``R``: the steady-state predicted covariance). ``False``, never an exception and
+    ``S`` untouched, where the inputs or the solution are not finite or there is no stabilising
+    solution (detectability is enough).
+    """
     if not (np.isfinite(A).all() and np.isfinite(C).all()):
         return False
     try:
@@ -117,21 +123,6 @@ def _solved_into(solve: Any, A: np.ndarray, C: np.ndarray, W: np.ndarray, R: np.
     return True
 
 
-def general_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray, S: np.ndarray) -> bool:
-    """Filter ARE, paper eq. (15), line 3, for any ``(A, C)`` (:func:`sdre_gym.riccati.kalman_gain`);
-    as :func:`companion_filter_are` for any ``n``, ``p``: ``False``, never an exception, where there
-    is no stabilising solution (detectability is enough) or the inputs are not finite."""
-    return _solved_into(kalman_gain, A, C, W, Rc, S)
-
-
-def discrete_filter_are(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
-    """The discrete SDRE-KF's filter DARE (module docstring, step 2) for the map's ``A (n, n)``,
-    ``C (p, n)``, per-step ``Q_d (n, n)`` and ``R (p, p)``: the steady-state predicted covariance
-    into ``S (n, n)`` (:func:`sdre_gym.riccati.discrete_kalman_gain`) and ``True``; ``False``,
-    never an exception, where ``(A, C)`` is not detectable or the inputs are not finite."""
-    return _solved_into(discrete_kalman_gain, A, C, Q, R, S)
-
-
 def discrete_filter_gain(S: np.ndarray, C: np.ndarray, R: np.ndarray, L: np.ndarray, SCt: np.ndarray) -> None:
     """The discrete SDRE-KF's gain ``L (n, p) = S C' (C S C' + R)^{-1}`` from the predicted
     covariance ``S (n, n)``, ``C (p, n)`` and ``R (p, p)``; ``SCt (n, p)`` is scratch."""
@@ -141,9 +132,7 @@ def discrete_filter_gain(S: np.ndarray, C: np.ndarray, R: np.ndarray, L: np.ndar
 
 def discrete_correction(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarray, G: np.ndarray,
                         Gi: np.ndarray, e: np.ndarray, h: float) -> None:
-    """The discrete SDRE-KF's correction ``x += L e`` of the prediction ``x (n,)`` with the
-    innovation ``e (p,)`` (the arguments of :func:`phi_correction`; ``S``, ``C``, ``G``,
-    ``Gi``, ``h`` are unused)."""
+    """The discrete SDRE-KF's correction ``x += L e`` (:func:`phi_correction`'s arguments, most unused)."""
     x += L @ e
 
 
@@ -210,10 +199,11 @@ def pack_constants(W: np.ndarray, Rc: np.ndarray) -> np.ndarray:
 @kernel_factory
 def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
     """The SDRE-KF's update and gain kernels: compiled for compiled rows in companion form
-    (:func:`companion_filter_are`), else Python (:func:`general_filter_are`); for a
-    discrete-time model (``rows.discrete``) the discrete SDRE-KF in Python
-    (:func:`discrete_filter_are`, :func:`discrete_filter_gain`, :func:`discrete_correction`:
-    ``consts`` then hold ``Q_d`` and ``R``, and ``h``, ``ms`` are not used).
+    (:func:`companion_filter_are`), else Python (:func:`solved_are` with
+    :func:`~sdre_gym.riccati.kalman_gain`); for a discrete-time model (``rows.discrete``) the
+    discrete SDRE-KF in Python (:func:`solved_are` with :func:`~sdre_gym.riccati.discrete_kalman_gain`,
+    :func:`discrete_filter_gain`, :func:`discrete_correction`: ``consts`` then hold ``Q_d`` and
+    ``R``, and ``h``, ``ms`` are not used).
 
     ``update(X (N, n), S (N, n, n), L (N, n, p), U (N, m), Y (N, p), miss (N,), active (N,),
     P (Np, k), consts, h, k, ms, counts (N, C))``: ``k`` sub-steps of ``h`` s, each predicting
@@ -228,9 +218,10 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
     discrete = rows.discrete
     compiled = rows.jit and rows.companion and not discrete
     if discrete:
-        are, gain_of, correct, gslot = discrete_filter_are, discrete_filter_gain, discrete_correction, 1
+        are = functools.partial(solved_are, discrete_kalman_gain)
+        gain_of, correct, gslot = discrete_filter_gain, discrete_correction, 1
     else:
-        are = companion_filter_are if compiled else general_filter_are
+        are = companion_filter_are if compiled else functools.partial(solved_are, kalman_gain)
         correct = phi_correction_scalar if compiled else phi_correction
         gain_of, gslot = filter_gain, 2  # L = S C' R_c^{-1}
     n_c, m_c, p_c = rows.dims or (0, 0, 0)  # constants where declared: the compiled loops unroll
@@ -240,19 +231,11 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
         W, Rc, Rg = consts[0, :n, :n], consts[1, :p, :p], consts[gslot, :p, :p]
         G, Gi = consts[3, :p, :p], consts[4, :p, :p]
         A, B, C = np.zeros((n, n)), np.zeros((n, m)), np.zeros((p, n))
-        x, Si, Li, SCt = np.empty(n), np.empty((n, n)), np.empty((n, p)), np.empty((n, p))
-        hx, e = np.empty(p), np.empty(p)
-        per_copy = P.shape[0] > 1
-        prm = P[0]
+        SCt, hx, e = np.empty((n, p)), np.empty(p), np.empty(p)
         for i in range(N):
             if not active[i]:
                 continue
-            if per_copy:
-                prm = P[i]
-            for a in range(n):
-                x[a] = X[i, a]
-                for b in range(n):
-                    Si[a, b] = S[i, a, b]
+            x, Si, Li, prm = X[i], S[i], L[i], P[min(i, P.shape[0] - 1)]
             sdc(x, prm, A, B, C)
             if not are(A, C, W, Rc, Si):  # eq. (15), line 3
                 held[i] += 1
@@ -261,36 +244,19 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
                 hrow(x, prm, hx)
                 res_y(Y[i], hx, prm, e)  # the innovation y - h(x^-)
                 correct(x, Si, C, Li, G, Gi, e, h)
-            for a in range(n):
-                X[i, a] = x[a]
-                for b in range(n):
-                    S[i, a, b] = Si[a, b]
-                for j in range(p):
-                    L[i, a, j] = Li[a, j]
 
     gain_inline = jit_if(gain, compiled, inline=True)
 
     def update(X, S, L, U, Y, miss, active, P, consts, h, k, ms, counts):  # pragma: no cover
-        N, n, m = X.shape[0], n_c or X.shape[1], m_c or U.shape[1]
-        x, u, work = np.empty(n), np.empty(m), np.empty((5, n))
+        N, n = X.shape[0], n_c or X.shape[1]
+        work = np.empty((5, n))
         held = np.zeros(N, dtype=np.int64)
         hm = h / ms
-        per_copy = P.shape[0] > 1
-        prm = P[0]
         for _ in range(k):
             for i in range(N):  # predict every copy: the model part of eq. (15), line 1
-                if not active[i]:
-                    continue
-                if per_copy:
-                    prm = P[i]
-                for a in range(n):
-                    x[a] = X[i, a]
-                for j in range(m):
-                    u[j] = U[i, j]
-                flow(x, u, prm, hm, ms, x, work)
-                for a in range(n):
-                    X[i, a] = x[a]
-            gain_inline(X, S, L, Y, miss, active, P, consts, h, held, m)
+                if active[i]:
+                    flow(X[i], U[i], P[min(i, P.shape[0] - 1)], hm, ms, X[i], work)
+            gain_inline(X, S, L, Y, miss, active, P, consts, h, held, m_c or U.shape[1])
         for i in range(N):
             if active[i]:
                 counts[i, _SUBSTEPS] += k
@@ -350,9 +316,7 @@ class SDREKalmanFilter(Estimator):
         if self.rows.discrete:
             if self.substeps != 1:
                 raise ValueError(f"substeps must be 1 for a discrete-time model ({model!r}), got {substeps!r}")
-            n, p = self.n_state, self.n_obs
-            self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
-            self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
+            self.process_cov, self.meas_cov = discrete_noise(model, process_cov, meas_cov)
             #: the measurement covariance the gain uses (``R`` itself for a discrete model)
             self.meas_intensity = self.meas_cov
             self._consts = pack_constants(self.process_cov * self.dt**2, self.meas_cov)  # Q_d, R
@@ -370,9 +334,7 @@ class SDREKalmanFilter(Estimator):
     def gain(self) -> np.ndarray:
         """The filter gain ``L = S C' R_c^{-1}`` in use (a discrete model's ``S C' (C S C' + R)^{-1}``),
         ``(n, p)`` or ``(N, n, p)`` (a copy)."""
-        if self._X is None or self._L is None:
-            raise RuntimeError(f"{type(self).__name__}: call reset(mean, cov) first")
-        return self._L.copy() if self.batched else self._L[0].copy()
+        return self._view(self._L)
 
     def _gains_at(self, X: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """ARE solutions ``S (k, n, n)``, gains ``L (k, n, p)`` and success flags ``(k,)`` at

@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike
+from sdre_gym.estimators.base import Estimator, SeedLike, discrete_noise
 from sdre_gym.kernels import ModelRows, chol_solve_rows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array
@@ -402,9 +402,8 @@ class UnscentedKalmanFilter(Estimator):
         nan_policy: str = "skip",
     ) -> None:
         super().__init__(model, nan_policy=nan_policy)
-        n, p = self.n_state, self.n_obs
-        self.process_cov = self._validated_noise(process_cov, model.process_cov, "process_cov", n, definite=False)
-        self.meas_cov = self._validated_noise(meas_cov, model.meas_cov, "meas_cov", p, definite=True)
+        n = self.n_state
+        self.process_cov, self.meas_cov = discrete_noise(model, process_cov, meas_cov)
         self.alpha, self.beta, self.kappa = sigma_point_parameters(alpha, beta, kappa, n)
         Wm, Wc, spread = merwe_weights(n, self.alpha, self.beta, self.kappa)
         self._W = np.stack([Wm, Wc])
