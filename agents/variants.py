@@ -33,6 +33,15 @@ Model-based agents compute physical actions: build their env with
 ``rescale_action=False`` (``SDREAgent.for_env`` reads its action bounds from the
 env, so on a rescaled env it would clip its torque to +-1 and the wrapper would
 then multiply it by 50).
+
+**Task settings.** ``max_action`` sets the env's physical action bound through the
+model keyword of the system (:data:`MAX_ACTION_KEYWORDS`: the pendulum's
+``max_torque``, Van der Pol's ``max_action``), for every agent alike, model-based
+ones included. ``action_repeat=k`` (:class:`ActionRepeat`) holds each action for
+``k`` env steps (the agent acts every ``k dt``; an estimator inside still updates at
+every env step), and ``reward_scale`` (:class:`ScaleReward`) multiplies the rewards
+the agent learns from. Evaluation envs keep ``reward_scale=1``: their return is the
+unscaled ``-J`` (``J`` the quadratic cost of the episode), with or without action repeat.
 """
 
 from __future__ import annotations
@@ -47,11 +56,15 @@ from gymnasium.wrappers import FlattenObservation, FrameStackObservation, Rescal
 
 __all__ = [
     "ESTIMATOR_VARIANTS",
+    "MAX_ACTION_KEYWORDS",
+    "ActionRepeat",
+    "ScaleReward",
     "VARIANTS",
     "OracleObservation",
     "StackedMeasurements",
     "is_state_variant",
     "make_variant_env",
+    "max_action_kwargs",
     "parse_variant",
     "variants_for",
 ]
@@ -62,6 +75,8 @@ ESTIMATOR_VARIANTS: tuple[str, ...] = ("sdre-kf", "ekf", "pf", "ukf", "dekf")
 VARIANTS: tuple[str, ...] = ("raw", "stack-4", "sdre-kf", "ekf", "pf", "ukf", "oracle")
 #: agents that need a state observation (estimate or true state)
 MODEL_BASED_AGENTS: tuple[str, ...] = ("sdre", "lqr")
+#: the model keyword of each registered system that sets its symmetric physical action bound
+MAX_ACTION_KEYWORDS: dict[str, str] = {"SDREPendulum-v0": "max_torque", "SDREVanDerPol-v0": "max_action"}
 
 _STACK = re.compile(r"^stack-([0-9]+)$")
 
@@ -159,6 +174,71 @@ def StackedMeasurements(env: gym.Env, k: int) -> gym.Env:
     return FlattenObservation(FrameStackObservation(env, int(k), padding_type="reset"))
 
 
+class ActionRepeat(gym.Wrapper):
+    """Hold each action for ``k`` env steps: one agent step = ``k`` env steps (``k dt`` s).
+
+    The reward of an agent step is the sum of its env steps' rewards (so the return is the
+    env's); the episode ends at the first env step that terminates or truncates (the rest of
+    the repeat is not run). The observation and ``info`` are those of the last env step run.
+    ``info["repeat_steps"]`` is the number of env steps run.
+
+    :param env: the env.
+    :param k: repeat count, an integer >= 1 (1: a plain pass-through).
+    """
+
+    def __init__(self, env: gym.Env, k: int) -> None:
+        super().__init__(env)
+        if isinstance(k, bool) or int(k) != k or k < 1:
+            raise ValueError(f"action_repeat must be an integer >= 1, got {k!r}")
+        self.k = int(k)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        total, steps = 0.0, 0
+        while True:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            steps += 1
+            if terminated or truncated or steps == self.k:
+                break
+        info = dict(info)
+        info["repeat_steps"] = steps
+        return obs, total, terminated, truncated, info
+
+
+class ScaleReward(gym.RewardWrapper):
+    """Multiply every reward by ``scale`` (a finite number > 0): what the agent learns from, not what is reported.
+
+    :param env: the env.
+    :param scale: the factor.
+    """
+
+    def __init__(self, env: gym.Env, scale: float) -> None:
+        super().__init__(env)
+        if isinstance(scale, bool) or not isinstance(scale, int | float) or not (0 < scale < float("inf")):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {scale!r}")
+        self.scale = float(scale)
+
+    def reward(self, reward: Any) -> float:
+        return float(reward) * self.scale
+
+
+def max_action_kwargs(env_id: str, max_action: float | None) -> dict[str, float]:
+    """The env keyword that sets the physical action bound ``max_action`` of ``env_id`` (``{}`` for ``None``).
+
+    :raises ValueError: for an env id without a known bound keyword (:data:`MAX_ACTION_KEYWORDS`),
+        or a bound that is not a finite number > 0.
+    """
+    if max_action is None:
+        return {}
+    if env_id not in MAX_ACTION_KEYWORDS:
+        raise ValueError(f"max_action: no action-bound keyword known for {env_id!r}; "
+                         f"known: {sorted(MAX_ACTION_KEYWORDS)} (pass the model keyword in env_kwargs instead)")
+    value = float(max_action)
+    if not (0 < value < float("inf")):
+        raise ValueError(f"max_action must be a finite number > 0, got {max_action!r}")
+    return {MAX_ACTION_KEYWORDS[env_id]: value}
+
+
 def make_variant_env(
     env_id: str,
     variant: str,
@@ -166,12 +246,16 @@ def make_variant_env(
     rescale_action: bool = True,
     estimator_kwargs: dict[str, Any] | None = None,
     include_covariance: bool = False,
+    max_action: float | None = None,
+    action_repeat: int = 1,
+    reward_scale: float = 1.0,
     **env_kwargs: Any,
 ) -> gym.Env:
     """Build ``gym.make(env_id, **env_kwargs)`` with the observation variant ``variant``.
 
     Wrapper order, inside out: the env (with ``gym.make``'s ``TimeLimit``), the
-    observation wrapper of the variant, then ``RescaleAction(-1, 1)`` when
+    observation wrapper of the variant, :class:`ActionRepeat` (``action_repeat > 1``),
+    :class:`ScaleReward` (``reward_scale != 1``), then ``RescaleAction(-1, 1)`` when
     ``rescale_action``.
 
     :param env_id: a registered id, e.g. ``"SDREPendulum-v0"`` (``import sdre_gym`` registers them).
@@ -181,10 +265,22 @@ def make_variant_env(
         agents need ``False``, they compute physical actions).
     :param estimator_kwargs: keywords of the estimator (estimator variants only).
     :param include_covariance: append the estimate's variances to the observation (estimator variants only).
-    :param env_kwargs: forwarded to ``gym.make`` (env and model keywords, ``max_episode_steps``, ...).
+    :param max_action: the symmetric physical action bound (the system's model keyword of
+        :data:`MAX_ACTION_KEYWORDS`); ``None``: the env's default.
+    :param action_repeat: env steps per agent step (:class:`ActionRepeat`), >= 1.
+    :param reward_scale: factor on the rewards (:class:`ScaleReward`), > 0 (evaluation: 1).
+    :param env_kwargs: forwarded to ``gym.make`` (env and model keywords, ``max_episode_steps``,
+        ``initial_state_cov``, ...).
     :returns: the wrapped env.
     """
     kind, k = parse_variant(variant)
+    bound = max_action_kwargs(env_id, max_action)
+    clash = sorted(set(bound) & set(env_kwargs))
+    if clash:
+        raise ValueError(f"max_action and env keyword {clash[0]!r} both set the action bound; give one")
+    env_kwargs = {**env_kwargs, **bound}
+    if isinstance(action_repeat, bool) or int(action_repeat) != action_repeat or action_repeat < 1:
+        raise ValueError(f"action_repeat must be an integer >= 1, got {action_repeat!r}")
     if kind not in ESTIMATOR_VARIANTS and (estimator_kwargs or include_covariance):
         raise ValueError(f"estimator_kwargs and include_covariance apply to estimator variants only, not {variant!r}")
     import sdre_gym  # noqa: F401  (registers the env ids)
@@ -200,6 +296,10 @@ def make_variant_env(
         env = EstimatedObservation(
             env, kind, include_covariance=include_covariance, estimator_kwargs=estimator_kwargs
         )
+    if action_repeat > 1:
+        env = ActionRepeat(env, int(action_repeat))
+    if reward_scale != 1.0:
+        env = ScaleReward(env, reward_scale)
     if rescale_action:
         space = env.action_space
         bounded = isinstance(space, spaces.Box) and bool(np.all(np.isfinite(space.low) & np.isfinite(space.high)))

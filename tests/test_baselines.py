@@ -296,3 +296,64 @@ def test_episode_recorder_keeps_first_episodes() -> None:
     evaluate(SDREAgent.for_env(env), env, n_episodes=2, seed=0, max_steps=10)
     assert len(env.trajectories) == 1 and env.trajectories[0]["seed"] == 0
     np.testing.assert_array_equal(env.trajectories[0]["obs"], env.trajectories[0]["state"])
+
+
+# ----------------------------------------------------------------------------- task settings
+def test_action_repeat_sums_rewards_and_stops_at_the_end() -> None:
+    from agents.variants import ActionRepeat
+
+    plain = gym.make(ENV, max_episode_steps=12)
+    rep = ActionRepeat(gym.make(ENV, max_episode_steps=12), 5)
+    plain.reset(seed=4)
+    rep.reset(seed=4)
+    a = np.array([3.0])
+    rewards = [plain.step(a)[1] for _ in range(12)]
+    r1 = rep.step(a)
+    r2 = rep.step(a)
+    r3 = rep.step(a)  # only 2 env steps left: the truncation ends the repeat
+    assert r1[1] == pytest.approx(sum(rewards[:5]), rel=1e-12) and r2[1] == pytest.approx(sum(rewards[5:10]))
+    assert r3[4]["repeat_steps"] == 2 and r3[3] and r3[1] == pytest.approx(sum(rewards[10:]))
+    np.testing.assert_array_equal(r3[4]["state"], plain.unwrapped.state)
+    with pytest.raises(ValueError, match="action_repeat"):
+        ActionRepeat(plain, 0)
+
+
+def test_task_keywords_of_make_variant_env() -> None:
+    from agents.baselines.tasks import TASKS, discount, task_settings
+
+    env = make_variant_env(ENV, "oracle", rescale_action=False, max_action=15.0, action_repeat=5, reward_scale=10.0)
+    assert np.all(env.action_space.high == 15.0)
+    ref = make_variant_env(ENV, "oracle", rescale_action=False, max_action=15.0)
+    env.reset(seed=1)
+    ref.reset(seed=1)
+    r = env.step(np.array([20.0]))[1]
+    assert r == pytest.approx(10.0 * sum(ref.step(np.array([20.0]))[1] for _ in range(5)), rel=1e-12)
+    assert make_variant_env("SDREVanDerPol-v0", "raw", max_action=8.0).unwrapped.model.action_high[0] == 8.0
+    bads = ({"max_action": -1.0}, {"action_repeat": 0}, {"reward_scale": 0.0}, {"max_action": 1.0, "max_torque": 2.0})
+    for bad in bads:
+        with pytest.raises(ValueError):
+            make_variant_env(ENV, "raw", **bad)
+    with pytest.raises(ValueError, match="max_action"):
+        make_variant_env("Pendulum-v1", "raw", max_action=1.0)
+    ts = task_settings(ENV)
+    assert ts.gamma == pytest.approx(np.exp(-ts.dt * ts.action_repeat / ts.tau)) and discount(0.05, 2.5) < 1
+    for env_id, t in TASKS.items():
+        assert gym.make(env_id).unwrapped.dt == t.dt
+    # the bound sits above what SDRE needs from the default start: its closed loop is unchanged
+    wide = make_variant_env(ENV, "oracle", rescale_action=False, action_repeat=5)
+    narrow = make_variant_env(ENV, "oracle", rescale_action=False, **ts.eval_kwargs())
+    j = [evaluate(SDREAgent.for_env(e), e, n_episodes=1, seed=1000)[0].episode_return for e in (wide, narrow)]
+    assert j[0] == j[1]
+
+
+def test_task_hyperparams_from_the_shipped_yaml(tmp_path) -> None:
+    from agents.baselines.hyperparams import load_zoo_hyperparams, task_hyperparams, zoo_file
+
+    for algo in ("sac", "td3", "ppo"):
+        hp = task_hyperparams(algo, ENV)
+        assert "env_wrapper" not in hp and hp["gamma"] < 1
+        assert zoo_file(algo).exists()
+    bad = tmp_path / "td3.yml"
+    bad.write_text("SDREPendulum-v0: [1, 2]\n")
+    with pytest.raises(ValueError, match="no mapping entry"):
+        load_zoo_hyperparams("td3", ENV, bad)

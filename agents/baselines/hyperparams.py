@@ -24,9 +24,20 @@ from __future__ import annotations
 
 import copy
 import math
+from pathlib import Path
 from typing import Any
 
-__all__ = ["ALGOS", "ZOO_PENDULUM_V1", "default_hyperparams", "fit_to_budget"]
+__all__ = [
+    "ALGOS",
+    "HYPERPARAMS_DIR",
+    "ZOO_PENDULUM_V1",
+    "ZOO_ONLY_KEYS",
+    "default_hyperparams",
+    "fit_to_budget",
+    "load_zoo_hyperparams",
+    "task_hyperparams",
+    "zoo_file",
+]
 
 #: learned algorithms this module knows, by their lower-case names
 ALGOS: tuple[str, ...] = ("sac", "td3", "ppo", "recurrent-ppo")
@@ -122,4 +133,61 @@ def fit_to_budget(algo: str, hyperparams: dict[str, Any], total_timesteps: int) 
         if rollout % batch and math.gcd(batch, rollout) >= 8:
             batch = math.gcd(batch, rollout)  # a divisor of the rollout: no truncated mini-batch
         hp["batch_size"] = batch
+    return hp
+
+
+#: the rl-baselines3-zoo-style YAML files of the tuned settings (one per algorithm)
+HYPERPARAMS_DIR: Path = Path(__file__).resolve().parent / "hyperparams"
+#: keys of a zoo entry that describe the env, not the algorithm (dropped by :func:`load_zoo_hyperparams`)
+ZOO_ONLY_KEYS: tuple[str, ...] = ("env_wrapper", "env_kwargs", "normalize", "callback", "frame_stack",
+                                  "vec_env_wrapper", "eval_env_kwargs", "monitor_kwargs")
+_ZOO_NAMES = {"sac": "sac", "td3": "td3", "ppo": "ppo", "recurrent-ppo": "ppo_lstm"}
+
+
+def zoo_file(algo: str, folder: str | Path | None = None) -> Path:
+    """The zoo YAML file of ``algo`` (``<folder>/<algo>.yml``; RecurrentPPO: ``ppo_lstm.yml``, the zoo's name)."""
+    key = algo.lower()
+    if key not in _ZOO_NAMES:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {list(ALGOS)}")
+    return Path(folder if folder is not None else HYPERPARAMS_DIR) / f"{_ZOO_NAMES[key]}.yml"
+
+
+def load_zoo_hyperparams(algo: str, env_id: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The hyperparameters of ``env_id`` in a zoo-style YAML file, as :func:`make_model` takes them.
+
+    The env keys (:data:`ZOO_ONLY_KEYS`) are dropped; ``train_freq`` lists become tuples.
+
+    :param algo: ``"sac"``, ``"td3"``, ``"ppo"`` or ``"recurrent-ppo"``.
+    :param env_id: the entry.
+    :param path: the YAML file (default :func:`zoo_file`).
+    :raises ValueError: when the file is missing, not a mapping of mappings, or has no ``env_id`` entry.
+    """
+    import yaml
+
+    file = Path(path) if path is not None else zoo_file(algo)
+    try:
+        data = yaml.safe_load(file.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"cannot read hyperparameters from {file}: {exc}") from exc
+    if not isinstance(data, dict) or env_id not in data or not isinstance(data[env_id], dict):
+        raise ValueError(f"{file} has no mapping entry {env_id!r}")
+    hp = {k: copy.deepcopy(v) for k, v in data[env_id].items() if k not in ZOO_ONLY_KEYS}
+    if isinstance(hp.get("train_freq"), list):
+        hp["train_freq"] = tuple(hp["train_freq"])
+    return hp
+
+
+def task_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """The shipped settings of ``algo`` on ``env_id``: the entry of :func:`zoo_file` (the tuned ones,
+    :mod:`scripts.tune_baselines`), or, for an algorithm or env without one, the zoo's ``Pendulum-v1``
+    defaults with the task's discount (:mod:`agents.baselines.tasks`)."""
+    from agents.baselines.tasks import task_settings
+
+    import yaml
+
+    file = zoo_file(algo)
+    if file.exists() and env_id in (yaml.safe_load(file.read_text()) or {}):
+        return load_zoo_hyperparams(algo, env_id, file)
+    hp = default_hyperparams(algo)
+    hp["gamma"] = task_settings(env_id).gamma
     return hp

@@ -33,7 +33,16 @@ import numpy as np
 from agents.baselines.hyperparams import ALGOS, META_KEYS, default_hyperparams, fit_to_budget
 from agents.variants import make_variant_env
 
-__all__ = ["TrainResult", "algo_class", "load_agent", "load_metadata", "make_model", "save_agent", "train_agent"]
+__all__ = [
+    "EvalCurveCallback",
+    "TrainResult",
+    "algo_class",
+    "load_agent",
+    "load_metadata",
+    "make_model",
+    "save_agent",
+    "train_agent",
+]
 
 _PICKLE_WARNING = (
     "stable-baselines3 model files are Python pickles (inside a zip): loading one can run arbitrary code. "
@@ -140,6 +149,74 @@ def _progress_callback(total: int, desc: str) -> Any:
     return _TqdmCallback()
 
 
+class EvalCurveCallback:
+    """Evaluate the model every ``every`` training steps: a learning curve, and a hook to stop early.
+
+    A factory of a stable-baselines3 callback (:meth:`sb3`), kept free of SB3 at import time.
+    At every ``every``-th agent step (summed over the training envs) and at the end, the model is
+    run deterministically on ``n_episodes`` episodes of ``env_fn()`` seeded ``seed, seed + 1, ...``
+    (:func:`agents.evaluate`); the point ``{"steps", "env_steps", "J", "J_se", "success"}`` is
+    appended to :attr:`curve`, with ``J = -return`` (the evaluation env's unscaled cost) and
+    ``env_steps = steps * action_repeat``. ``on_eval(point)`` returning ``False`` stops training
+    (``stopped`` becomes true), e.g. a pruned tuning trial.
+
+    :param env_fn: builds the evaluation env (unscaled rewards).
+    :param every: evaluation period in agent steps, >= 1.
+    :param n_episodes: episodes per evaluation, >= 1.
+    :param seed: first evaluation seed.
+    :param action_repeat: env steps per agent step (for ``env_steps``).
+    :param success_tol: an episode succeeds when not terminated with ``final_error <= success_tol``.
+    :param on_eval: optional hook, called with each point.
+    """
+
+    def __init__(self, env_fn: Callable[[], Any], every: int, n_episodes: int, seed: int, *,
+                 action_repeat: int = 1, success_tol: float = 0.2,
+                 on_eval: Callable[[dict[str, Any]], bool | None] | None = None) -> None:
+        if int(every) < 1 or int(n_episodes) < 1:
+            raise ValueError(f"every and n_episodes must be >= 1, got {every!r}, {n_episodes!r}")
+        self.env_fn, self.every, self.n_episodes, self.seed = env_fn, int(every), int(n_episodes), int(seed)
+        self.action_repeat, self.success_tol, self.on_eval = int(action_repeat), float(success_tol), on_eval
+        self.curve: list[dict[str, Any]] = []
+        self.stopped = False
+
+    def evaluate(self, model: Any, steps: int) -> dict[str, Any]:
+        """Evaluate ``model`` now and append the point to :attr:`curve`."""
+        from agents.evaluation import evaluate
+
+        env = self.env_fn()
+        metrics = evaluate(model, env, n_episodes=self.n_episodes, seed=self.seed)
+        env.close()
+        J = np.array([-m.episode_return for m in metrics])
+        ok = [not m.terminated and m.final_error <= self.success_tol for m in metrics]
+        point = {"steps": int(steps), "env_steps": int(steps) * self.action_repeat, "J": float(J.mean()),
+                 "J_se": float(J.std(ddof=1) / math.sqrt(len(J))) if len(J) > 1 else math.nan,
+                 "success": float(np.mean(ok))}
+        self.curve.append(point)
+        return point
+
+    def sb3(self) -> Any:
+        """The stable-baselines3 ``BaseCallback`` that calls :meth:`evaluate`."""
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        outer = self
+
+        class _Callback(BaseCallback):
+            def _on_training_start(self) -> None:
+                self._next = outer.every
+
+            def _on_step(self) -> bool:
+                if self.num_timesteps < self._next:
+                    return True
+                self._next += outer.every
+                point = outer.evaluate(self.model, self.num_timesteps)
+                if outer.on_eval is not None and outer.on_eval(point) is False:
+                    outer.stopped = True
+                    return False
+                return True
+
+        return _Callback()
+
+
 def make_model(
     algo: str,
     env: Any,
@@ -197,6 +274,7 @@ def train_agent(
     n_threads: int | None = 1,
     verbose: int = 0,
     device: str = "cpu",
+    callback: Any = None,
 ) -> TrainResult:
     """Train a stable-baselines3 agent on ``make_variant_env(env_id, variant)`` (actions rescaled to ``[-1, 1]``).
 
@@ -218,6 +296,8 @@ def train_agent(
         thread, and parallel jobs do not oversubscribe the cores); ``None`` leaves it alone.
     :param verbose: stable-baselines3's verbosity.
     :param device: torch device.
+    :param callback: a stable-baselines3 callback (or list) run during ``learn`` besides the progress bar,
+        e.g. :meth:`EvalCurveCallback.sb3`.
     :returns: a :class:`TrainResult`.
     """
     from stable_baselines3.common.env_util import make_vec_env
@@ -237,9 +317,11 @@ def train_agent(
     )
     vec_env = make_vec_env(env_fn, n_envs=int(hp.get("n_envs", 1)), seed=int(seed))
     model = make_model(key, vec_env, seed=seed, hyperparams=hp, verbose=verbose, device=device)
-    callback = _progress_callback(budget, f"{key}/{variant}/seed{seed}") if progress_bar else None
+    bar = _progress_callback(budget, f"{key}/{variant}/seed{seed}") if progress_bar else None
+    extra = [] if callback is None else (list(callback) if isinstance(callback, list | tuple) else [callback])
+    callbacks = [c for c in (bar, *extra) if c is not None]
     t0 = time.perf_counter()
-    model.learn(total_timesteps=budget, callback=callback)
+    model.learn(total_timesteps=budget, callback=callbacks or None)
     train_time = time.perf_counter() - t0
     vec_env.close()
     result = TrainResult(
