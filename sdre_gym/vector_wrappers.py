@@ -87,7 +87,7 @@ class EstimatedVectorObservation(VectorWrapper):
         if mode != AutoresetMode.NEXT_STEP:
             raise ValueError(f"the env's autoreset mode must be NEXT_STEP, got {mode}")
         if isinstance(estimator, str):
-            model = getattr(base, "model", None)
+            model = getattr(base, "nominal_model", None) or getattr(base, "model", None)
             if not isinstance(model, SDCModel):
                 raise ValueError(
                     f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`; "
@@ -164,22 +164,33 @@ class EstimatedVectorObservation(VectorWrapper):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset the env and every copy's estimator (see the class docstring for the seeding).
 
+        :param options: passed to the env; with ``{"reset_mask": (N,) bool}`` (a partial reset)
+            only those copies' estimators restart from the prior, the others keep their estimates.
         :returns: ``(estimates (N, n) or (N, 2n), info)``.
         """
         y, info = self.env.reset(seed=seed, options=options)
-        mean = self.estimator.reset(self._prior_means, self._prior_cov, seed=self._estimator_seeds(seed))
-        self._prev_done[:] = False
+        mask = None if not options or options.get("reset_mask") is None else np.asarray(options["reset_mask"])
+        if mask is None:
+            mean = self.estimator.reset(self._prior_means, self._prior_cov, seed=self._estimator_seeds(seed))
+            self._prev_done[:] = False
+        else:
+            mean = self.estimator.reset(self._prior_means, self._prior_cov, mask=mask.copy())
+            self._prev_done[mask] = False
         return self._observation(mean), self._augment(info, mean, y)
 
     def step(self, actions: Any) -> tuple[np.ndarray, Any, Any, Any, dict[str, Any]]:
         """Step the env, update the estimators of the copies that were not reset, reset the others."""
         y, reward, terminated, truncated, info = self.env.step(actions)
         u = self._applied_action(actions, info)
+        missing = info.get("measurement_missing")
+        y_est = y  # held measurements (missing_fill="hold") are no measurements
+        if missing is not None and missing.any():
+            y_est = np.where(missing[:, None], np.nan, y)
         done = self._prev_done
         if done.any():
-            self.estimator.update(u, y, active=~done)
+            self.estimator.update(u, y_est, active=~done)
             mean = self.estimator.reset(self._prior_means, self._prior_cov, mask=done.copy())
         else:
-            mean = self.estimator.update(u, y)
+            mean = self.estimator.update(u, y_est)
         self._prev_done = np.logical_or(terminated, truncated)
         return self._observation(mean), reward, terminated, truncated, self._augment(info, mean, y)

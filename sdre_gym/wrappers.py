@@ -132,7 +132,8 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if model is not None and not isinstance(model, SDCModel):
             raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
         if isinstance(estimator, str):
-            model = getattr(env.unwrapped, "model", None) if model is None else model
+            if model is None:  # the nominal model where the env has one (the truth unless nominal= was given)
+                model = getattr(env.unwrapped, "nominal_model", None) or getattr(env.unwrapped, "model", None)
             if not isinstance(model, SDCModel):
                 raise ValueError(
                     f"estimator={estimator!r} is a name, but {type(env.unwrapped).__name__} has no "
@@ -231,6 +232,8 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         """Step the env, then update the estimator with the applied action and the new measurement."""
         y, reward, terminated, truncated, info = self.env.step(action)
+        if info.get("measurement_missing", False):  # a held measurement (missing_fill="hold") is no measurement
+            y = np.full(self.estimator.n_obs, np.nan)
         mean = self.estimator.update(self._applied_action(action, info), y)  # a fresh copy of the estimate
         obs = self._observation() if self.include_covariance else mean
         return obs, reward, terminated, truncated, self._augment(dict(info), mean)

@@ -89,7 +89,7 @@ def test_spaces_and_info(env_id: str) -> None:
     assert env.observation_space.shape == (1,) and env.observation_space.dtype == np.float64
     assert np.all(np.isfinite(env.observation_space.low)) and np.all(np.isfinite(env.observation_space.high))
     obs, info = env.reset(seed=1)
-    assert set(info) == {"state", "action", "measurement", "t", "termination_reason"}
+    assert set(info) == {"state", "action", "measurement", "t", "termination_reason", "params"}
     np.testing.assert_array_equal(info["measurement"], obs)
     assert info["measurement"] is not obs
     np.testing.assert_array_equal(info["action"], np.zeros(1))
@@ -496,7 +496,12 @@ def test_registration_is_idempotent() -> None:
         warnings.simplefilter("error")
         importlib.reload(sdre_gym)
         registration.register_envs()
-    assert sdre_gym.__version__ == "0.1.0"
+    from pathlib import Path
+
+    import tomllib
+
+    pyproject = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert sdre_gym.__version__ == pyproject["project"]["version"]  # one version number
     for env_id in ENV_IDS:
         spec = gym.spec(env_id)
         assert spec.max_episode_steps == 1000

@@ -16,7 +16,8 @@ from sdre_gym.models import VanDerPolModel
 
 ENV_IDS = ["SDREPendulum-v0", "SDREVanDerPol-v0"]
 #: the single env's info keys, plus the two flags
-INFO_KEYS = {"state", "action", "measurement", "t", "termination_reason", "left_safe_region", "non_finite_state"}
+INFO_KEYS = {"state", "action", "measurement", "t", "termination_reason", "left_safe_region", "non_finite_state",
+             "params"}
 ALL_KEYS = INFO_KEYS | {f"_{k}" for k in INFO_KEYS}
 
 

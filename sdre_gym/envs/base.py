@@ -39,6 +39,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from sdre_gym.envs.faults import Faults, ParamSpace, Perturbations, build_nominal
 from sdre_gym.kernels import ModelRows, flow_kernel, kernel_factory, quiet_if_python
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
@@ -51,6 +52,8 @@ __all__ = ["SDREEnv", "SimConfig", "sim_config", "simulator_kernel", "observatio
 SKIP, STEP, RESET, RESET_EXACT = -1, 0, 1, 2
 #: ``termination_reason`` of the kernel's codes 0, 1, 2
 TERMINATION_REASONS: tuple[str | None, ...] = (None, "left_safe_region", "non_finite_state")
+#: the keys of ``reset(options=...)`` (``"reset_mask"``: the vector env only)
+RESET_OPTIONS = ("initial_state", "params", "reset_mask")
 #: the largest number of RK4 sub-steps per sample interval an env accepts
 MAX_SUBSTEPS = 1_000_000
 #: observation bounds are the measured safe region padded by this many measurement standard deviations
@@ -61,6 +64,8 @@ _F64 = np.dtype(np.float64)
 # the slices of SimConfig.constants: scalars (dt, RK4 step, substeps, Euler-Maruyama flag), action
 # box, x*, Q, R, state-noise factor, Lv, state box, observation box, initial mean, L0
 _SCALARS, _ULO, _UHI, _XT, _Q, _R, _W, _V, _SLO, _SHI, _OLO, _OHI, _X0, _L0 = range(14)
+_RESETTING, _ZERO_STEPS = np.ones(1, dtype=bool), np.zeros(1, dtype=np.int64)
+_RESETTING.flags.writeable = _ZERO_STEPS.flags.writeable = False
 
 
 # ---------------------------------------------------------------------- validation helpers
@@ -76,6 +81,14 @@ def check_int(value: Any, name: str, low: int = 1, high: int = 2**62) -> int:
     if ok and low <= int(value) <= high:
         return int(value)
     raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+
+
+def check_scale(value: Any, name: str) -> float:
+    """A noise scale factor: a finite float ``>= 0``. :raises ValueError: naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) or not (
+            0.0 <= float(value) < math.inf):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:
@@ -139,9 +152,9 @@ def initial_states(model: SDCModel, options: dict[str, Any] | None, shape: tuple
     """
     if not options:
         return None
-    unknown = set(options) - {"initial_state"}
+    unknown = set(options) - set(RESET_OPTIONS)
     if unknown:
-        raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: ['initial_state']")
+        raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {list(RESET_OPTIONS)}")
     given = options.get("initial_state")
     if given is None:
         return None
@@ -201,6 +214,12 @@ class SimConfig:
         flag)``, action box, ``x*``, ``Q``, ``R``, state-noise factor (``dt Lw`` or ``sqrt(dt) G``),
         ``Lv``, state box, observation box, initial mean, ``L0`` (``L0 L0' = initial_state_cov``).
     :param params: the model's parameter rows ``(1, k)``.
+    :param nominal_model: the model the estimators and controllers are given (the truth ``model``
+        unless ``nominal`` was given).
+    :param param_space: the truth's physical parameters and their per-episode distribution.
+    :param faults: the measurement and input faults (:class:`~sdre_gym.envs.faults.Faults`).
+    :param process_noise_scale, meas_noise_scale: factors on the truth's noise standard
+        deviations (the nominal covariances are what the filters assume).
     """
 
     model: SDCModel
@@ -216,6 +235,11 @@ class SimConfig:
     custom_region: bool
     constants: np.ndarray
     params: np.ndarray
+    nominal_model: SDCModel
+    param_space: ParamSpace
+    faults: Faults
+    process_noise_scale: float = 1.0
+    meas_noise_scale: float = 1.0
 
     @property
     def dt(self) -> float:
@@ -247,6 +271,11 @@ def sim_config(
     prior_cov: Any = None,
     integrator: str = "rk4",
     process_intensity: Any = None,
+    nominal_model: SDCModel | None = None,
+    param_space: ParamSpace | None = None,
+    faults: Faults | None = None,
+    process_noise_scale: Any = 1.0,
+    meas_noise_scale: Any = 1.0,
 ) -> SimConfig:
     """Validate an env's arguments and build its :class:`SimConfig` (the single env's and the vector env's).
 
@@ -259,6 +288,11 @@ def sim_config(
     :param integrator: ``"rk4"`` or ``"euler-maruyama"``.
     :param process_intensity: white-noise intensity ``(n, n)`` of ``"euler-maruyama"`` ((state
         units)^2 / s), default ``model.process_cov * dt``; not accepted with ``"rk4"``.
+    :param nominal_model: the model given to estimators and controllers (default: ``model``).
+    :param param_space: the truth's parameters and their distribution (default: none drawn).
+    :param faults: the faults (default: none).
+    :param process_noise_scale: factor ``>= 0`` on the truth's process-noise standard deviation.
+    :param meas_noise_scale: factor ``>= 0`` on the truth's measurement-noise standard deviation.
     :raises TypeError: when ``model`` is not an :class:`SDCModel`.
     :raises ValueError: naming the offending argument.
     """
@@ -280,6 +314,8 @@ def sim_config(
     em = integrator == "euler-maruyama"
     intensity = model.process_cov * dt if process_intensity is None else check_covariance(
         process_intensity, "process_intensity", n)
+    scale_w = check_scale(process_noise_scale, "process_noise_scale")
+    scale_v = check_scale(meas_noise_scale, "meas_noise_scale")
     olo, ohi = observation_bounds(model)
     q = max(n, m, p, 4)
     consts = np.zeros((14, q, q))
@@ -287,8 +323,8 @@ def sim_config(
     for j, vec in ((_ULO, model.action_low), (_UHI, model.action_high), (_XT, model.x_target),
                    (_SLO, model.state_low), (_SHI, model.state_high), (_OLO, olo), (_OHI, ohi), (_X0, x0)):
         consts[j, 0, :len(vec)] = vec
-    noise = psd_factor(intensity) * math.sqrt(dt) if em else psd_factor(model.process_cov) * dt
-    for j, mat in ((_Q, model.Q), (_R, model.R), (_W, noise), (_V, psd_factor(model.meas_cov)),
+    noise = (psd_factor(intensity) * math.sqrt(dt) if em else psd_factor(model.process_cov) * dt) * scale_w
+    for j, mat in ((_Q, model.Q), (_R, model.R), (_W, noise), (_V, psd_factor(model.meas_cov) * scale_v),
                    (_L0, psd_factor(x0_cov))):
         consts[j, :len(mat), :len(mat)] = mat
     return SimConfig(
@@ -297,6 +333,9 @@ def sim_config(
         prior_follows_initial=follows, obs_low=_frozen(olo), obs_high=_frozen(ohi),
         custom_region=type(model).in_safe_region is not SDCModel.in_safe_region,
         constants=_frozen(consts), params=_frozen(np.asarray(rows.params).reshape(1, -1)),
+        nominal_model=model if nominal_model is None else nominal_model,
+        param_space=ParamSpace.build(model, (), None, None, {}) if param_space is None else param_space,
+        faults=Faults() if faults is None else faults, process_noise_scale=scale_w, meas_noise_scale=scale_v,
     )
 
 
@@ -305,11 +344,12 @@ def sim_config(
 def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
     """The simulator's reset and step of a batch of copies, on a model's rows.
 
-    ``simulate(mode (N,) int8, X (N, n), U (N, m), Z (N, n + p), P (Np, k), C, Ua (N, m),
+    ``simulate(mode (N,) int8, X (N, n), U (N, m), D (Nd, m), Z (N, n + p), P (Np, k), C, Ua (N, m),
     Y (N, p), reward (N,), code (N,) int8) -> int`` (the number of copies whose episode ended),
-    copy ``i`` with parameters ``P[min(i, Np - 1)]``, ``C`` the constants of :class:`SimConfig`.
-    ``mode[i] == STEP``: ``Ua[i]`` = ``U[i]`` clipped, ``reward[i]`` at the state before the
-    step, ``X[i]`` <- ``Phi(X[i], u) + W Z[i, :n]``, ``code[i]`` 0 (inside the safe region), 1
+    copy ``i`` with parameters ``P[min(i, Np - 1)]`` and input disturbance ``D[min(i, Nd - 1)]``,
+    ``C`` the constants of :class:`SimConfig`. ``mode[i] == STEP``: ``Ua[i]`` = ``U[i]`` clipped,
+    ``reward[i]`` at the state before the step and ``Ua[i]``, ``X[i]`` <- ``Phi(X[i], Ua[i] + D[i]) +
+    W Z[i, :n]``, ``code[i]`` 0 (inside the safe region), 1
     (left it) or 2 (non-finite state). ``RESET``: ``X[i] = x0 + L0 Z[i, :n]``, ``RESET_EXACT``:
     ``X[i]`` kept; both zero ``Ua[i]``, ``reward[i]``, ``code[i]``. Either way ``Y[i] = h(X[i]) +
     Lv Z[i, n:]`` (module docstring). ``SKIP``: nothing.
@@ -318,7 +358,7 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
     flow = flow_kernel(rows)
     n_c, m_c, p_c = rows.dims or (0, 0, 0)  # constants where declared: the compiled loops unroll
 
-    def simulate(mode, X, U, Z, P, C, Ua, Y, reward, code):  # pragma: no cover - compiled or run as is
+    def simulate(mode, X, U, D, Z, P, C, Ua, Y, reward, code):  # pragma: no cover - compiled or run as is
         N = X.shape[0]
         n, m, p = n_c or X.shape[1], m_c or Ua.shape[1], p_c or Y.shape[1]
         dt, h, k, em = C[_SCALARS, 0, 0], C[_SCALARS, 0, 1], int(C[_SCALARS, 0, 2]), C[_SCALARS, 0, 3] != 0.0
@@ -327,8 +367,10 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
         Q, R, W, V, L0 = C[_Q, :n, :n], C[_R, :m, :m], C[_W, :n, :n], C[_V, :p, :p], C[_L0, :n, :n]
         work = np.empty((5, n))
         x, xn, u, y = np.empty(n), np.empty(n), np.empty(m), np.empty(p)  # xn: the state after the step
-        per_copy = P.shape[0] > 1
+        ud = np.empty(m)  # the action the dynamics see: applied plus disturbance
+        per_copy, per_copy_d = P.shape[0] > 1, D.shape[0] > 1
         prm = P[0]
+        d = D[0]
         ended = 0
         for i in range(N):
             mi = mode[i]
@@ -336,11 +378,14 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
                 continue
             if per_copy:
                 prm = P[i]
+            if per_copy_d:
+                d = D[i]
             if mi == STEP:
                 for j in range(m):  # the applied action
                     v = U[i, j]
                     u[j] = ulo[j] if v < ulo[j] else (uhi[j] if v > uhi[j] else v)
                     Ua[i, j] = u[j]
+                    ud[j] = u[j] + d[j]
                 for a in range(n):
                     x[a] = X[i, a]
                 cost = 0.0  # e'Qe + u'Ru, e = x - x*
@@ -357,11 +402,11 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
                 cost *= dt
                 reward[i] = -cost if cost <= _DBL_MAX else -_DBL_MAX  # NaN counts as the cap too
                 if em:
-                    frow(x, u, prm, xn)
+                    frow(x, ud, prm, xn)
                     for a in range(n):
                         xn[a] = x[a] + xn[a] * dt
                 else:
-                    flow(x, u, prm, h, k, xn, work)
+                    flow(x, ud, prm, h, k, xn, work)
                 c = 0
                 for a in range(n):  # process noise, safe region
                     s = 0.0
@@ -435,31 +480,62 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
     screen_size: ClassVar[int] = 500
     #: states kept for the fading trail of the phase-plane picture
     trail_length: ClassVar[int] = 300
+    #: the model's physical parameters: reported in ``info["params"]``, drawn by ``param_dist``
+    parameter_names: ClassVar[tuple[str, ...]] = ()
     #: phase-plane view ``((x0_min, x0_max), (x1_min, x1_max))`` (``None``: from the safe region)
     phase_extent: ClassVar[tuple[tuple[float, float], tuple[float, float]] | None] = None
 
     @classmethod
     def build_config(cls, model: SDCModel | None = None, *, initial_state: Any = None, prior_mean: Any = None,
-                     **kwargs: Any) -> SimConfig:
+                     nominal: Any = None, param_dist: Any = None, input_disturbance: Any = None,
+                     dropout: Any = 0.0, delay: Any = 0, outliers: Any = None, missing_fill: str = "nan",
+                     process_noise_scale: Any = 1.0, meas_noise_scale: Any = 1.0, **kwargs: Any) -> SimConfig:
         """The :class:`SimConfig` of this env class from its keywords (the single and the vector env's):
         a ready ``model`` or the model keywords for :attr:`model_cls`, and :func:`sim_config`'s, with
         ``initial_state`` defaulting to :attr:`default_initial_state` and ``prior_mean`` to the
-        target where :attr:`prior_at_target`. :raises ValueError: naming the offending argument."""
+        target where :attr:`prior_at_target`.
+
+        Model mismatch and faults (``docs/robustness.md``; each off by default):
+
+        :param nominal: the model the estimators and controllers use: a dict of model keywords that
+            replace the truth's (``{"m": 0.5}``), or an :class:`SDCModel` (default: the truth).
+        :param param_dist: ``{name: (kind, a, b)}``, the truth's parameters drawn at every reset
+            (:class:`~sdre_gym.envs.faults.ParamSpace`; names from :attr:`parameter_names`).
+        :param input_disturbance: added to the applied action
+            (:class:`~sdre_gym.envs.faults.Disturbance`).
+        :param dropout: probability in ``[0, 1]`` that a measurement is missing.
+        :param delay: steps ``>= 0`` by which every measurement arrives late.
+        :param outliers: ``(rate, scale)``: with probability ``rate`` a measurement's noise standard
+            deviation is ``scale`` (``>= 1``) times larger.
+        :param missing_fill: ``"nan"`` or ``"hold"``: what the observation holds while missing.
+        :param process_noise_scale, meas_noise_scale: factors ``>= 0`` on the truth's noise
+            standard deviations; the nominal covariances stay what the filters assume.
+        :raises ValueError: naming the offending argument."""
         names = ("initial_state_cov", "prior_cov", "integrator", "process_intensity")
         options = {k: kwargs.pop(k) for k in names if k in kwargs}
         if model is not None and kwargs:
             raise ValueError(f"pass either model or model keywords, not both (got model and {sorted(kwargs)})")
+        model_cls = None
         if model is None:
             if cls.model_cls is None:
                 raise TypeError(f"model must be an SDCModel, got None ({cls.__name__} has no model_cls)")
             if "substeps" in kwargs:
                 kwargs["substeps"] = check_int(kwargs["substeps"], "substeps", 1, MAX_SUBSTEPS)
-            model = cls.model_cls(**kwargs)
+            model_cls = cls.model_cls
+            model = model_cls(**kwargs)
+        if not isinstance(model, SDCModel):
+            raise TypeError(f"model must be an SDCModel, got {type(model).__name__}")
         if initial_state is None:
             initial_state = cls.default_initial_state
-        if prior_mean is None and cls.prior_at_target and isinstance(model, SDCModel):
+        nominal_model = build_nominal(nominal, model, model_cls, kwargs)
+        if prior_mean is None and cls.prior_at_target:
             prior_mean = model.x_target
-        return sim_config(model, initial_state=initial_state, prior_mean=prior_mean, **options)
+        space = ParamSpace.build(model, cls.parameter_names, param_dist, model_cls, kwargs)
+        faults = Faults.build(model.n_action, input_disturbance=input_disturbance, dropout=dropout, delay=delay,
+                              outliers=outliers, missing_fill=missing_fill)
+        return sim_config(model, initial_state=initial_state, prior_mean=prior_mean, nominal_model=nominal_model,
+                          param_space=space, faults=faults, process_noise_scale=process_noise_scale,
+                          meas_noise_scale=meas_noise_scale, **options)
 
     def __init__(self, model: SDCModel | None = None, *, render_mode: str | None = None, **kwargs: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -467,6 +543,7 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         cfg = type(self).build_config(model, **kwargs)
         n, m, p = cfg.shape
         self.config, self.model, self.dt, self.render_mode = cfg, cfg.model, cfg.dt, render_mode
+        self.nominal_model = cfg.nominal_model
         self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self.dt))}
         for name in ("initial_state", "initial_state_cov", "prior_mean", "prior_cov", "process_intensity"):
             setattr(self, name, getattr(cfg, name).copy())
@@ -478,7 +555,11 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         self._Ua, self._Y, self._reward, self._code = np.zeros((1, m)), np.zeros((1, p)), np.zeros(1), np.zeros(
             1, dtype=np.int8)
         self._modes = tuple(np.array([mode], dtype=np.int8) for mode in (STEP, RESET, RESET_EXACT))
-        self._consts, self._params = np.array(cfg.constants), np.array(cfg.params)
+        self._consts = np.array(cfg.constants)
+        self._pert = Perturbations(cfg.param_space, cfg.faults, cfg.params, 1, cfg.shape,
+                                   cfg.model.h(cfg.initial_state))
+        # nothing drawn or changed beyond the noise: the step is the bare kernel call
+        self._plain = not (cfg.faults.on or cfg.param_space.random)
         self._k = 0
         self._needs_reset = True
         self._trail: deque[tuple[float, ...]] | None = deque(maxlen=self.trail_length) if render_mode else None
@@ -515,9 +596,11 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"state must have shape {self._xrow.shape}, got {x.shape}")
         self._xrow[:] = x
 
-    def _info(self, reason: str | None) -> dict[str, Any]:
-        return {"state": self._xrow.copy(), "action": self._urow.copy(), "measurement": self._yrow.copy(),
+    def _info(self, reason: str | None, y: np.ndarray) -> dict[str, Any]:
+        info = {"state": self._xrow.copy(), "action": self._urow.copy(), "measurement": y.copy(),
                 "t": self._k * self.dt, "termination_reason": reason}
+        info.update(self._pert.info(True))
+        return info
 
     # --------------------------------------------------------------- gym API
     def reset(
@@ -527,16 +610,28 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
 
         :param seed: seeds ``self.np_random`` (and with it every noise draw); a Python or numpy integer.
         :param options: ``{"initial_state": (n,)}`` sets the initial state exactly (no
-            randomisation; it must be finite and in the safe region).
-        :returns: ``(observation (p,), info)``; the observation is ``h(x0) + v0``.
+            randomisation; it must be finite and in the safe region); ``{"params": {name: value}}``
+            sets the truth's parameters for this episode (over ``param_dist``'s draws).
+        :returns: ``(observation (p,), info)``; the observation is ``h(x0) + v0`` (missing, with
+            ``delay > 0``, until the measurement arrives).
         """
-        x_fixed = initial_states(self.model, options, (self.model.n_state,))
+        cfg = self.config
+        x_fixed = initial_states(cfg.model, options, (cfg.model.n_state,))
+        if options and "reset_mask" in options:
+            raise ValueError("options['reset_mask'] is a vector env's partial reset; a single env resets whole")
+        fixed = cfg.param_space.check_fixed(options["params"]) if options and "params" in options else None
         super().reset(seed=int(seed) if isinstance(seed, np.integer) else seed)
         if x_fixed is not None:
             self._xrow[:] = x_fixed
-        self.np_random.standard_normal(out=self._Z)
-        self._kernel(self._modes[1 if x_fixed is None else 2], self._X, self._Ua, self._Z, self._params, self._consts,
-                     self._Ua, self._Y, self._reward, self._code)
+        pert = self._pert
+        if self._plain and fixed is None and not pert.changed:
+            self.np_random.standard_normal(out=self._Z)
+        else:
+            pert.draw(self.np_random, self._Z, _RESETTING, fixed)
+            self.model = pert.models[0] or cfg.model
+        self._kernel(self._modes[1 if x_fixed is None else 2], self._X, self._Ua, pert.D, self._Z, pert.P,
+                     self._consts, self._Ua, self._Y, self._reward, self._code)
+        y = self._yrow if self._plain else pert.deliver(self._Y, _ZERO_STEPS, _RESETTING)[0]
         if self.config.prior_follows_initial:
             self.prior_mean = (x_fixed if x_fixed is not None else self.initial_state).copy()
         self._k = 0
@@ -546,7 +641,7 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             self._trail.append(tuple(self._xrow.tolist()))
         if self.render_mode == "human":
             self.render()
-        return self._yrow.copy(), self._info(None)
+        return y.copy(), self._info(None, y)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Apply ``action`` over one sample interval ``dt``.
@@ -559,10 +654,16 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._needs_reset:
             raise RuntimeError("call reset() before step() (and again after a non-finite state ended the episode)")
         a = check_actions(action, self._urow.shape)
-        self.np_random.standard_normal(out=self._Z)
-        ended = self._kernel(self._modes[0], self._X, a.reshape(1, -1), self._Z, self._params, self._consts,
+        pert = self._pert
+        if self._plain:
+            self.np_random.standard_normal(out=self._Z)
+        else:
+            pert.draw(self.np_random, self._Z, None)
+            pert.disturb(np.array([self._k * self.dt]), self._X, self.dt)
+        ended = self._kernel(self._modes[0], self._X, a.reshape(1, -1), pert.D, self._Z, pert.P, self._consts,
                              self._Ua, self._Y, self._reward, self._code)
         self._k += 1
+        y = self._yrow if self._plain else pert.deliver(self._Y, np.array([self._k]), None)[0]
         reason = None
         if ended:
             reason = TERMINATION_REASONS[self._code[0]]
@@ -573,7 +674,7 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             self._trail.append(tuple(self._xrow.tolist()))
             if self.render_mode == "human":
                 self.render()
-        return self._yrow.copy(), self._reward.item(), reason is not None, False, self._info(reason)
+        return y.copy(), self._reward.item(), reason is not None, False, self._info(reason, y)
 
     # -------------------------------------------------------------- rendering
     def render(self) -> np.ndarray | None:

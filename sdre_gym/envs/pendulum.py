@@ -137,6 +137,7 @@ class SDREPendulumEnv(SDREEnv):
     """
 
     model_cls = PendulumModel
+    parameter_names = ("m", "l", "k", "g")
     default_initial_state = (np.pi + 0.5, 0.0)
 
     def __init__(

@@ -128,6 +128,7 @@ class SDREVanDerPolEnv(SDREEnv):
     """
 
     model_cls = VanDerPolModel
+    parameter_names = ("mu",)
     default_initial_state = (1.0, 1.0)
     prior_at_target = True
     phase_extent = ((-2.5, 2.5), (-2.5, 2.5))

@@ -28,6 +28,7 @@ from gymnasium.vector.utils import batch_space
 from sdre_gym.envs.base import (
     RESET,
     RESET_EXACT,
+    SKIP,
     STEP,
     TERMINATION_REASONS,
     SDREEnv,
@@ -35,6 +36,7 @@ from sdre_gym.envs.base import (
     check_int,
     initial_states,
 )
+from sdre_gym.envs.faults import Perturbations
 from sdre_gym.envs.pendulum import SDREPendulumEnv
 from sdre_gym.envs.vanderpol import SDREVanDerPolEnv
 
@@ -83,6 +85,7 @@ class SDREVectorEnv(VectorEnv):
         cfg = self.single_env_cls.build_config(**kwargs)
         n, m, p = cfg.shape
         self.config, self.model, self.dt, self.num_envs, self.rng_layout = cfg, cfg.model, cfg.dt, N, rng
+        self.nominal_model = cfg.nominal_model
         self.render_mode = None
         for name in ("initial_state", "prior_mean", "prior_cov"):
             setattr(self, name, getattr(cfg, name).copy())
@@ -90,9 +93,12 @@ class SDREVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, N)
         self.action_space = batch_space(self.single_action_space, N)
         # writable copies: the kernel sees one array type, also after a deep copy or unpickling
-        self._consts, self._params = np.array(cfg.constants), np.array(cfg.params)
+        self._consts = np.array(cfg.constants)
+        self._pert = Perturbations(cfg.param_space, cfg.faults, cfg.params, N, cfg.shape,
+                                   cfg.model.h(cfg.initial_state))
         self._X, self._Z = np.tile(cfg.initial_state, (N, 1)), np.zeros((N, n + p))
         self._steps, self._prev_done = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
+        self._obs = np.zeros((N, p))  # the last observations (kept by a partial reset)
         self._gens: list[np.random.Generator] | None = None
         self._started = False
         self._kernel = cfg.kernel()
@@ -117,23 +123,31 @@ class SDREVectorEnv(VectorEnv):
         self._X[:] = x
 
     # ---------------------------------------------------------------- helpers
-    def _run(self, mode: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Draw the noise block and run the kernel on every copy; returns fresh ``(Ua, Y, reward, code, ended)``."""
-        if self._gens is None:
-            self.np_random.standard_normal(out=self._Z)
-        else:
-            for g, row in zip(self._gens, self._Z, strict=True):
-                g.standard_normal(out=row)
+    def _run(self, mode: np.ndarray, U: np.ndarray, resetting: np.ndarray | None,
+             fixed: dict[str, Any] | None = None) -> tuple[np.ndarray, ...]:
+        """Draw the randomness of every copy (:mod:`~sdre_gym.envs.faults`' order) and run the kernel.
+
+        :param mode: the kernel's mode per copy (``SKIP`` copies draw nothing).
+        :param resetting: ``(N,)`` the copies that start an episode (``None``: none).
+        :param fixed: ``reset(options={"params": ...})``.
+        :returns: fresh ``(Ua, Y, reward, code, ended)``; ``Y`` the measurements (before the faults'
+            :meth:`~sdre_gym.envs.faults.Perturbations.deliver`).
+        """
+        pert = self._pert
+        active = None if not (mode == SKIP).any() else mode != SKIP
+        pert.draw(self.np_random if self._gens is None else self._gens, self._Z, resetting, fixed, active)
+        pert.disturb(self._steps * self.dt, self._X, self.dt)
         N, (_, m, p) = self.num_envs, self.config.shape
         Ua, Y, reward, code = np.empty((N, m)), np.empty((N, p)), np.empty(N), np.empty(N, dtype=np.int8)
-        ended = self._kernel(mode, self._X, U, self._Z, self._params, self._consts, Ua, Y, reward, code)
+        ended = self._kernel(mode, self._X, U, pert.D, self._Z, pert.P, self._consts, Ua, Y, reward, code)
         if self.config.custom_region:
             left = (mode == 0) & (code == 0) & ~np.asarray(self.model.in_safe_region(self._X), dtype=bool)
             code[left] = 1
             ended += int(left.sum())
         return Ua, Y, reward, code, ended
 
-    def _info(self, Ua: np.ndarray, Y: np.ndarray, code: np.ndarray, ended: int) -> dict[str, Any]:
+    def _info(self, Ua: np.ndarray, Y: np.ndarray, code: np.ndarray, ended: int,
+              mask: np.ndarray | None = None) -> dict[str, Any]:
         N = self.num_envs
         if ended:
             reasons, left, bad = _REASONS.take(code), code == 1, code == 2
@@ -141,7 +155,8 @@ class SDREVectorEnv(VectorEnv):
             reasons, left, bad = np.full(N, None, dtype=object), np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
         info = {"state": self._X.copy(), "action": Ua, "measurement": Y.copy(), "t": self._steps * self.dt,
                 "termination_reason": reasons, "left_safe_region": left, "non_finite_state": bad}
-        ones = np.ones(N, dtype=bool)
+        info.update(self._pert.info(False))
+        ones = np.ones(N, dtype=bool) if mask is None else mask
         info.update({"_" + key: ones.copy() for key in list(info)})
         return info
 
@@ -171,19 +186,43 @@ class SDREVectorEnv(VectorEnv):
 
         :param seed: an int ``s`` (copy ``i`` gets ``s + i`` in ``"per-env"`` mode, the shared
             generator gets ``s``), a list of ``N`` ints (``"per-env"`` only), or ``None``.
-        :param options: ``{"initial_state": (n,) or (N, n)}`` sets the initial states exactly.
+        :param options: ``{"initial_state": (n,) or (N, n)}`` sets the initial states exactly;
+            ``{"params": {name: value or (N,) values}}`` sets the truth's parameters for these
+            episodes; ``{"reset_mask": (N,) bool}`` resets only those copies (Gymnasium's partial
+            reset: no ``seed`` then; the other copies keep their state, their episode and their
+            last observation, and their ``info`` masks are false).
         :returns: ``(observations (N, p), info)`` (the keys of :meth:`step`'s ``info``).
         """
-        xs = initial_states(self.model, options, self._X.shape)
-        self._seed(seed)
+        opts = dict(options or {})
+        mask = opts.pop("reset_mask", None)
+        xs = initial_states(self.model, opts, self._X.shape)
+        fixed = self.config.param_space.check_fixed(opts["params"]) if "params" in opts else None
+        N = self.num_envs
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.dtype != np.bool_ or mask.shape != (N,):
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({N},), got {mask!r}")
+            if not self._started:
+                raise RuntimeError("call reset() without a reset_mask first")
+            if seed is not None:
+                raise ValueError("seed must be None with options['reset_mask'] (the copies keep their generators)")
+            mask = mask.copy()
+        else:
+            self._seed(seed)
+        resetting = np.ones(N, dtype=bool) if mask is None else mask
         if xs is not None:
-            self._X[:] = xs
-        Ua, Y, _, code, _ = self._run(np.full(self.num_envs, RESET if xs is None else RESET_EXACT, dtype=np.int8),
-                                      self._X)
-        self._steps[:] = 0
-        self._prev_done[:] = False
+            self._X[resetting] = xs[resetting]
+        mode = np.where(resetting, np.int8(RESET if xs is None else RESET_EXACT), np.int8(SKIP)).astype(np.int8)
+        Ua, Y, _, code, _ = self._run(mode, self._X, resetting, fixed)
+        self._steps[resetting] = 0
+        self._prev_done[resetting] = False
         self._started = True
-        return Y, self._info(Ua, Y, code, 0)
+        obs = self._pert.deliver(Y, self._steps, resetting, mask)
+        if mask is not None:
+            keep = ~mask
+            obs[keep], Ua[keep], code[keep] = self._obs[keep], 0.0, 0
+        self._obs = obs
+        return obs.copy(), self._info(Ua, obs, code, 0, mask)
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step every copy by ``dt``; copies done at the previous step are reset instead.
@@ -196,11 +235,14 @@ class SDREVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         U = check_actions(actions, (self.num_envs, self.config.shape[1]), "actions")
         done = self._prev_done
-        Ua, Y, reward, code, ended = self._run(done.view(np.int8), U)  # done copies: RESET (1), others STEP (0)
+        resetting = done.copy() if done.any() else None
+        Ua, Y, reward, code, ended = self._run(done.view(np.int8), U, resetting)  # done: RESET (1), others STEP (0)
         steps = self._steps
         steps += 1
-        if done.any():
+        if resetting is not None:
             steps[done] = 0
+        Y = self._pert.deliver(Y, steps, resetting)
+        self._obs = Y
         terminated = code != 0
         truncated = steps >= self.max_episode_steps
         if ended:

@@ -1,0 +1,467 @@
+"""Model mismatch, randomised parameters and faults: one implementation for the single and the vector env.
+
+The envs simulate a *truth* and hand their estimators and controllers a *nominal* model
+(``nominal=``; the truth itself by default). Everything here works on a batch of ``N`` copies;
+the single env is a batch of one (``docs/design.md``, "Robustness").
+
+**Random draws.** With a parameter distribution or a measurement fault switched on, every reset
+and step of a copy draws, from that copy's generator and in this order: the episode's parameters
+(at a reset only, one draw per parameter, in the order of ``param_dist``), the ``n + p`` standard
+normals of the noise, then one uniform per measurement fault that is switched on (dropout, then
+outliers). With everything off nothing extra is drawn, so a seed gives the same noise as without
+this module. A vector env with ``rng="per-env"`` therefore equals the single env at seed + i.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import as_finite_array
+
+__all__ = ["Disturbance", "Faults", "ParamSpace", "Perturbations", "DISTRIBUTIONS", "MISSING_FILLS", "build_nominal"]
+
+#: the parameter distributions of ``param_dist``: ``(name, a, b)``
+DISTRIBUTIONS = ("uniform", "normal", "loguniform")
+#: what the observation holds while the measurement is missing: NaN, or the last measurement received
+MISSING_FILLS = ("nan", "hold")
+_KINDS = ("constant", "step", "impulse", "sine")
+
+
+def _number(value: Any, name: str, low: float = -math.inf, high: float = math.inf, *, low_open: bool = False) -> float:
+    """``value`` as a finite float in ``[low, high]`` (``(low, high]`` with ``low_open``)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a real number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or v < low or v > high or (low_open and v == low):
+        bracket = "(" if low_open else "["
+        raise ValueError(f"{name} must be a finite number in {bracket}{low}, {high}], got {value!r}")
+    return v
+
+
+# ------------------------------------------------------------------------------ disturbance
+@dataclass(frozen=True, eq=False)
+class Disturbance:
+    """An input disturbance ``d(t, x)`` ``(m,)`` added to the applied (clipped) action.
+
+    Built by :meth:`parse` from the env keyword ``input_disturbance``:
+
+    * a number or an ``(m,)`` sequence: a constant;
+    * ``("step", t0, value)``: ``value`` from time ``t0`` (s) on;
+    * ``("impulse", t0, value)``: ``value`` during the one sample interval ``[t_k, t_k + dt)``
+      that contains ``t0``;
+    * ``("sine", amplitude, frequency, phase=0)``: ``amplitude sin(2 pi frequency t + phase)``,
+      frequency in Hz, phase in rad;
+    * a callable ``(t, x) -> (m,)`` of the time (s) and the state ``(n,)`` at the start of the
+      step; the vector env calls it once per copy.
+
+    Values are in action units (N m for the pendulum).
+    """
+
+    kind: str
+    value: np.ndarray
+    t0: float = 0.0
+    frequency: float = 0.0
+    phase: float = 0.0
+    fn: Callable[[float, np.ndarray], Any] | None = None
+
+    @classmethod
+    def parse(cls, spec: Any, m: int) -> Disturbance | None:
+        """The disturbance of ``spec`` for ``m`` actions (``None`` for ``spec=None``).
+
+        :raises ValueError: naming ``input_disturbance`` on a malformed spec.
+        """
+        name = "input_disturbance"
+        if spec is None:
+            return None
+        if callable(spec):
+            return cls("callable", np.zeros(m), fn=spec)
+        if isinstance(spec, tuple | list) and spec and isinstance(spec[0], str):
+            kind, args = spec[0], tuple(spec[1:])
+            if kind not in _KINDS:
+                raise ValueError(f"{name} kind must be one of {_KINDS}, got {kind!r}")
+            if kind == "constant" and len(args) == 1:
+                return cls("constant", as_finite_array(np.broadcast_to(args[0], (m,)), name, (m,)))
+            if kind in ("step", "impulse") and len(args) == 2:
+                t0 = _number(args[0], f"{name} time", 0.0)
+                return cls(kind, as_finite_array(np.broadcast_to(args[1], (m,)), name, (m,)), t0=t0)
+            if kind == "sine" and len(args) in (2, 3):
+                amp = as_finite_array(np.broadcast_to(args[0], (m,)), f"{name} amplitude", (m,))
+                freq = _number(args[1], f"{name} frequency", 0.0)
+                phase = _number(args[2], f"{name} phase") if len(args) == 3 else 0.0
+                return cls("sine", amp, frequency=freq, phase=phase)
+            raise ValueError(f"{name}=({kind!r}, ...) takes the arguments documented in Disturbance, got {spec!r}")
+        try:
+            value = np.broadcast_to(np.asarray(spec, dtype=np.float64), (m,))
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a number, an ({m},) array, a (kind, ...) tuple or a callable, "
+                             f"got {spec!r}") from None
+        return cls("constant", as_finite_array(value, name, (m,)))
+
+    def __call__(self, t: np.ndarray, X: np.ndarray, dt: float, out: np.ndarray) -> None:
+        """Write ``d(t_i, X[i])`` into ``out (N, m)`` for the times ``t (N,)`` (s) and states ``X (N, n)``.
+
+        :raises ValueError: when a callable returns a wrong shape or a non-finite value.
+        """
+        if self.kind == "constant":
+            out[:] = self.value
+        elif self.kind == "step":
+            out[:] = np.where((t >= self.t0)[:, None], self.value, 0.0)
+        elif self.kind == "impulse":
+            out[:] = np.where(((t <= self.t0) & (self.t0 < t + dt))[:, None], self.value, 0.0)
+        elif self.kind == "sine":
+            out[:] = self.value * np.sin(2.0 * math.pi * self.frequency * t + self.phase)[:, None]
+        else:
+            m = out.shape[1]
+            for i in range(out.shape[0]):
+                d = np.asarray(self.fn(float(t[i]), X[i].copy()), dtype=np.float64)  # type: ignore[misc]
+                if d.size != m or not np.all(np.isfinite(d)):
+                    raise ValueError(f"input_disturbance(t, x) must return {m} finite values, got {d!r}")
+                out[i] = d.reshape(m)
+
+
+# ------------------------------------------------------------------------------ parameters
+def _constructor_keywords(model_cls: type) -> tuple[str, ...]:
+    sig = inspect.signature(model_cls.__init__)
+    return tuple(p.name for p in sig.parameters.values()
+                 if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name != "self")
+
+
+def build_nominal(nominal: Any, truth: SDCModel, model_cls: type | None, model_kwargs: dict[str, Any]) -> SDCModel:
+    """The nominal model: the truth (``nominal=None``), a ready :class:`SDCModel`, or the truth's
+    model keywords updated by a dict (envs built from model keywords only).
+
+    :raises ValueError: naming ``nominal`` on an unknown keyword, an invalid value, or a model
+        whose dimensions or sample time differ from the truth's.
+    """
+    if nominal is None:
+        return truth
+    if isinstance(nominal, dict):
+        if model_cls is None:
+            raise ValueError("nominal as a dict needs an env built from model keywords; pass an SDCModel instead")
+        allowed = _constructor_keywords(model_cls)
+        unknown = sorted(set(nominal) - set(allowed))
+        if unknown:
+            raise ValueError(f"nominal: {unknown} are not keywords of {model_cls.__name__} (allowed: {list(allowed)})")
+        try:
+            model = model_cls(**{**model_kwargs, **nominal})
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"nominal: {err}") from None
+    elif isinstance(nominal, SDCModel):
+        model = nominal
+    else:
+        raise ValueError(f"nominal must be None, a dict of model keywords or an SDCModel, got {type(nominal).__name__}")
+    shape = (model.n_state, model.n_action, model.n_obs)
+    if shape != (truth.n_state, truth.n_action, truth.n_obs) or float(model.dt) != float(truth.dt):
+        raise ValueError(f"nominal must have the truth's dimensions (n, m, p) = "
+                         f"{(truth.n_state, truth.n_action, truth.n_obs)} and dt = {truth.dt}, got {shape} and "
+                         f"dt = {model.dt}")
+    return model
+
+
+@dataclass(frozen=True, eq=False)
+class ParamSpace:
+    """The truth's physical parameters: their values, and how an episode draws them.
+
+    :param names: the parameters reported in ``info["params"]`` (the env class's
+        ``parameter_names``), in order.
+    :param base: their values in the env's truth model.
+    :param dist: ``{name: (kind, a, b)}``: ``("uniform", low, high)``, ``("normal", mean, sd)``,
+        ``("loguniform", low, high)``, drawn at each reset in this order.
+    :param model_cls: the model class the env builds from ``model_kwargs``.
+    """
+
+    names: tuple[str, ...]
+    base: tuple[float, ...]
+    dist: tuple[tuple[str, str, float, float], ...]
+    model_cls: type | None
+    model_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, truth: SDCModel, names: tuple[str, ...], param_dist: Any, model_cls: type | None,
+              model_kwargs: dict[str, Any]) -> ParamSpace:
+        """Validate ``param_dist`` against the truth's parameters ``names``.
+
+        :raises ValueError: naming ``param_dist`` on an unknown parameter or distribution, or bad bounds.
+        """
+        base = tuple(float(getattr(truth, k)) for k in names)
+        dist: list[tuple[str, str, float, float]] = []
+        if param_dist is not None:
+            if not isinstance(param_dist, dict):
+                raise ValueError(f"param_dist must be a dict {{name: (kind, a, b)}}, got {type(param_dist).__name__}")
+            if param_dist and model_cls is None:
+                raise ValueError("param_dist needs an env built from model keywords (it rebuilds the model)")
+            for key, spec in param_dist.items():
+                if key not in names:
+                    raise ValueError(f"param_dist: {key!r} is not a parameter of {type(truth).__name__} "
+                                     f"(parameters: {list(names)})")
+                if not isinstance(spec, tuple | list) or len(spec) != 3 or spec[0] not in DISTRIBUTIONS:
+                    raise ValueError(f"param_dist[{key!r}] must be (kind, a, b) with kind one of {DISTRIBUTIONS}, "
+                                     f"got {spec!r}")
+                kind = spec[0]
+                a = _number(spec[1], f"param_dist[{key!r}] a", 0.0 if kind == "loguniform" else -math.inf,
+                            low_open=kind == "loguniform")
+                b = _number(spec[2], f"param_dist[{key!r}] b", 0.0 if kind == "normal" else a)
+                if kind != "normal" and not a <= b:
+                    raise ValueError(f"param_dist[{key!r}] needs low <= high, got {spec!r}")
+                dist.append((key, kind, a, b))
+        return cls(tuple(names), base, tuple(dist), model_cls, dict(model_kwargs))
+
+    @property
+    def random(self) -> bool:
+        """Whether an episode draws its parameters."""
+        return bool(self.dist)
+
+    def draw(self, rng: np.random.Generator) -> dict[str, float]:
+        """One draw of every parameter of ``dist`` from ``rng``, in order."""
+        out: dict[str, float] = {}
+        for key, kind, a, b in self.dist:
+            if kind == "uniform":
+                out[key] = float(rng.uniform(a, b))
+            elif kind == "normal":
+                out[key] = float(rng.normal(a, b))
+            else:
+                out[key] = float(math.exp(rng.uniform(math.log(a), math.log(b))))
+        return out
+
+    def check_fixed(self, params: Any) -> dict[str, Any]:
+        """Validate ``reset(options={"params": ...})``. :raises ValueError: naming ``options['params']``."""
+        if not isinstance(params, dict):
+            raise ValueError(f"options['params'] must be a dict {{name: value}}, got {type(params).__name__}")
+        if params and self.model_cls is None:
+            raise ValueError("options['params'] needs an env built from model keywords")
+        for key, v in params.items():
+            if key not in self.names:
+                raise ValueError(f"options['params']: {key!r} is not a parameter (parameters: {list(self.names)})")
+            arr = np.asarray(v)
+            if arr.dtype.kind not in "iuf" or arr.ndim > 1 or not np.all(np.isfinite(arr)):
+                raise ValueError(f"options['params'][{key!r}] must be a finite number (or one per copy), got {v!r}")
+        return dict(params)
+
+    def model(self, values: dict[str, float]) -> SDCModel:
+        """The truth with ``values`` in place of its parameters.
+
+        :raises ValueError: naming ``param_dist`` when the model rejects a value.
+        """
+        assert self.model_cls is not None
+        try:
+            return self.model_cls(**{**self.model_kwargs, **values})
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"param_dist/options['params'] gave an invalid model ({values}): {err}") from None
+
+
+# ----------------------------------------------------------------------------- the faults
+@dataclass(frozen=True, eq=False)
+class Faults:
+    """The env's fault keywords, validated (each off by default).
+
+    :param disturbance: :class:`Disturbance` or ``None`` (``input_disturbance``).
+    :param dropout: probability in ``[0, 1]`` that a measurement is missing.
+    :param delay: steps ``k >= 0``: the measurement of step t is observed at step t + k.
+    :param outlier_rate: probability in ``[0, 1]`` that a measurement's noise is ``outlier_scale`` x larger.
+    :param outlier_scale: the factor on the noise standard deviation, ``>= 1``.
+    :param missing_fill: ``"nan"`` (a missing measurement is observed as NaN) or ``"hold"`` (the
+        last measurement received is repeated; before any, the noise-free measurement of the mean
+        initial state). ``info["measurement_missing"]`` says which either way.
+    """
+
+    disturbance: Disturbance | None = None
+    dropout: float = 0.0
+    delay: int = 0
+    outlier_rate: float = 0.0
+    outlier_scale: float = 1.0
+    missing_fill: str = "nan"
+
+    @classmethod
+    def build(cls, m: int, *, input_disturbance: Any = None, dropout: Any = 0.0, delay: Any = 0,
+              outliers: Any = None, missing_fill: str = "nan") -> Faults:
+        """Validate the fault keywords. :raises ValueError: naming the keyword."""
+        p = _number(dropout, "dropout", 0.0, 1.0)
+        if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or not 0 <= int(delay) <= 10**6:
+            raise ValueError(f"delay must be an integer number of steps in [0, 1000000], got {delay!r}")
+        rate, scale = 0.0, 1.0
+        if outliers is not None:
+            if not isinstance(outliers, tuple | list) or len(outliers) != 2:
+                raise ValueError(f"outliers must be (rate, scale), got {outliers!r}")
+            rate = _number(outliers[0], "outliers rate", 0.0, 1.0)
+            scale = _number(outliers[1], "outliers scale", 1.0)
+        if not isinstance(missing_fill, str) or missing_fill not in MISSING_FILLS:
+            raise ValueError(f"missing_fill must be one of {MISSING_FILLS}, got {missing_fill!r}")
+        return cls(Disturbance.parse(input_disturbance, m), p, int(delay), rate, scale, missing_fill)
+
+    @property
+    def n_uniforms(self) -> int:
+        """Uniforms each copy draws per reset or step: one per switched-on measurement fault."""
+        return int(self.dropout > 0.0) + int(self.outlier_rate > 0.0)
+
+    @property
+    def on(self) -> bool:
+        """Whether any fault is switched on."""
+        return (self.disturbance is not None or self.dropout > 0.0 or self.delay > 0
+                or self.outlier_rate > 0.0)
+
+    def describe(self) -> dict[str, Any]:
+        """The faults as plain values (for result files)."""
+        d = self.disturbance
+        return {"input_disturbance": None if d is None else d.kind, "dropout": self.dropout, "delay": self.delay,
+                "outliers": (self.outlier_rate, self.outlier_scale), "missing_fill": self.missing_fill}
+
+
+class Perturbations:
+    """The per-copy state of the parameter draws and the faults of ``N`` copies: one per env
+    (the single env's batch of one, or the vector env's ``N``), so that each is written once.
+
+    :param space: the truth's :class:`ParamSpace`.
+    :param faults: the env's :class:`Faults`.
+    :param params: the truth's parameter row ``(1, k)`` (the kernel's ``P``).
+    :param N: the number of copies.
+    :param shape: ``(n, m, p)``.
+    :param y_hold: the measurement held before any arrives (``missing_fill="hold"``), ``(p,)``.
+
+    Attributes: ``P`` (``(N, k)`` parameter rows when the env can change them, else ``(1, k)``),
+    ``D`` (``(N, m)`` disturbances, ``(1, m)`` zeros without one), ``values`` (``(N, q)``: each
+    copy's parameters in force, in the order of ``space.names``), ``models`` (a copy's truth
+    where its parameters differ from the env's, else ``None``), ``missing``, ``outlier`` ``(N,)``.
+    """
+
+    def __init__(self, space: ParamSpace, faults: Faults, params: np.ndarray, N: int, shape: tuple[int, int, int],
+                 y_hold: np.ndarray) -> None:
+        n, m, p = shape
+        self.space, self.faults, self.n = space, faults, n
+        self.P = np.tile(params, (N, 1)) if space.model_cls is not None else np.array(params)
+        self._base_row = np.array(params[0])
+        self.D = np.zeros((N if faults.disturbance is not None else 1, m))
+        self.values = np.tile(np.array(space.base, dtype=np.float64), (N, 1))
+        self.models: list[SDCModel | None] = [None] * N
+        self.changed = False  # some copy runs on parameters other than the env's
+        self.F = np.zeros((N, faults.n_uniforms)) if faults.n_uniforms else None
+        k = faults.delay
+        self._line = np.zeros((N, k + 1, p))
+        self._line_missing = np.ones((N, k + 1), dtype=bool)
+        self._y_hold = np.array(y_hold, dtype=np.float64)
+        self._held = np.tile(self._y_hold, (N, 1))
+        self.missing = np.zeros(N, dtype=bool)
+        self.outlier = np.zeros(N, dtype=bool)
+
+    def draw(self, rng: np.random.Generator | list[np.random.Generator], Z: np.ndarray,
+             resetting: np.ndarray | None, fixed: dict[str, Any] | None = None,
+             active: np.ndarray | None = None) -> None:
+        """Draw a reset or step's randomness in the module's order, and apply it: the resetting
+        copies' parameters (``fixed`` overrides the draws), the noise ``Z (N, n + p)`` (outliers
+        scale their measurement part) and the fault uniforms.
+
+        :param rng: one generator for every copy (drawn block by block), or one per copy ``(N,)``.
+        :param resetting: ``(N,)`` copies starting an episode, or ``None`` (a step).
+        :param fixed: ``{name: value or (N,) values}`` from ``reset(options={"params": ...})``.
+        :param active: ``(N,)`` the copies that draw (``None``: all); the others keep their rows.
+        :raises ValueError: when the drawn or fixed parameters give an invalid model.
+        """
+        space, F = self.space, self.F
+        idx = np.arange(Z.shape[0]) if active is None else np.flatnonzero(active)
+        draw = space.random and resetting is not None
+        draws: dict[int, dict[str, float]] = {}
+        if isinstance(rng, list):
+            for i in idx:
+                g = rng[i]
+                if draw and resetting[i]:  # type: ignore[index]
+                    draws[i] = space.draw(g)
+                g.standard_normal(out=Z[i])
+                if F is not None:
+                    g.random(out=F[i])
+        else:
+            if draw:
+                draws = {int(i): space.draw(rng) for i in idx if resetting[i]}  # type: ignore[index]
+            if active is None:
+                rng.standard_normal(out=Z)
+                if F is not None:
+                    rng.random(out=F)
+            else:
+                Z[idx] = rng.standard_normal((idx.size, Z.shape[1]))
+                if F is not None:
+                    F[idx] = rng.random((idx.size, F.shape[1]))
+        if resetting is not None and (draw or fixed or self.changed):
+            self._set_params(np.flatnonzero(resetting), draws, fixed or {})
+        f = self.faults
+        if f.outlier_rate > 0.0:
+            out = F[:, -1] < f.outlier_rate  # type: ignore[index]
+            self.outlier[idx] = out[idx]
+            if out[idx].any():
+                rows = idx[out[idx]]
+                Z[rows, self.n:] *= f.outlier_scale
+
+    def _set_params(self, rows: np.ndarray, draws: dict[int, dict[str, float]], fixed: dict[str, Any]) -> None:
+        space = self.space
+        base = dict(zip(space.names, space.base, strict=True))
+        for i in rows:
+            values = {**base, **draws.get(int(i), {})}
+            for key, v in fixed.items():
+                values[key] = float(np.broadcast_to(v, (self.values.shape[0],))[i]) if np.ndim(v) else float(v)
+            if all(values[k] == b for k, b in base.items()):
+                self.models[i], self.P[i] = None, self._base_row
+            else:
+                model = space.model(values)
+                self.models[i], self.P[i] = model, model.rows().params
+            self.values[i] = [values[k] for k in space.names]
+        self.changed = any(m is not None for m in self.models)
+
+    def disturb(self, t: np.ndarray, X: np.ndarray, dt: float) -> None:
+        """Before a step: the disturbances ``D`` at the times ``t (N,)`` (s) and states ``X (N, n)``."""
+        if self.faults.disturbance is not None:
+            self.faults.disturbance(t, X, dt, self.D)
+
+    def deliver(self, Y: np.ndarray, steps: np.ndarray, resetting: np.ndarray | None,
+                active: np.ndarray | None = None) -> np.ndarray:
+        """The observations ``(N, p)`` from this call's measurements ``Y (N, p)``: dropped ones
+        and those still under way (``delay``) are missing; sets :attr:`missing`.
+
+        :param steps: ``(N,)`` steps since each copy's reset, counting this one (0 at a reset).
+        :param resetting: ``(N,)`` copies reset at this call (their delay lines restart), or ``None``.
+        :param active: ``(N,)`` the copies this call stepped or reset (``None``: all); the
+            others' rows of ``Y`` are returned as they are.
+        """
+        f = self.faults
+        if not (f.dropout > 0.0 or f.delay > 0):
+            return Y
+        N = Y.shape[0]
+        rows = np.arange(N) if active is None else np.flatnonzero(active)
+        dropped = self.F[rows, 0] < f.dropout if f.dropout > 0.0 else np.zeros(rows.size, dtype=bool)  # type: ignore[index]
+        if resetting is not None and resetting.any():
+            self._line_missing[resetting] = True
+            self._held[resetting] = self._y_hold
+        k, s = f.delay, steps[rows]
+        self._line[rows, s % (k + 1)] = Y[rows]
+        self._line_missing[rows, s % (k + 1)] = dropped
+        obs = Y.copy()
+        obs[rows] = self._line[rows, (s - k) % (k + 1)]
+        missing = self._line_missing[rows, (s - k) % (k + 1)] | (s < k)
+        self.missing[rows] = missing
+        gone, got = rows[missing], rows[~missing]
+        if gone.size:
+            obs[gone] = np.nan if f.missing_fill == "nan" else self._held[gone]
+        if got.size:
+            self._held[got] = obs[got]
+        return obs
+
+    def info(self, single: bool) -> dict[str, Any]:
+        """The keys this module adds to ``info``: ``"params"`` always; ``"measurement_missing"``
+        (dropout or delay), ``"outlier"``, ``"disturbance"`` where switched on. Scalars and ``(m,)``
+        for a single env, ``(N,)`` and ``(N, m)`` arrays for a vector env."""
+        f = self.faults
+        names = self.space.names
+        if single:
+            out: dict[str, Any] = {"params": dict(zip(names, self.values[0].tolist(), strict=True))}
+        else:
+            out = {"params": {k: self.values[:, j].copy() for j, k in enumerate(names)}}
+        if f.dropout > 0.0 or f.delay > 0:
+            out["measurement_missing"] = bool(self.missing[0]) if single else self.missing.copy()
+        if f.outlier_rate > 0.0:
+            out["outlier"] = bool(self.outlier[0]) if single else self.outlier.copy()
+        if f.disturbance is not None:
+            out["disturbance"] = self.D[0].copy() if single else self.D.copy()
+        return out
