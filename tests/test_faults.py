@@ -430,3 +430,15 @@ def test_make_estimator_on_nominal_model_directly() -> None:
     est = make_estimator("ekf", PendulumModel(m=0.5))
     env = EstimatedObservation(gym.make("SDREPendulum-v0", m=0.7), est)
     assert env.estimator.model.m == 0.5
+
+
+def test_fault_levels_share_the_noise_of_a_seed() -> None:
+    """Dropout and outliers draw from their own stream: the state noise of a seed is the same at every
+    level, and a 0 level is the fault-free env bit for bit (common random numbers across a study's levels)."""
+    ref = rollout(gym.make("SDREPendulum-v0").unwrapped, 200, 9, 1.0)
+    for kw in ({"dropout": 0.3}, {"outliers": (0.05, 10.0)}, {"dropout": 0.0}, {"outliers": (0.0, 10.0)}):
+        got = rollout(gym.make("SDREPendulum-v0", **kw).unwrapped, 200, 9, 1.0)
+        for (o1, x1), (o2, x2) in zip(ref, got, strict=True):
+            np.testing.assert_array_equal(x1, x2)
+            if not kw.get("dropout") and not kw.get("outliers", (0,))[0]:
+                np.testing.assert_array_equal(o1, o2)

@@ -624,6 +624,7 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         if x_fixed is not None:
             self._xrow[:] = x_fixed
         pert = self._pert
+        pert.seed(None if seed is None else int(seed), self.np_random)
         if self._plain and fixed is None and not pert.changed:
             self.np_random.standard_normal(out=self._Z)
         else:

@@ -4,12 +4,13 @@ The envs simulate a *truth* and hand their estimators and controllers a *nominal
 (``nominal=``; the truth itself by default). Everything here works on a batch of ``N`` copies;
 the single env is a batch of one (``docs/design.md``, "Robustness").
 
-**Random draws.** With a parameter distribution or a measurement fault switched on, every reset
-and step of a copy draws, from that copy's generator and in this order: the episode's parameters
-(at a reset only, one draw per parameter, in the order of ``param_dist``), the ``n + p`` standard
-normals of the noise, then one uniform per measurement fault that is switched on (dropout, then
-outliers). With everything off nothing extra is drawn, so a seed gives the same noise as without
-this module. A vector env with ``rng="per-env"`` therefore equals the single env at seed + i.
+**Random draws.** At a reset with ``param_dist``, a copy first draws the episode's parameters from
+its own generator (one draw per parameter, in the order of ``param_dist``), then the ``n + p``
+standard normals of the noise, as every reset and step does. The measurement faults draw one
+uniform per fault switched on (dropout, then outliers) per reset and step from a *separate*
+generator, ``SeedSequence(seed, spawn_key=(FAULT_SPAWN_KEY,))`` of the copy's seed: the noise of
+a seed is the same at every dropout or outlier level, so the levels of a study are compared on
+common random numbers. A vector env with ``rng="per-env"`` equals the single env at seed + i.
 """
 
 from __future__ import annotations
@@ -25,8 +26,11 @@ import numpy as np
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array
 
-__all__ = ["Disturbance", "Faults", "ParamSpace", "Perturbations", "DISTRIBUTIONS", "MISSING_FILLS", "build_nominal"]
+__all__ = ["Disturbance", "Faults", "ParamSpace", "Perturbations", "DISTRIBUTIONS", "MISSING_FILLS", "FAULT_SPAWN_KEY",
+           "build_nominal"]
 
+#: spawn key of the measurement faults' generator: ``SeedSequence(seed, spawn_key=(FAULT_SPAWN_KEY,))``
+FAULT_SPAWN_KEY = 0xFA17
 #: the parameter distributions of ``param_dist``: ``(name, a, b)``
 DISTRIBUTIONS = ("uniform", "normal", "loguniform")
 #: what the observation holds while the measurement is missing: NaN, or the last measurement received
@@ -341,6 +345,7 @@ class Perturbations:
         self.models: list[SDCModel | None] = [None] * N
         self.changed = False  # some copy runs on parameters other than the env's
         self.F = np.zeros((N, faults.n_uniforms)) if faults.n_uniforms else None
+        self._fault_rng: np.random.Generator | list[np.random.Generator] | None = None
         k = faults.delay
         self._line = np.zeros((N, k + 1, p))
         self._line_missing = np.ones((N, k + 1), dtype=bool)
@@ -348,6 +353,21 @@ class Perturbations:
         self._held = np.tile(self._y_hold, (N, 1))
         self.missing = np.zeros(N, dtype=bool)
         self.outlier = np.zeros(N, dtype=bool)
+
+    def seed(self, seeds: int | list[int] | None, rng: np.random.Generator) -> None:
+        """Seed the faults' generator(s) at a seeded reset: one from ``seeds`` (an int), one per
+        copy (a list), or, for ``None`` before any seed, one from ``rng`` (the env's generator)."""
+        if self.F is None:
+            return
+        if seeds is None:
+            if self._fault_rng is None:
+                self._fault_rng = np.random.default_rng(rng.integers(2**63))
+            return
+        if isinstance(seeds, list):
+            self._fault_rng = [np.random.default_rng(np.random.SeedSequence(int(s), spawn_key=(FAULT_SPAWN_KEY,)))
+                               for s in seeds]
+        else:
+            self._fault_rng = np.random.default_rng(np.random.SeedSequence(int(seeds), spawn_key=(FAULT_SPAWN_KEY,)))
 
     def draw(self, rng: np.random.Generator | list[np.random.Generator], Z: np.ndarray,
              resetting: np.ndarray | None, fixed: dict[str, Any] | None = None,
@@ -372,19 +392,24 @@ class Perturbations:
                 if draw and resetting[i]:  # type: ignore[index]
                     draws[i] = space.draw(g)
                 g.standard_normal(out=Z[i])
-                if F is not None:
-                    g.random(out=F[i])
         else:
             if draw:
                 draws = {int(i): space.draw(rng) for i in idx if resetting[i]}  # type: ignore[index]
             if active is None:
                 rng.standard_normal(out=Z)
-                if F is not None:
-                    rng.random(out=F)
             else:
                 Z[idx] = rng.standard_normal((idx.size, Z.shape[1]))
-                if F is not None:
-                    F[idx] = rng.random((idx.size, F.shape[1]))
+        if F is not None:
+            if self._fault_rng is None:
+                self.seed(None, rng[int(idx[0])] if isinstance(rng, list) else rng)
+            frng = self._fault_rng
+            if isinstance(frng, list):
+                for i in idx:
+                    frng[i].random(out=F[i])
+            elif active is None:
+                frng.random(out=F)  # type: ignore[union-attr]
+            else:
+                F[idx] = frng.random((idx.size, F.shape[1]))  # type: ignore[union-attr]
         if resetting is not None and (draw or fixed or self.changed):
             self._set_params(np.flatnonzero(resetting), draws, fixed or {})
         f = self.faults

@@ -165,10 +165,12 @@ class SDREVectorEnv(VectorEnv):
             if seed is not None and not isinstance(seed, int | np.integer):
                 raise ValueError("seed must be an int or None with rng='shared' (lists need rng='per-env')")
             super().reset(seed=None if seed is None else check_int(seed, "seed", 0))
+            self._pert.seed(None if seed is None else int(seed), self.np_random)
             return
         if seed is None:
             if self._gens is None:
                 self._gens = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+                self._pert.seed([int(g.integers(2**62)) for g in self._gens], self._gens[0])
             return
         if isinstance(seed, int | np.integer):
             seeds = [check_int(seed, "seed", 0) + i for i in range(self.num_envs)]
@@ -177,6 +179,7 @@ class SDREVectorEnv(VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or a list of {self.num_envs} ints, got {len(seeds)}")
         self._gens = [seeding.np_random(s)[0] for s in seeds]
+        self._pert.seed(seeds, self._gens[0])
 
     # -------------------------------------------------------------- gym API
     def reset(
