@@ -8,7 +8,27 @@ default ``dt = 0.01``; with another ``dt`` pass ``max_episode_steps`` to
 
 from sdre_gym.registration import register_envs
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    """The installed distribution's version (its one source is ``pyproject.toml``); in a source tree that
+    is not installed, the version that tree's ``pyproject.toml`` states, else ``"0+unknown"``."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("sdre-gym")
+    except PackageNotFoundError:
+        import re
+        from pathlib import Path
+
+        try:
+            text = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text(encoding="utf-8")
+        except OSError:
+            return "0+unknown"
+        found = re.search(r'^version\s*=\s*"([^"]+)"', text, re.MULTILINE)
+        return found.group(1) if found else "0+unknown"
+
+
+__version__ = _version()
 
 register_envs()
 
