@@ -11,7 +11,15 @@ can be compared run by run.
 Outputs (in ``--out``, default ``results/paper``): ``results.json`` (documented
 below), ``results.csv`` (one row per system x filter x state), ``report.md``
 (the tables beside the paper's, standard errors, paired comparisons, compute
-time), and the paper's Figures 1-6 as PNGs.
+time), and figures (``--format png|pdf|svg``; :func:`make_figures`): the paper's
+Figures 1-6, each panel one closed-loop run (run 0, env seed ``--seed``) with its own
+truth beside its own estimate, and per system a mean +- SE band of the estimation
+error over the runs and a box plot of the per-run MSE per filter and state.
+
+Every invalid option is refused before any work (exit status 2). The run is written
+into a temporary folder beside ``--out`` and moved into its place only when complete,
+so ``--out`` always holds one whole run: an interrupted run leaves the earlier one as it was.
+``sdre-gym reproduce`` runs this file's :func:`main`.
 
 ``--backend batched`` (default) runs each filter's ``--runs`` runs as one batch:
 a native vector env (``rng="per-env"``, copy ``i`` seeded ``seed + i``), the
@@ -44,11 +52,15 @@ from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import itertools
 import json
 import math
 import os
+import re
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -59,7 +71,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a file (python scripts/reproduce_paper.py): import the checkout's packages
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
@@ -149,8 +162,9 @@ def run_filter(
         ``t = 0, dt, ..., T``, the prior estimate at ``t = 0`` included (default);
         else over the ``steps`` post-update estimates only.
     :returns: one dict per run: per-state ``mse``/``mae`` of the estimate (time averages),
-        ``final_error`` of the true state, ``terminated``, and for run 0 (``record``) the
-        trajectories ``t (T,)``, ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``. Every run also
+        ``final_error`` of the true state, ``terminated``; with ``record``, ``err (T, n)``, the
+        estimation error (true - estimate) at ``t = 0, dt, ...`` (prior included), and for run 0 the
+        trajectories ``t (T,)`` in s, ``x (T, n)``, ``xhat (T, n)``, ``y (T,)``. Every run also
         carries ``update_time`` (s per step and run) and ``diagnostics`` (the estimator's
         counters summed over the runs), which are the same for all runs.
     """
@@ -171,9 +185,11 @@ def run_filter(
         r: dict[str, Any] = {"mse": m.est_mse, "mae": m.est_mae, "final_error": m.final_error,
                              "terminated": m.terminated, "update_time": update_time(est) / per_step,
                              "diagnostics": totals}
-        if record and i == 0:
+        if record:
             tr = m.trajectory
-            r["t"], r["x"], r["xhat"], r["y"] = tr["t"], tr["x"], tr["obs"], tr["measurement"][:, 0]
+            r["err"] = tr["x"] - tr["obs"]
+            if i == 0:
+                r["t"], r["x"], r["xhat"], r["y"] = tr["t"], tr["x"], tr["obs"], tr["measurement"][:, 0]
         out.append(r)
     return out
 
@@ -275,73 +291,268 @@ def write_report(results: dict[str, Any], path: Path) -> str:
     return text
 
 
-def make_figures(results: dict[str, Any], traces: dict[str, dict[str, Any]], refs: dict[str, np.ndarray],
-                 out: Path) -> list[Path]:
-    """The paper's Figures 1-6 (per system: state 1, state 2, measurement vs estimate)."""
+#: line style per filter (colour and dash pattern, so that overlapping lines stay apart, also in grey print)
+STYLE = {"sdre-kf": ("C0", "-"), "ekf": ("C1", "--"), "pf": ("C2", "-."), "ukf": ("C3", ":")}
+SYSTEM_TITLE = {"pendulum": "Pendulum", "vanderpol": "Van der Pol"}
+#: per system and state: (symbol, unit, squared unit); the Van der Pol states are dimensionless, x2 = dx1/dt
+UNITS = {
+    "pendulum": ((r"\theta", "rad", "rad$^2$"), (r"\dot\theta", "rad/s", "(rad/s)$^2$")),
+    "vanderpol": (("x_1", "dimensionless", "dimensionless"), ("x_2", "1/s", "1/s$^2$")),
+}
+FIGURE_FORMATS = ("png", "pdf", "svg")
+#: the names this script writes into --out (an existing --out may hold only these)
+_OUTPUT_NAME = re.compile(r"(results\.json|results\.csv|report\.md|"
+                          r"(fig\d+_|error_band_|mse_box_)[A-Za-z0-9_.-]*\.(png|pdf|svg))")
+
+
+def _axis(system: str, j: int, what: str = "") -> str:
+    sym, unit, _ = UNITS[system][j]
+    return f"{what}${sym}$ [{unit}]"
+
+
+def _panels(k: int, figsize_per: tuple[float, float]) -> tuple[Any, list[Any]]:
+    """A grid of ``k`` panels, two per row, sharing both axes; the unused panel (odd ``k``) removed."""
+    import matplotlib.pyplot as plt
+
+    cols = min(2, k)
+    rows = -(-k // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(figsize_per[0] * cols, figsize_per[1] * rows + 0.6),
+                             sharex=True, sharey=True, squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[k:]:
+        ax.remove()
+    return fig, flat[:k]
+
+
+def _save(fig: Any, path: Path, fmt: str) -> Path:
+    """Save ``fig`` as ``fmt`` without a creation date (the same run gives the same file)."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    metadata = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}.get(fmt, {})
+    with matplotlib.rc_context({"svg.hashsalt": "sdre-gym"}):  # SVG element ids from a fixed salt, not at random
+        fig.savefig(path, format=fmt, dpi=120, metadata=metadata)
+    plt.close(fig)
+    return path
+
+
+def error_statistics(errors: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per time step, over runs: the mean estimation error and its standard error, the mean squared error
+    and its standard error, and the number of runs still going (a terminated run stops contributing).
+
+    :param errors: one array ``(T_i, n)`` per run, row ``k`` the error at ``t = k dt``.
+    :returns: ``mean (T, n)``, ``se (T, n)``, ``mse (T, n)``, ``mse_se (T, n)``, ``count (T,)`` with ``T`` the
+        longest run; the standard errors are NaN where fewer than two runs remain.
+    """
+    T, n = max(e.shape[0] for e in errors), errors[0].shape[1]
+    E = np.full((len(errors), T, n), np.nan)
+    for i, e in enumerate(errors):
+        E[i, : e.shape[0]] = e
+    count = np.sum(np.isfinite(E[:, :, 0]), axis=0)
+    out = []
+    for values in (E, E**2):
+        mean = np.nansum(values, axis=0) / count[:, None]
+        dev = np.where(np.isfinite(values), values - mean, 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            se = np.sqrt(np.sum(dev**2, axis=0) / (count[:, None] - 1) / count[:, None])
+        se[count < 2] = np.nan
+        out += [mean, se]
+    return out[0], out[1], out[2], out[3], count
+
+
+def make_figures(results: dict[str, Any], traces: dict[str, dict[str, Any]], errors: dict[str, dict[str, Any]],
+                 refs: dict[str, np.ndarray], out: Path, fmt: str = "png") -> list[Path]:
+    """The paper's Figures 1-6 and two views over all runs, per system, as ``fmt`` files in ``out``.
+
+    - ``fig{1,2,4,5}_<system>_<state>``: true and estimated state, one closed-loop run per panel (run 0 of
+      each filter, env seed ``seed``: SDRE acts on that filter's estimate, so each panel has its own truth;
+      the runs share the noise realisation). Van der Pol panels add the noise-free full-state SDRE run.
+    - ``fig{3,6}_<system>_measurement``: the noisy measurement, the truth and the estimate of state 1, same runs.
+    - ``error_band_<system>``: mean ± SE over the runs of the estimation error (true − estimate), and of its
+      square, per filter and state, against time.
+    - ``mse_box_<system>``: box plot of the per-run MSE per filter and state, with the mean and the paper's value.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    s = results["settings"]
+    seed, runs = s["seed"], s["runs"]
+    seeds = f"env seeds {seed}..{seed + runs - 1}" if runs > 1 else f"env seed {seed}"
     files = []
     fig_no = 1
     for system in results["systems"]:
-        tex = STATE_TEX[system]
-        tr = traces[system]
+        tr, title = traces[system], SYSTEM_TITLE[system]
         filters = list(tr)
-        t = tr[filters[0]]["t"]
         for j in range(2):
-            fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-            for f in filters:
-                axes[0].plot(t, tr[f]["xhat"][:, j], lw=1.0, label=f"{f} estimate")
-                axes[1].plot(t, tr[f]["x"][:, j] - tr[f]["xhat"][:, j], lw=0.8, label=f)
-            axes[0].plot(t, tr[filters[0]]["x"][:, j], "k", lw=1.6, label="true (sdre-kf run)")
-            if system == "vanderpol":
-                axes[0].plot(t, refs[system][:, j], "k--", lw=1.2, label="noise-free full-state SDRE")
-            axes[0].set(xlabel="t [s]", ylabel=tex[j], title=f"True and estimated {tex[j]}")
-            axes[1].set(xlabel="t [s]", ylabel=f"error of {tex[j]}", title="Estimation error (true − estimate)")
-            axes[0].legend(fontsize=7)
-            axes[1].legend(fontsize=7)
+            sym = UNITS[system][j][0]
+            fig, axes = _panels(len(filters), (5.2, 2.9))
+            for ax, f in zip(axes, filters, strict=True):
+                colour, dash = STYLE[f]
+                ax.plot(tr[f]["t"], tr[f]["x"][:, j], color="k", lw=1.6, label="true")
+                ax.plot(tr[f]["t"], tr[f]["xhat"][:, j], color=colour, ls=dash, lw=1.3, label=f"{f} estimate")
+                if system == "vanderpol":
+                    ax.plot(tr[f]["t"][: len(refs[system])], refs[system][: len(tr[f]["t"]), j], color="0.55",
+                            ls=(0, (1, 1.5)), lw=1.0, label="noise-free full-state SDRE")
+                ax.set_title(f"{f}: its own closed-loop run, env seed {seed}", fontsize=9)
+                ax.legend(fontsize=7, loc="best")
+                ax.grid(alpha=0.3)
+            for ax in axes:
+                ax.set_xlabel("t [s]")
+                ax.set_ylabel(_axis(system, j))
+                ax.tick_params(labelbottom=True, labelleft=True)
+            fig.suptitle(f"{title}: true and estimated ${sym}$, one closed-loop run per panel "
+                         f"(SDRE on the panel's estimate; env seed {seed})", fontsize=10)
             fig.tight_layout()
-            p = out / f"fig{fig_no}_{system}_{STATE_LABELS[system][j]}.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            files.append(p)
+            files.append(_save(fig, out / f"fig{fig_no}_{system}_{STATE_LABELS[system][j]}.{fmt}", fmt))
             fig_no += 1
-        fig, ax = plt.subplots(figsize=(7, 3.6))
-        f0 = filters[0]
-        ax.plot(t, tr[f0]["y"], ".", ms=2, color="0.6", label=f"noisy measurement y ({f0} run)")
-        ax.plot(t, tr[f0]["x"][:, 0], "k", lw=1.4, label=f"true {tex[0]}")
-        for f in filters:
-            ax.plot(t, tr[f]["xhat"][:, 0], lw=1.0, label=f"{f} estimate")
-        if system == "vanderpol":
-            ax.plot(t, refs[system][:, 0], "k--", lw=1.0, label="noise-free full-state SDRE")
-        ax.set(xlabel="t [s]", ylabel=tex[0], title=f"{tex[0]}: measurement, truth and estimates")
-        ax.legend(fontsize=7)
+        sym = UNITS[system][0][0]
+        fig, axes = _panels(len(filters), (5.2, 2.9))
+        for ax, f in zip(axes, filters, strict=True):
+            colour, dash = STYLE[f]
+            ax.plot(tr[f]["t"], tr[f]["y"], ".", ms=2.2, color="0.6", label=f"measurement $y = {sym} + v$")
+            ax.plot(tr[f]["t"], tr[f]["x"][:, 0], color="k", lw=1.6, label=f"true ${sym}$")
+            ax.plot(tr[f]["t"], tr[f]["xhat"][:, 0], color=colour, ls=dash, lw=1.3, label=f"{f} estimate")
+            ax.set_title(f"{f}: its own closed-loop run, env seed {seed}", fontsize=9)
+            ax.legend(fontsize=7, loc="best")
+            ax.grid(alpha=0.3)
+        for ax in axes:
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel(_axis(system, 0))
+            ax.tick_params(labelbottom=True, labelleft=True)
+        fig.suptitle(f"{title}: measurement, truth and estimate of ${sym}$, one closed-loop run per panel "
+                     f"(env seed {seed})", fontsize=10)
         fig.tight_layout()
-        p = out / f"fig{fig_no}_{system}_measurement.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        files.append(p)
+        files.append(_save(fig, out / f"fig{fig_no}_{system}_measurement.{fmt}", fmt))
         fig_no += 1
+
+        # over all runs: mean +- SE of the error and of its square, per filter
+        fig, axes = plt.subplots(2, 2, figsize=(11, 6.6), sharex=True, squeeze=False)
+        dt = s["dt"]
+        for f in errors[system]:
+            colour, dash = STYLE[f]
+            mean, se, mse, mse_se, _ = error_statistics(errors[system][f])
+            t = np.arange(mean.shape[0]) * dt
+            for j in range(2):
+                for row, (m, e) in enumerate(((mean[:, j], se[:, j]), (mse[:, j], mse_se[:, j]))):
+                    ax = axes[row, j]
+                    ax.plot(t, m, color=colour, ls=dash, lw=1.2, label=f)
+                    if np.isfinite(e).any():
+                        lo = m - e if row == 0 else np.maximum(m - e, m * 1e-3)
+                        ax.fill_between(t, lo, m + e, color=colour, alpha=0.18, lw=0)
+        for j in range(2):
+            sym, _, unit2 = UNITS[system][j]
+            axes[0, j].axhline(0.0, color="k", lw=0.6)
+            axes[0, j].set_ylabel(f"mean error of ${sym}$ [{UNITS[system][j][1]}]")
+            axes[0, j].set_title(f"${sym}$: mean of true $-$ estimate, ± 1 SE", fontsize=9)
+            axes[1, j].set_yscale("log")
+            axes[1, j].set_ylabel(f"mean squared error of ${sym}$ [{unit2}]")
+            axes[1, j].set_title(f"${sym}$: mean squared error, ± 1 SE", fontsize=9)
+            axes[1, j].set_xlabel("t [s]")
+            for ax in axes[:, j]:
+                ax.grid(alpha=0.3)
+                ax.legend(fontsize=7, ncol=2, loc="best")
+        fig.suptitle(f"{title}: estimation error over {runs} closed-loop runs per filter ({seeds}; t = 0 is the "
+                     "prior estimate)", fontsize=10)
+        fig.tight_layout()
+        files.append(_save(fig, out / f"error_band_{system}.{fmt}", fmt))
+
+        # per-run MSE per filter and state
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.9), squeeze=False)
+        r = results[system]
+        names = list(r["runs"])
+        for j in range(2):
+            ax = axes[0, j]
+            sym, _, unit2 = UNITS[system][j]
+            data = [np.array(r["runs"][f]["mse"])[:, j] for f in names]
+            box = ax.boxplot(data, tick_labels=names, widths=0.5, showfliers=False, patch_artist=True,
+                             medianprops={"color": "k"})
+            for patch, f in zip(box["boxes"], names, strict=True):
+                patch.set(facecolor=STYLE[f][0], alpha=0.25)
+            labelled_paper = False
+            for k, (f, d) in enumerate(zip(names, data, strict=True)):
+                # every run as a point, spread sideways in run order (the spread carries no meaning)
+                offsets = np.linspace(-0.16, 0.16, len(d)) if len(d) > 1 else np.zeros(1)
+                ax.plot(k + 1 + offsets, d, "o", ms=2.5, color=STYLE[f][0], alpha=0.8,
+                        label="one run" if k == 0 else None)
+                ax.plot(k + 1, r["mse"][f][j], "D", ms=6, mfc="w", mec="k", label="mean" if k == 0 else None)
+                paper = PAPER[system]["mse"].get(f)
+                if paper:
+                    ax.plot(k + 1, paper[j], "x", ms=9, mew=2, color="crimson",
+                            label=None if labelled_paper else "paper (Tables I-IV)")
+                    labelled_paper = True
+            ax.set_yscale("log")
+            ax.set_ylabel(f"per-run MSE of ${sym}$ [{unit2}]")
+            ax.set_xlabel("filter")
+            ax.set_title(f"${sym}$", fontsize=9)
+            ax.grid(alpha=0.3, axis="y")
+            ax.legend(fontsize=7, loc="best")
+        fig.suptitle(f"{title}: per-run MSE of the estimate, {runs} closed-loop runs per filter ({seeds})",
+                     fontsize=10)
+        fig.tight_layout()
+        files.append(_save(fig, out / f"mse_box_{system}.{fmt}", fmt))
     return files
 
 
+def system_dt(system: str) -> float:
+    """Sample time ``dt`` in s of a system's default env (its model's default), without building the env."""
+    from sdre_gym.models import PendulumModel, VanDerPolModel
+
+    return float({"pendulum": PendulumModel, "vanderpol": VanDerPolModel}[system]().dt)
+
+
+def out_problem(out: Path) -> str | None:
+    """Why ``out`` cannot take this script's outputs, or ``None``.
+
+    ``out`` must be a folder of this script's outputs, an empty folder or a new path; the nearest existing
+    folder above it must accept a new folder (the run is written into a temporary folder beside ``out``).
+    Creating and removing a probe folder there tests that, for any user and file system.
+    """
+    path = Path(os.path.abspath(out.expanduser()))
+    if path.is_symlink() or path.exists():
+        if not path.is_dir() or path.is_symlink():
+            return f"--out {out}: exists and is not a folder"
+        try:
+            foreign = sorted(p.name for p in path.iterdir() if not (p.is_file() and _OUTPUT_NAME.fullmatch(p.name)))
+        except OSError as exc:
+            return f"--out {out}: cannot be read ({exc.strerror})"
+        if foreign:
+            return (f"--out {out}: holds files that this script did not write ({', '.join(foreign[:3])}"
+                    f"{', ...' if len(foreign) > 3 else ''}); a run replaces the whole folder, so choose a new or "
+                    "empty folder or one of an earlier run")
+    above = path.parent
+    while not (above.exists() or above.is_symlink()):
+        above = above.parent
+    if not above.is_dir():
+        return f"--out {out}: lies under {above}, which is not a folder"
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".sdre-gym-probe-", dir=above))
+    except OSError as exc:
+        return f"--out {out}: cannot create a folder in {above} ({exc.strerror})"
+    return None
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line; every invalid value is refused here (argparse error, exit 2), before any work."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--runs", type=int, default=30, help="closed-loop runs per filter (paper: 30)")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds per run (paper: unstated; 10)")
-    p.add_argument("--particles", type=int, default=500, help="PF particles (paper: 500)")
+    p.add_argument("--duration", type=float, default=10.0,
+                   help="seconds per run, at least one sample interval dt = 0.01 s (paper: unstated; 10)")
+    p.add_argument("--particles", type=int, default=500, help="PF particles, >= 2 (paper: 500)")
     p.add_argument("--pf-regularization", type=float, default=0.0,
                    help="PF jitter bandwidth factor after resampling (default 0: the paper's plain bootstrap "
                         "filter; the library's default PF uses 1)")
-    p.add_argument("--seed", type=int, default=0, help="env seed of run 0 (run i uses seed + i)")
+    p.add_argument("--seed", type=int, default=0, help="env seed of run 0, >= 0 (run i uses seed + i)")
     p.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
     p.add_argument("--filters", nargs="+", default=list(FILTERS), choices=list(FILTERS))
-    p.add_argument("--out", type=Path, default=Path("results/paper"), help="output folder")
+    p.add_argument("--out", type=Path, default=Path("results/paper"),
+                   help="output folder: new, empty, or one of an earlier run, which a complete run replaces "
+                        "(the run is written beside it first and moved into place when complete)")
+    p.add_argument("--format", choices=FIGURE_FORMATS, default="png", help="figure file format (default png)")
     p.add_argument("--exclude-initial", action="store_true",
                    help="average errors over t = dt..T only (default: t = 0..T, the prior estimate included)")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no report on stdout")
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes to share the system x filter runs (default min(2, cores)); each compiles "
@@ -351,23 +562,54 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "sequential: one single env per run (the same numbers; the UKF to ~1e-12)")
     args = p.parse_args(argv)
     if args.runs < 1:
-        p.error("--runs must be >= 1")
+        p.error(f"--runs must be an integer >= 1, got {args.runs}")
     if args.jobs < 1:
-        p.error("--jobs must be >= 1")
-    if not args.duration > 0:
-        p.error("--duration must be > 0")
-    if args.particles < 1:
-        p.error("--particles must be >= 1")
+        p.error(f"--jobs must be an integer >= 1, got {args.jobs}")
+    dt = max(system_dt(s) for s in args.systems)
+    if not (math.isfinite(args.duration) and args.duration >= dt):
+        p.error(f"--duration must be finite and at least one sample interval ({dt:g} s), got {args.duration!r}")
+    if args.particles < 2:
+        p.error(f"--particles must be an integer >= 2, got {args.particles}")
+    if args.seed < 0:
+        p.error(f"--seed must be an integer >= 0, got {args.seed}")
     if not (math.isfinite(args.pf_regularization) and args.pf_regularization >= 0.0):
-        p.error("--pf-regularization must be in [0, inf)")
+        p.error(f"--pf-regularization must be in [0, inf), got {args.pf_regularization!r}")
+    if not args.no_figures and importlib.util.find_spec("matplotlib") is None:
+        p.error('figures need matplotlib (pip install "sdre-gym[plots]"); or pass --no-figures')
+    problem = out_problem(args.out)
+    if problem:
+        p.error(problem)
     return args
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the reproduction; returns the ``results.json`` content."""
+def _publish(tmp: Path, out: Path) -> None:
+    """Put the complete run in ``tmp`` in the place of ``out``: an earlier run's folder is renamed aside,
+    ``tmp`` renamed to ``out`` (both renames within one folder), and the earlier run deleted."""
+    aside = None
+    if out.exists():
+        aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, aside / out.name)
+    os.replace(tmp, out)
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def _write_outputs(folder: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    """``results.json`` (atomically), ``results.csv`` and ``report.md`` in ``folder``; returns the report."""
+    (folder / "results.json").write_text(json.dumps(json_safe(results), indent=1, allow_nan=False))
+    with open(folder / "results.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return write_report(results, folder / "report.md")
+
+
+def reproduce(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the reproduction with the command line ``argv``; returns the ``results.json`` content
+    (with ``"figures"``, the paths of the figures written, unless ``--no-figures``)."""
     args = parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    dt = gym.make(SYSTEMS[args.systems[0]]).unwrapped.model.dt
+    out = Path(os.path.abspath(args.out.expanduser()))
+    dt = system_dt(args.systems[0])
     steps = int(round(args.duration / dt))
     results: dict[str, Any] = {
         "systems": list(args.systems),
@@ -386,10 +628,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "truth_noise": "Sigma_w = 0.01 I on the derivative per step (x += dt w), Sigma_v = 0.01",
             "prior": {s: {"mean": gym.make(SYSTEMS[s]).unwrapped.prior_mean.tolist(),
                           "cov": gym.make(SYSTEMS[s]).unwrapped.prior_cov.tolist()} for s in args.systems},
+            "figures": "none" if args.no_figures else (
+                f"{args.format}; single-run figures: run 0 of each filter (env seed {args.seed}), one closed-loop "
+                "run per panel, each with its own truth"),
         },
     }
     progress = _Progress(len(args.systems) * len(args.filters) * args.runs, enabled=not args.quiet)
     traces: dict[str, dict[str, Any]] = {}
+    errors: dict[str, dict[str, Any]] = {}
     refs: dict[str, np.ndarray] = {}
     t_start = time.perf_counter()
     rows = []
@@ -416,10 +662,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 progress.update(f"{pair[0]} {pair[1]}")
     for system in args.systems:
         per_filter: dict[str, dict[str, Any]] = {}
-        traces[system] = {}
+        traces[system], errors[system] = {}, {}
         for filt in args.filters:
             runs = all_runs[(system, filt)]
             traces[system][filt] = {k: runs[0][k] for k in ("t", "x", "xhat", "y")}
+            errors[system][filt] = [r["err"] for r in runs]
             diag = runs[0]["diagnostics"]
             per_filter[filt] = {
                 "mse": np.array([r["mse"] for r in runs]), "mae": np.array([r["mae"] for r in runs]),
@@ -457,20 +704,35 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         results[system] = sys_res
     progress.close()
     results["settings"]["wall_time_s"] = time.perf_counter() - t_start
-    (args.out / "results.json").write_text(json.dumps(json_safe(results), indent=1, allow_nan=False))
-    with open(args.out / "results.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    report = write_report(results, args.out / "report.md")
+    # everything goes into a temporary folder beside --out and takes its place only when complete
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # a folder as mkdir makes it (mkdtemp's is private)
+        report = _write_outputs(tmp, results, rows)
+        figures = [] if args.no_figures else make_figures(results, traces, errors, refs, tmp, args.format)
+        _publish(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
     if not args.no_figures:
-        results["figures"] = [str(p) for p in make_figures(results, traces, refs, args.out)]
+        results["figures"] = [str(out / p.name) for p in figures]
     if not args.quiet:
         print(report)
-        print(f"wrote {args.out}/results.json, results.csv, report.md"
-              + ("" if args.no_figures else " and 6 figures") + f" in {results['settings']['wall_time_s']:.1f} s")
+        print(f"wrote {out}/results.json, results.csv, report.md"
+              + ("" if args.no_figures else f" and {len(figures)} {args.format} figures")
+              + f" in {results['settings']['wall_time_s']:.1f} s")
     return results
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The command line (``python scripts/reproduce_paper.py``, ``sdre-gym reproduce``); returns the exit status
+    (0; refused options exit with status 2)."""
+    reproduce(argv)
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
