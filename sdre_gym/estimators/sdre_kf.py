@@ -231,11 +231,21 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
         W, Rc, Rg = consts[0, :n, :n], consts[1, :p, :p], consts[gslot, :p, :p]
         G, Gi = consts[3, :p, :p], consts[4, :p, :p]
         A, B, C = np.zeros((n, n)), np.zeros((n, m)), np.zeros((p, n))
-        SCt, hx, e = np.empty((n, p)), np.empty(p), np.empty(p)
+        # each copy is worked on in local arrays of the declared sizes, and the parameter row is
+        # picked once: compiled, the loops then have constant bounds (views of the batch are slower)
+        x, Si, Li, SCt = np.empty(n), np.empty((n, n)), np.empty((n, p)), np.empty((n, p))
+        hx, e = np.empty(p), np.empty(p)
+        per_copy = P.shape[0] > 1
+        prm = P[0]
         for i in range(N):
             if not active[i]:
                 continue
-            x, Si, Li, prm = X[i], S[i], L[i], P[min(i, P.shape[0] - 1)]
+            if per_copy:
+                prm = P[i]
+            for a in range(n):
+                x[a] = X[i, a]
+                for b in range(n):
+                    Si[a, b] = S[i, a, b]
             sdc(x, prm, A, B, C)
             if not are(A, C, W, Rc, Si):  # eq. (15), line 3
                 held[i] += 1
@@ -244,19 +254,36 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
                 hrow(x, prm, hx)
                 res_y(Y[i], hx, prm, e)  # the innovation y - h(x^-)
                 correct(x, Si, C, Li, G, Gi, e, h)
+            for a in range(n):
+                X[i, a] = x[a]
+                for b in range(n):
+                    S[i, a, b] = Si[a, b]
+                for j in range(p):
+                    L[i, a, j] = Li[a, j]
 
     gain_inline = jit_if(gain, compiled, inline=True)
 
     def update(X, S, L, U, Y, miss, active, P, consts, h, k, ms, counts):  # pragma: no cover
-        N, n = X.shape[0], n_c or X.shape[1]
-        work = np.empty((5, n))
+        N, n, m = X.shape[0], n_c or X.shape[1], m_c or U.shape[1]
+        x, u, work = np.empty(n), np.empty(m), np.empty((5, n))
         held = np.zeros(N, dtype=np.int64)
         hm = h / ms
+        per_copy = P.shape[0] > 1
+        prm = P[0]
         for _ in range(k):
             for i in range(N):  # predict every copy: the model part of eq. (15), line 1
-                if active[i]:
-                    flow(X[i], U[i], P[min(i, P.shape[0] - 1)], hm, ms, X[i], work)
-            gain_inline(X, S, L, Y, miss, active, P, consts, h, held, m_c or U.shape[1])
+                if not active[i]:
+                    continue
+                if per_copy:
+                    prm = P[i]
+                for a in range(n):
+                    x[a] = X[i, a]
+                for j in range(m):
+                    u[j] = U[i, j]
+                flow(x, u, prm, hm, ms, x, work)
+                for a in range(n):
+                    X[i, a] = x[a]
+            gain_inline(X, S, L, Y, miss, active, P, consts, h, held, m)
         for i in range(N):
             if active[i]:
                 counts[i, _SUBSTEPS] += k
