@@ -1,40 +1,53 @@
-"""Compare the SDRE agent with learned baselines (SAC, TD3, PPO) on the same observations and the same noise.
+"""Compare SDRE and LQR with learned policies (SAC, TD3, PPO, RecurrentPPO) on both systems, with RL statistics.
 
-For every agent x observation variant (x training seed, for learned agents) the
-script trains the agent with a budget of ``--budget`` env steps, or loads it from
-the cache ``<out>/models/<env>/<algo>-<variant>-seed<s>-budget<b>.zip``, then
-evaluates it on the same ``--episodes`` episodes, seeded ``--eval-seed + i``.
-sdre-gym draws its noise independently of the actions, so every agent meets the
-same noise realisations, and cost differences are reported paired, episode by
-episode, against a reference (default: SDRE on the SDRE-KF estimate, the paper's
-nonlinear LQG).
+Protocol, per system (``--env-ids``, default ``SDREPendulum-v0`` and ``SDREVanDerPol-v0``):
 
-Observation variants (:mod:`agents.variants`): ``raw`` (the noisy measurement),
-``stack-k`` (the last k measurements), ``sdre-kf``/``ekf``/``pf``/``ukf``
-(a state estimate), ``oracle`` (the true state: an upper bound). SDRE and LQR
-run on the estimate and oracle variants only.
+- **Settings** of :mod:`agents.baselines.tasks` for every agent: the matched action bound (SDRE and
+  LQR clip to it too), one action every ``action_repeat`` env steps (SDRE and LQR act at that rate
+  too), the discount from the 2.5 s horizon; learned agents train on rewards x ``reward_scale`` from
+  randomised starts and are evaluated, like SDRE and LQR, from the env's default start on unscaled
+  rewards (``J = -return``). Hyperparameters: the shipped zoo YAML of
+  ``agents/baselines/hyperparams/`` (written by ``scripts/tune_baselines.py``); RecurrentPPO uses
+  PPO's with ``MlpLstmPolicy``.
+- **Variants** raw, stack-4, sdre-kf, ekf, pf, ukf, oracle (:mod:`agents.variants`); SDRE and LQR
+  run on the state variants, RecurrentPPO (the memory baseline) on raw and stack-4.
+- **Seeds**: every learned agent x variant is trained with each of ``--seeds`` (default 0-4) and
+  evaluated on the same ``--episodes`` episodes, seeded ``--eval-seed + i`` (default from 1000; the
+  tuning used seeds from 500, the learning curves seeds from 2000). sdre-gym draws its noise
+  independently of the actions, so every agent meets the same noise realisations.
+- **Statistics** per agent x variant: the interquartile mean (IQM) over seeds of the per-seed mean
+  cost J, with a 95% percentile bootstrap CI over seeds (stratified: seeds resampled within the
+  agent x variant; ``scipy.stats.bootstrap`` with a seeded generator); the success rate (not
+  terminated and ``||x_T - x*|| <= --success-tol``); the paired per-episode cost difference against
+  SDRE on the same estimate (``--reference same``; SDRE on ``sdre-kf`` for the measurement variants
+  raw and stack-k), averaged over seeds per episode, with its standard error over the episodes.
+- **Learning curves**: J against env steps (mean and 95% CI over seeds) with SDRE and LQR as lines,
+  one PNG per system.
 
-Outputs in ``--out`` (default ``results/compare``): ``results.md``, ``results.csv``,
-``results.json`` and ``compare.png`` (episode returns per agent x variant, and
-trajectories of a few of them).
+Outputs under ``--out/<env-id>/`` (default ``docs/results/compare``): ``results.json`` (``"rows"`` and
+``"settings"``), ``results.md``, ``curves.png``, and ``models/<algo>-<variant>.zip`` + ``.json``: the
+best-seed SAC/TD3/PPO model on oracle and sdre-kf with the keywords of
+``agents.variants.make_variant_env`` that build its evaluation env; the verification step reloads
+each with ``agents.baselines.load_agent`` and re-evaluates it (the reported seeds must give the
+reported J again; fresh seeds give the figure in ``verification``).
 
-Jobs run in parallel through joblib's local processes (``--n-jobs``, default 2),
-or on a Ray cluster with ``--backend ray [--address ADDRESS]`` (core ``ray`` only:
-``ray[rllib]`` pins an older Gymnasium than sdre-gym needs).
+Trained models are cached (``--cache-dir``, default ``results/compare-cache``), keyed by the library
+version, a digest of the env/estimator sources and every setting; saves are atomic, and a damaged
+cached file is reported and retrained. An interrupted run resumes from the cache.
 
 Usage::
 
-    python scripts/compare_agents.py                  # the defaults (34 min measured on 2 busy cores)
-    python scripts/compare_agents.py --quick          # a smoke run (98-149 s measured on 2 cores)
-    python scripts/compare_agents.py --budget 50000 --seeds 0 1 2 --backend ray --address auto
+    python scripts/compare_agents.py                 # the full protocol
+    python scripts/compare_agents.py --quick         # a smoke run of every stage
+    python scripts/compare_agents.py --env-ids SDREPendulum-v0 --agents sdre lqr td3 --variants oracle sdre-kf
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
+import os
 import platform
 import shlex
 import sys
@@ -42,99 +55,180 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a checkout
+    sys.path.insert(0, str(ROOT))
 
-from agents.baselines.jobs import BACKENDS, Job, run_jobs
-from agents.evaluation import EpisodeMetrics, json_safe, summarize
-from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant, variants_for
+import numpy as np  # noqa: E402
 
-__all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "main", "summarize_results"]
+from agents.baselines.jobs import BACKENDS, Job, run_jobs  # noqa: E402
+from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant, variants_for  # noqa: E402
 
-#: success: not terminated and ``||x_T - x*|| <= SUCCESS_TOL`` at the last step (state units,
-#: Euclidean over the state: rad and rad/s for the pendulum). The SDRE agent on any of the
-#: paper's estimators ends within 0.13 of the target in every one of 30 noise seeds; a policy
-#: that loses the target, oscillates or spins is far outside.
+__all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "iqm", "iqm_ci", "main",
+           "summarize_results"]
+
+#: success: not terminated and ``||x_T - x*|| <= SUCCESS_TOL`` at the last step (state units)
 SUCCESS_TOL = 0.2
+#: learned agents
+LEARNED = ("sac", "td3", "ppo", "recurrent-ppo")
+AGENTS = ("sdre", "lqr", *LEARNED)
+#: memory baseline: RecurrentPPO runs on the measurement variants only
+MEMORY_VARIANT_KINDS = ("raw", "stack")
+#: models committed per system: these algorithms on these variants (best seed)
+SHIPPED_ALGOS, SHIPPED_VARIANTS = ("sac", "td3", "ppo"), ("oracle", "sdre-kf")
 
-#: the default run: all agents on all variants (2010 s measured with --n-jobs 2 on 2 shared cores)
+#: the full protocol
 DEFAULTS: dict[str, Any] = {
-    "agents": ["sdre", "lqr", "sac", "td3", "ppo"],
-    "variants": ["raw", "stack-4", "sdre-kf", "ekf", "pf", "oracle"],
-    "budget": 20_000,  # rl-baselines3-zoo's n_timesteps for SAC and TD3 on Pendulum-v1
-    "seeds": [0],
-    "episodes": 30,  # the paper's runs per table
+    "env_ids": ["SDREPendulum-v0", "SDREVanDerPol-v0"],
+    "agents": list(AGENTS),
+    "variants": ["raw", "stack-4", "sdre-kf", "ekf", "pf", "ukf", "oracle"],
+    "budget": 15_000,  # agent steps (75 000 env steps at action repeat 5)
+    "seeds": [0, 1, 2, 3, 4],
+    "episodes": 30,
+    "curve_points": 5,
+    "curve_episodes": 5,
 }
-
-#: --quick: a smoke run of every stage (98-149 s measured with --n-jobs 2 on 2 cores)
+#: --quick: every stage once, small
 QUICK: dict[str, Any] = {
-    "agents": ["sdre", "lqr", "sac", "td3", "ppo"],
-    "variants": ["stack-4", "sdre-kf", "oracle"],
-    "budget": 2_000,
-    "seeds": [0],
-    "episodes": 5,
+    "env_ids": ["SDREPendulum-v0"],
+    "agents": ["sdre", "lqr", "td3", "ppo"],
+    "variants": ["sdre-kf", "oracle"],
+    "budget": 600,
+    "seeds": [0, 1],
+    "episodes": 3,
+    "curve_points": 2,
+    "curve_episodes": 2,
 }
-
-# heavier training first, so the pool packs well
 _ORDER = {"sac": 0, "td3": 1, "recurrent-ppo": 2, "ppo": 3, "sdre": 4, "lqr": 5}
 
 
+# ----------------------------------------------------------------------------- command line
+def _positive_int(name: str, low: int = 1) -> Any:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer >= {low}, got {text!r}") from exc
+        if v < low:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer >= {low}, got {v}")
+        return v
+
+    return parse
+
+
+def _tolerance(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--success-tol must be a finite number > 0, got {text!r}") from exc
+    if not (0 < v < math.inf):
+        raise argparse.ArgumentTypeError(f"--success-tol must be a finite number > 0, got {text!r}")
+    return v
+
+
+def _hyperparams(text: str) -> dict[str, dict[str, Any]]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"--hyperparams must be a JSON object, got {text!r}: {exc}") from exc
+    if not isinstance(value, dict) or not all(k in LEARNED and isinstance(v, dict) for k, v in value.items()):
+        raise argparse.ArgumentTypeError(
+            f"--hyperparams must map algorithms {list(LEARNED)} to objects of overrides, got {text!r}")
+    return value
+
+
+def _variant(text: str) -> str:
+    try:
+        parse_variant(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+    return text
+
+
+def _env_id(text: str) -> str:
+    import gymnasium as gym
+
+    import sdre_gym  # noqa: F401
+    from agents.baselines.tasks import TASKS
+    from sdre_gym.models.base import SDCModel
+
+    try:
+        env = gym.make(text)
+    except gym.error.Error as exc:
+        raise argparse.ArgumentTypeError(f"unknown env id {text!r}: {exc}") from exc
+    model = getattr(env.unwrapped, "model", None)
+    env.close()
+    if not isinstance(model, SDCModel):
+        raise argparse.ArgumentTypeError(f"env id {text!r} has no SDC model (env.unwrapped.model); SDRE needs one")
+    if text not in TASKS:
+        raise argparse.ArgumentTypeError(f"env id {text!r} has no task settings; known: {sorted(TASKS)}")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line interface (``python scripts/compare_agents.py --help``)."""
-    p = argparse.ArgumentParser(
-        prog="compare_agents.py",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--env", default="SDREPendulum-v0", help="registered env id")
-    p.add_argument("--agents", nargs="+", default=None,
-                   help=f"agents: sdre, lqr, sac, td3, ppo, recurrent-ppo (default {DEFAULTS['agents']})")
-    p.add_argument("--variants", nargs="+", default=None,
+    """The command-line interface; every default is stated once, in its help line."""
+    d = DEFAULTS
+    p = argparse.ArgumentParser(prog="compare_agents.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--env-ids", nargs="+", type=_env_id, default=None,
+                   help=f"systems (default {' '.join(d['env_ids'])})")
+    p.add_argument("--agents", nargs="+", choices=AGENTS, default=None,
+                   help=f"agents (default {' '.join(d['agents'])})")
+    p.add_argument("--variants", nargs="+", type=_variant, default=None,
                    help=f"observation variants: raw, stack-k, {', '.join(ESTIMATOR_VARIANTS)}, oracle "
-                        f"(default {DEFAULTS['variants']})")
-    p.add_argument("--budget", type=int, default=None,
-                   help=f"training env steps per learned agent (default {DEFAULTS['budget']})")
-    p.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default [0])")
-    p.add_argument("--episodes", type=int, default=None,
-                   help=f"evaluation episodes per agent x variant x seed (default {DEFAULTS['episodes']})")
-    p.add_argument("--eval-seed", type=int, default=1000, help="evaluation episode i is reset with eval_seed + i")
+                        f"(default {' '.join(d['variants'])})")
+    p.add_argument("--budget", type=_positive_int("--budget"), default=None,
+                   help=f"training agent steps per learned agent x variant x seed (default {d['budget']})")
+    p.add_argument("--seeds", type=_positive_int("--seeds", 0), nargs="+", default=None,
+                   help=f"training seeds, >= 0 (default {' '.join(map(str, d['seeds']))})")
+    p.add_argument("--episodes", type=_positive_int("--episodes"), default=None,
+                   help=f"evaluation episodes per job (default {d['episodes']})")
+    p.add_argument("--eval-seed", type=_positive_int("--eval-seed", 0), default=1000,
+                   help="evaluation episode i is reset with eval_seed + i (default 1000)")
+    p.add_argument("--curve-points", type=_positive_int("--curve-points", 0), default=None,
+                   help=f"learning-curve evaluations per training run, 0: none (default {d['curve_points']})")
+    p.add_argument("--curve-episodes", type=_positive_int("--curve-episodes"), default=None,
+                   help=f"episodes per learning-curve point, seeded from 2000 (default {d['curve_episodes']})")
     p.add_argument("--quick", action="store_true",
-                   help=f"smoke run: {QUICK['agents']} on {QUICK['variants']}, budget {QUICK['budget']}, "
-                        f"{QUICK['episodes']} episodes (explicit flags still win)")
+                   help=f"smoke run: {' '.join(QUICK['agents'])} on {' '.join(QUICK['variants'])} of "
+                        f"{' '.join(QUICK['env_ids'])}, budget {QUICK['budget']}, seeds "
+                        f"{' '.join(map(str, QUICK['seeds']))}, {QUICK['episodes']} episodes "
+                        "(explicit flags still win)")
     p.add_argument("--estimator-tuning", choices=("paper", "matched"), default="paper",
-                   help="filter noise settings: the paper's (sdre_gym.estimators.paper_tuning: Q = 0.1 I, R = 0.1, "
-                        "500 particles) or the library defaults matched to the env's true noise")
-    p.add_argument("--hyperparams", type=json.loads, default=None,
-                   help='JSON overrides per algorithm, e.g. \'{"sac": {"learning_rate": 3e-4}}\'')
-    p.add_argument("--reference", default="sdre/sdre-kf", help="AGENT/VARIANT the paired cost differences refer to")
-    p.add_argument("--success-tol", type=float, default=SUCCESS_TOL,
-                   help="success band on the final state error ||x_T - x*|| (state units)")
-    p.add_argument("--n-jobs", type=int, default=2, help="parallel jobs (local processes, or CPUs of a local Ray)")
+                   help="filter noise settings: the paper's (sdre_gym.estimators.paper_tuning) or the library "
+                        "defaults matched to the env's noise (default paper)")
+    p.add_argument("--hyperparams", type=_hyperparams, default=None,
+                   help='JSON overrides per algorithm on top of the shipped YAML, e.g. \'{"sac": '
+                        '{"learning_rate": 3e-4}}\' (default none)')
+    p.add_argument("--reference", choices=("same", "sdre-kf", "ekf", "pf", "ukf", "oracle"), default="same",
+                   help="SDRE variant of the paired cost differences: 'same' (the row's own estimate; sdre-kf "
+                        "for raw and stack-k) or a fixed one (default same)")
+    p.add_argument("--success-tol", type=_tolerance, default=SUCCESS_TOL,
+                   help=f"success band on ||x_T - x*|| in state units (default {SUCCESS_TOL})")
+    p.add_argument("--n-jobs", type=_positive_int("--n-jobs"), default=2,
+                   help="parallel jobs, >= 1 (default 2)")
     p.add_argument("--backend", choices=BACKENDS, default="loky",
-                   help="loky: joblib local processes; ray: a Ray cluster; sequential: this process")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
-    p.add_argument("--out", type=Path, default=Path("results/compare"), help="output folder")
-    p.add_argument("--cache-dir", type=Path, default=None, help="trained-model cache (default <out>/models)")
-    p.add_argument("--no-cache", action="store_true", help="train afresh and do not save models")
-    p.add_argument("--no-plot", action="store_true", help="skip compare.png")
+                   help="loky: joblib processes; ray: a Ray cluster; sequential: this process (default loky)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--out", type=Path, default=Path("docs/results/compare"),
+                   help="output folder, one subfolder per env id (default docs/results/compare)")
+    p.add_argument("--cache-dir", type=Path, default=Path("results/compare-cache"),
+                   help="trained-model cache (default results/compare-cache)")
+    p.add_argument("--no-cache", action="store_true", help="train afresh and save nothing in the cache")
+    p.add_argument("--no-plot", action="store_true", help="skip the learning-curve PNGs")
+    p.add_argument("--no-verify", action="store_true", help="skip reloading the shipped models")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
 def _resolve(args: argparse.Namespace) -> argparse.Namespace:
     base = QUICK if args.quick else DEFAULTS
-    for key in ("agents", "variants", "budget", "seeds", "episodes"):
+    for key in ("env_ids", "agents", "variants", "budget", "seeds", "episodes", "curve_points", "curve_episodes"):
         if getattr(args, key) is None:
             setattr(args, key, base[key])
-    args.agents = [a.lower() for a in args.agents]
-    for v in args.variants:
-        parse_variant(v)
-    if args.budget < 1 or args.episodes < 1:
-        raise SystemExit("--budget and --episodes must be >= 1")
-    if args.cache_dir is None:
-        args.cache_dir = args.out / "models"
     return args
 
 
+# ----------------------------------------------------------------------------- jobs
 def _estimator_kwargs(env_id: str, variant: str, tuning: str) -> dict[str, Any]:
     kind, _ = parse_variant(variant)
     if tuning != "paper" or kind not in ESTIMATOR_VARIANTS:
@@ -145,295 +239,375 @@ def _estimator_kwargs(env_id: str, variant: str, tuning: str) -> dict[str, Any]:
     return {"estimator_kwargs": {k: np.asarray(v).tolist() if np.ndim(v) else v for k, v in kw.items()}}
 
 
-def build_jobs(args: argparse.Namespace) -> list[Job]:
-    """One :class:`~agents.baselines.jobs.Job` per agent x variant (x seed for learned agents).
+def agent_variants(agent: str, variants: list[str]) -> list[str]:
+    """The variants ``agent`` runs on: SDRE/LQR the state variants, RecurrentPPO the measurement ones."""
+    if agent == "recurrent-ppo":
+        return [v for v in variants if parse_variant(v)[0] in MEMORY_VARIANT_KINDS]
+    return variants_for(agent, variants)
 
-    :param args: parsed and resolved arguments (see :func:`build_parser`).
-    :returns: the jobs, heaviest first.
-    """
+
+def hyperparams_for(agent: str, env_id: str, overrides: dict[str, dict[str, Any]] | None) -> dict[str, Any]:
+    """The shipped settings of ``agent`` on ``env_id`` (RecurrentPPO: PPO's, ``MlpLstmPolicy``) plus overrides."""
+    from agents.baselines.hyperparams import task_hyperparams
+
+    if agent == "recurrent-ppo":
+        hp = task_hyperparams("ppo", env_id)
+        hp["policy"] = "MlpLstmPolicy"
+        hp.pop("use_sde", None)  # RecurrentPPO's LSTM policy: plain Gaussian exploration
+        hp.pop("sde_sample_freq", None)
+    else:
+        hp = task_hyperparams(agent, env_id)
+    hp.pop("n_timesteps", None)
+    hp.update((overrides or {}).get(agent, {}))
+    return hp
+
+
+def build_jobs(args: argparse.Namespace) -> list[Job]:
+    """One job per env x agent x variant (x seed for learned agents), heaviest first."""
+    from agents.baselines.tasks import task_settings
+
     jobs: list[Job] = []
-    for agent in args.agents:
-        for variant in variants_for(agent, args.variants):
-            common = dict(
-                agent=agent, variant=variant, env_id=args.env, n_episodes=args.episodes, eval_seed=args.eval_seed,
-                variant_kwargs=_estimator_kwargs(args.env, variant, args.estimator_tuning), n_trajectories=1,
-            )
-            if agent in ("sdre", "lqr"):
-                jobs.append(Job(**common))
-                continue
-            for seed in args.seeds:
-                jobs.append(Job(
-                    **common, seed=seed, budget=args.budget,
-                    hyperparams=(args.hyperparams or {}).get(agent),
-                    cache_dir=None if args.no_cache else str(args.cache_dir),
-                    progress_bar=args.n_jobs == 1 and args.backend != "ray" and not args.no_progress,
-                ))
+    for env_id in args.env_ids:
+        ts = task_settings(env_id)
+        train = ts.train_kwargs()
+        train_kwargs = {"reward_scale": train["reward_scale"], "initial_state_cov": train["initial_state_cov"]}
+        every = max(1, args.budget // args.curve_points) if args.curve_points else 0
+        for agent in args.agents:
+            for variant in agent_variants(agent, args.variants):
+                common = dict(agent=agent, variant=variant, env_id=env_id, n_episodes=args.episodes,
+                              eval_seed=args.eval_seed, n_trajectories=0, success_tol=args.success_tol,
+                              variant_kwargs={**_estimator_kwargs(env_id, variant, args.estimator_tuning),
+                                              **ts.eval_kwargs()})
+                if agent in ("sdre", "lqr"):
+                    jobs.append(Job(**common))
+                    continue
+                for seed in args.seeds:
+                    jobs.append(Job(**common, seed=seed, budget=args.budget,
+                                    hyperparams=hyperparams_for(agent, env_id, args.hyperparams),
+                                    train_kwargs=train_kwargs, curve_every=every,
+                                    curve_episodes=args.curve_episodes,
+                                    cache_dir=None if args.no_cache else str(args.cache_dir),
+                                    progress_bar=args.n_jobs == 1 and not args.no_progress))
     jobs.sort(key=lambda j: _ORDER.get(j.agent, 9))
     return jobs
 
 
-def _stats(values: np.ndarray) -> dict[str, float]:
+# ----------------------------------------------------------------------------- statistics
+def iqm(values: Any) -> float:
+    """Interquartile mean: the mean of the middle 50% (``scipy.stats.trim_mean(values, 0.25)``)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, dtype=np.float64), 0.25))
+
+
+def iqm_ci(values: Any, seed: int = 0, n_resamples: int = 2000) -> tuple[float, float]:
+    """95% percentile bootstrap CI of the IQM of ``values`` (one per training seed), resampling seeds.
+
+    ``scipy.stats.bootstrap`` with a seeded ``numpy.random.Generator``; one value gives ``(v, v)``, and
+    resamples that are all equal give that value.
+    """
+    from scipy.stats import bootstrap
+
     v = np.asarray(values, dtype=np.float64)
-    n = v.size
-    mean = float(v.mean())
-    se = float(v.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
-    return {"mean": mean, "se": se, "ci_lo": mean - 1.96 * se, "ci_hi": mean + 1.96 * se, "n": n}
+    if v.size < 2 or np.all(v == v[0]):
+        return float(v[0]), float(v[0])
+    res = bootstrap((v,), lambda x, axis=-1: _trim_mean(x, axis), n_resamples=n_resamples, confidence_level=0.95,
+                    method="percentile", rng=np.random.default_rng(seed), vectorized=True)
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-def summarize_results(
-    results: list[dict[str, Any]], *, reference: str = "sdre/sdre-kf", success_tol: float = SUCCESS_TOL
-) -> list[dict[str, Any]]:
-    """One row per agent x variant, pooled over training seeds.
+def _trim_mean(x: np.ndarray, axis: int) -> np.ndarray:
+    from scipy.stats import trim_mean
 
-    Intervals are 95% normal intervals ``mean +- 1.96 se`` over all pooled episodes
-    (:func:`agents.evaluation.summarize`). ``dJ`` is the paired cost difference
-    ``J(row) - J(reference)`` on the same evaluation seeds (common random numbers).
+    return trim_mean(x, 0.25, axis=axis)
 
-    :param results: :func:`agents.baselines.jobs.run_job` dicts.
-    :param reference: ``"agent/variant"`` of the reference row (no ``dJ`` without it).
-    :param success_tol: success band on ``final_error`` (state units).
-    :returns: rows (dicts of plain floats), sorted by mean cost.
+
+def _episode_J(res: dict[str, Any]) -> dict[int, float]:
+    return {int(ep["seed"]): -float(ep["episode_return"]) for ep in res["episodes"]}
+
+
+def _episode_success(res: dict[str, Any], tol: float) -> list[bool]:
+    return [not ep["terminated"] and ep["final_error"] is not None and float(ep["final_error"]) <= tol
+            for ep in res["episodes"]]
+
+
+def reference_variant(variant: str, reference: str) -> str:
+    """The SDRE variant a row's paired differences refer to (``reference='same'``: its own estimate)."""
+    if reference != "same":
+        return reference
+    return variant if is_state_variant(variant) else "sdre-kf"
+
+
+def summarize_results(results: list[dict[str, Any]], *, reference: str = "same", success_tol: float = SUCCESS_TOL,
+                      bootstrap_seed: int = 0) -> list[dict[str, Any]]:
+    """One row per agent x variant (results of one env id).
+
+    ``J_iqm``: IQM over training seeds of the per-seed mean cost; ``J_ci95``: :func:`iqm_ci`;
+    ``success``: the fraction of successful episodes over all seeds; ``dJ_paired``: the mean over
+    episodes of the per-episode cost difference to SDRE on :func:`reference_variant` (each episode's
+    difference averaged over the seeds), ``dJ_paired_se`` its standard error over episodes (``None``
+    without that SDRE row).
     """
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for res in results:
         groups.setdefault((res["agent"], res["variant"]), []).append(res)
-    ref_cost: dict[int, float] = {}
-    ref_agent, _, ref_variant = reference.partition("/")
-    for res in groups.get((ref_agent, ref_variant), []):
-        for ep in res["episodes"]:
-            ref_cost.setdefault(int(ep["seed"]), float(ep["cost"]))
-    fields = set(EpisodeMetrics.__dataclass_fields__)
     rows = []
-    for (agent, variant), jobs in groups.items():
-        eps = [ep for res in jobs for ep in res["episodes"]]
-        metrics = [EpisodeMetrics(**{k: v for k, v in ep.items() if k in fields}) for ep in eps]
-        with np.errstate(invalid="ignore"):  # inf - inf in summarize() when no episode settled
-            s = summarize(metrics)
-        final = np.array([m.final_error for m in metrics])
-        term = np.array([m.terminated for m in metrics])
-        success = (~term) & (final <= success_tol)
-        diffs = np.array([m.cost - ref_cost[m.seed] for m in metrics if m.seed in ref_cost])
-        learned = agent not in ("sdre", "lqr")
-        mse = np.array([m.est_mse for m in metrics], dtype=np.float64)
-        row: dict[str, Any] = {
-            "agent": agent,
-            "variant": variant,
-            "n_seeds": len(jobs),
-            "n_episodes": len(metrics),
-            "return": _ci_of(s["episode_return"]),
-            "cost": _ci_of(s["cost"]),
-            "dcost": _stats(diffs) if diffs.size else None,
-            "success_rate": float(success.mean()),
-            "terminated": int(term.sum()),
-            "final_error": _ci_of(s["final_error"]),
-            "rms_control": float(s["rms_control"]["mean"]),
-            "peak_control": float(s["peak_control"]["mean"]),
-            "est_mse": np.nanmean(mse, axis=0).tolist() if np.isfinite(mse).any() else None,
-            "policy_time_us": 1e6 * float(s["policy_time"]["mean"]),
-            "step_time_us": 1e6 * float(np.mean([r["step_time"] for r in jobs])),
-            "train_time_s": float(np.mean([r["train_time"] for r in jobs])) if learned else 0.0,
-            "budget": int(jobs[0]["budget"]) if learned else 0,
-            "cached": learned and all(bool(r.get("cached")) for r in jobs),
-        }
-        rows.append(row)
-    rows.sort(key=lambda r: (not math.isfinite(r["cost"]["mean"]), r["cost"]["mean"]))
+    for (agent, variant), rs in groups.items():
+        rs = sorted(rs, key=lambda r: int(r["seed"]))
+        per_seed = [float(np.mean(list(_episode_J(r).values()))) for r in rs]
+        lo, hi = iqm_ci(per_seed, seed=bootstrap_seed)
+        success = [s for r in rs for s in _episode_success(r, success_tol)]
+        ref_v = reference_variant(variant, reference)
+        ref = groups.get(("sdre", ref_v))
+        dj = dj_se = None
+        if ref is not None:
+            ref_J = _episode_J(ref[0])
+            seeds = sorted(set.intersection(*(set(_episode_J(r)) for r in rs)) & set(ref_J))
+            if seeds:
+                diffs = np.array([np.mean([_episode_J(r)[s] for r in rs]) - ref_J[s] for s in seeds])
+                dj = float(diffs.mean())
+                dj_se = float(diffs.std(ddof=1) / math.sqrt(diffs.size)) if diffs.size > 1 else None
+        rows.append({
+            "agent": agent, "variant": variant, "n_seeds": len(rs), "J_iqm": iqm(per_seed), "J_ci95": [lo, hi],
+            "success": float(np.mean(success)), "dJ_paired": dj, "dJ_paired_se": dj_se,
+            "reference": f"sdre/{ref_v}", "J_per_seed": per_seed, "seeds": [int(r["seed"]) for r in rs],
+            "train_time_s": float(sum(float(r.get("train_time") or 0.0) for r in rs)),
+            "cached": int(sum(bool(r.get("cached")) for r in rs)),
+        })
+    rows.sort(key=lambda r: (AGENTS.index(r["agent"]) if r["agent"] in AGENTS else 99, r["variant"]))
     return rows
 
 
-def _ci_of(s: dict[str, Any]) -> dict[str, float]:
-    lo, hi = s["ci95"]
-    return {"mean": float(s["mean"]), "se": float(s["se"]), "ci_lo": float(lo), "ci_hi": float(hi), "n": int(s["n"])}
+# ----------------------------------------------------------------------------- outputs
+def _atomic_write(path: Path, data: str | bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    if isinstance(data, bytes):
+        tmp.write_bytes(data)
+    else:
+        tmp.write_text(data)
+    os.replace(tmp, path)
 
 
-def _pm(d: dict[str, float] | None, fmt: str = "{:.3g}") -> str:
-    if d is None or not math.isfinite(d["mean"]):
-        return "—"
-    half = d["mean"] - d["ci_lo"]
-    if not math.isfinite(half):
-        return fmt.format(d["mean"])
-    return f"{fmt.format(d['mean'])} ± {fmt.format(half)}"
+def _fmt(x: Any, f: str = "{:.3f}") -> str:
+    return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f.format(x)
 
 
-def _markdown(rows: list[dict[str, Any]], meta: dict[str, Any]) -> str:
-    head = ("| agent | variant | n | return | cost J | ΔJ vs " + meta["reference"] + " | success | final error "
-            "| rms u | est. MSE | policy µs/step | env+est. µs/step | train s |")
-    lines = [
-        "# Agent comparison",
-        "",
-        f"Command: `{meta['command']}`",
-        "",
-        f"Env `{meta['env']}`, training budget {meta['budget']} env steps per learned agent, training seeds "
-        f"{meta['seeds']}, {meta['episodes']} evaluation episodes (seeds {meta['eval_seed']}–"
-        f"{meta['eval_seed'] + meta['episodes'] - 1}, the same noise for every agent), estimator tuning "
-        f"`{meta['estimator_tuning']}`. Wall time {meta['wall_time_s']:.0f} s with backend `{meta['backend']}`, "
-        f"`--n-jobs {meta['n_jobs']}` ({meta['machine']}).",
-        "",
-        head,
-        "|" + "---|" * (head.count("|") - 1),
-    ]
+def _markdown(env_id: str, rows: list[dict[str, Any]], settings: dict[str, Any], verification: list[dict[str, Any]],
+              goals: list[dict[str, Any]]) -> str:
+    task = settings["task"]
+    lines = [f"# {env_id}: SDRE, LQR and learned policies", "",
+             "Generated by `python scripts/compare_agents.py`; do not edit by hand.", "",
+             f"Command: `{settings['command']}`", "",
+             f"Run: {settings['wall_time_s']:.0f} s wall time on {settings['machine']['cpu_count']} cores "
+             f"({settings['machine']['platform']}); training compute of this run's fresh models "
+             f"{settings['train_compute_s']:.0f} s.", "",
+             f"Settings: action bound ±{task['max_action']:g}, one action per "
+             f"{task['action_repeat']} env steps ({task['dt_agent']:g} s) for every agent, "
+             f"γ = exp(−{task['dt_agent']:g}/{task['tau']:g}) = {task['gamma']:.4f}, "
+             f"training rewards × {task['reward_scale']:g} from starts with covariance "
+             f"{task['train_initial_state_cov']:g} I; {settings['budget']} agent steps per run; seeds "
+             f"{settings['seeds']}; {settings['episodes']} evaluation episodes (seeds {settings['eval_seed']}.."
+             f"{settings['eval_seed'] + settings['episodes'] - 1}) from the default start.", "",
+             "J: the episode's quadratic cost (−return, unscaled). IQM over seeds of the per-seed mean J, 95% "
+             "percentile bootstrap CI over seeds; success: not terminated and ‖x_T − x*‖ ≤ "
+             f"{settings['success_tol']:g}; ΔJ: paired per-episode difference to SDRE on the same estimate "
+             "(sdre-kf for raw/stack), ± its standard error over episodes.", "",
+             "| agent | variant | seeds | J (IQM) | 95% CI | success | ΔJ vs SDRE | SE |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        mse = "—" if r["est_mse"] is None else " / ".join(f"{v:.2g}" for v in r["est_mse"])
-        train = "—"
-        if r["agent"] not in ("sdre", "lqr"):
-            train = f"{r['train_time_s']:.0f}" + (" (cached)" if r["cached"] else "")
-        lines.append(
-            f"| {r['agent']} | {r['variant']} | {r['n_episodes']} | {_pm(r['return'])} | {_pm(r['cost'])} "
-            f"| {_pm(r['dcost'])} | {100 * r['success_rate']:.0f}% | {_pm(r['final_error'], '{:.2g}')} "
-            f"| {r['rms_control']:.3g} | {mse} | {r['policy_time_us']:.0f} | {r['step_time_us']:.0f} | {train} |"
-        )
-    lines += [
-        "",
-        "- Values are mean ± half-width of the 95% normal interval (1.96 standard errors) over the episodes "
-        "(pooled over training seeds).",
-        f"- ΔJ is the paired difference J(row) − J({meta['reference']}) on the same evaluation seeds "
-        "(common random numbers); an interval excluding 0 is a significant difference.",
-        f"- Cost J = Σ (e'Qe + u'Ru) dt with the env's weights (= −return). Success: not terminated and final "
-        f"state error ‖x_T − x*‖ ≤ {meta['success_tol']} (state units).",
-        "- rms u in the env's physical action units; est. MSE per state component (estimate variants only).",
-        "- policy µs/step: one `predict` call; env+est. µs/step: one `env.step`, including the estimator.",
-        "- oracle observes the true state: an upper bound, not a realisable controller.",
-        "",
-    ]
+        lines.append(f"| {r['agent']} | {r['variant']} | {r['n_seeds']} | {_fmt(r['J_iqm'])} | "
+                     f"[{_fmt(r['J_ci95'][0])}, {_fmt(r['J_ci95'][1])}] | {r['success']:.0%} | "
+                     f"{_fmt(r['dJ_paired'], '{:+.3f}')} | {_fmt(r['dJ_paired_se'])} |")
+    if goals:
+        lines += ["", "## Goals", "", "| goal | measured | bound | status |", "|---|---|---|---|"]
+        for g in goals:
+            lines.append(f"| {g['goal']} | {_fmt(g['measured'])} | {g['bound']} | {g['status']} |")
+    if verification:
+        lines += ["", "## Shipped models (best seed) and their verification", "",
+                  "| model | seed | reported J | reloaded J, same seeds | reloaded J, fresh seeds |",
+                  "|---|---|---|---|---|"]
+        for v in verification:
+            lines.append(f"| {v['model']} | {v['seed']} | {_fmt(v['J_reported'])} | {_fmt(v['J_same_seeds'])} | "
+                         f"{_fmt(v['J_fresh'])} (seeds {v['fresh_seeds'][0]}..{v['fresh_seeds'][1]}) |")
+    lines += ["", "![learning curves](curves.png)", ""]
     return "\n".join(lines)
 
 
-_CSV_FIELDS = [
-    "agent", "variant", "n_seeds", "n_episodes", "return_mean", "return_ci_lo", "return_ci_hi", "cost_mean",
-    "cost_ci_lo", "cost_ci_hi", "dcost_mean", "dcost_ci_lo", "dcost_ci_hi", "success_rate", "terminated",
-    "final_error_mean", "final_error_ci_lo", "final_error_ci_hi", "rms_control", "peak_control", "est_mse",
-    "policy_time_us", "step_time_us", "train_time_s", "budget", "cached",
-]
-
-
-def _csv_row(r: dict[str, Any]) -> dict[str, Any]:
-    out = {k: r[k] for k in ("agent", "variant", "n_seeds", "n_episodes", "success_rate", "terminated",
-                             "rms_control", "peak_control", "policy_time_us", "step_time_us", "train_time_s",
-                             "budget", "cached")}
-    for key in ("return", "cost", "dcost", "final_error"):
-        d = r[key] or {"mean": math.nan, "ci_lo": math.nan, "ci_hi": math.nan}
-        out.update({f"{key}_mean": d["mean"], f"{key}_ci_lo": d["ci_lo"], f"{key}_ci_hi": d["ci_hi"]})
-    out["est_mse"] = "" if r["est_mse"] is None else " ".join(f"{v:.6g}" for v in r["est_mse"])
-    return out
-
-
-def _plot(results: list[dict[str, Any]], rows: list[dict[str, Any]], path: Path, reference: str) -> None:
+def _plot(env_id: str, results: list[dict[str, Any]], rows: list[dict[str, Any]], path: Path) -> None:
+    """Learning curves: J vs env steps per variant (mean and 95% t-interval over seeds), SDRE/LQR as lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x0_target = float((results[0].get("x_target") or [0.0])[0])
-    by_key = {}
-    for res in results:
-        by_key.setdefault(f"{res['agent']}/{res['variant']}", []).append(res)
-    labels = [f"{r['agent']}/{r['variant']}" for r in rows]
-    returns = [[ep["episode_return"] for res in by_key[k] for ep in res["episodes"]] for k in labels]
+    learned = [r for r in results if r["agent"] in LEARNED and r.get("curve")]
+    variants = sorted({r["variant"] for r in learned}, key=lambda v: DEFAULTS["variants"].index(v)
+                      if v in DEFAULTS["variants"] else 99)
+    if not variants:
+        return
+    ref = {(r["agent"], r["variant"]): r["J_iqm"] for r in rows if r["agent"] in ("sdre", "lqr")}
+    cols = min(4, len(variants))
+    nrows = math.ceil(len(variants) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 3.4 * nrows), squeeze=False)
+    colors = {"sac": "C0", "td3": "C1", "ppo": "C2", "recurrent-ppo": "C3"}
+    for ax, variant in zip(axes.flat, variants, strict=False):
+        for algo in LEARNED:
+            curves = [r["curve"] for r in learned if r["agent"] == algo and r["variant"] == variant]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            x = np.array([p["env_steps"] for p in curves[0][:n]])
+            J = np.array([[p["J"] for p in c[:n]] for c in curves])
+            mean = J.mean(axis=0)
+            ax.plot(x, mean, "-o", ms=3, color=colors[algo], label=f"{algo} ({len(curves)} seeds)")
+            if len(curves) > 1:
+                from scipy.stats import t as student_t
 
-    # a few trajectories: the reference, SDRE on the true state, and the best variant of each learned agent
-    chosen = [k for k in (reference, "sdre/oracle") if k in by_key]
-    for agent in dict.fromkeys(r["agent"] for r in rows):
-        if agent in ("sdre", "lqr"):
-            continue
-        best = next(f"{r['agent']}/{r['variant']}" for r in rows if r["agent"] == agent)
-        if best not in chosen:
-            chosen.append(best)
-
-    fig = plt.figure(figsize=(13, max(4.5, 0.32 * len(labels) + 1.5)))
-    ax_r = fig.add_subplot(1, 2, 1)
-    ax_e = fig.add_subplot(2, 2, 2)
-    ax_u = fig.add_subplot(2, 2, 4, sharex=ax_e)
-    ypos = np.arange(len(labels))[::-1]
-    costs = [[-v for v in vals] for vals in returns]  # J = -return > 0: a log axis shows decades
-    try:
-        ax_r.boxplot(costs, positions=ypos, orientation="horizontal", widths=0.6, showfliers=False)
-    except TypeError:  # matplotlib < 3.10
-        ax_r.boxplot(costs, positions=ypos, vert=False, widths=0.6, showfliers=False)
-    rng = np.random.default_rng(0)
-    for y, vals in zip(ypos, costs, strict=True):
-        ax_r.scatter(vals, y + rng.uniform(-0.2, 0.2, len(vals)), s=8, alpha=0.6)
-    ax_r.set_yticks(ypos, labels)
-    flat = np.array([v for vals in costs for v in vals])
-    if flat.size and flat.min() > 0 and flat.max() / flat.min() > 20:
-        ax_r.set_xscale("log")
-    ax_r.set_xlabel("episode cost J = −return (lower is better)")
-    ax_r.set_title("episode cost J (= −return) per agent / variant, same noise seeds")
-    for key in chosen:
-        traj = by_key[key][0]["trajectories"]
-        if not traj:
-            continue
-        tr = traj[0]
-        X = np.asarray(tr["state"], dtype=np.float64)
-        U = np.asarray(tr["action"], dtype=np.float64)
-        t = np.asarray(tr["t"], dtype=np.float64)
-        ax_e.plot(t[: len(X)], X[:, 0] - x0_target, lw=1, label=key)
-        ax_u.plot(t[: len(U)], U[:, 0], lw=1, drawstyle="steps-post", label=key)  # u_k held over [t_k, t_k+1)
-    ax_e.axhline(0.0, color="0.6", lw=0.5)
-    ax_e.set_ylabel("x0 − x0* (first state error)")
-    ax_e.set_title(f"first evaluation episode (seed {results[0]['eval_seed']})")
-    ax_e.legend(fontsize=7)
-    ax_u.set_ylabel("applied action u")
-    ax_u.set_xlabel("t (s)")
+                half = student_t.ppf(0.975, len(curves) - 1) * J.std(axis=0, ddof=1) / math.sqrt(len(curves))
+                ax.fill_between(x, mean - half, mean + half, color=colors[algo], alpha=0.2)
+        ref_v = reference_variant(variant, "same")
+        for agent, style in (("sdre", "k--"), ("lqr", "k:")):
+            if (agent, ref_v) in ref:
+                ax.axhline(ref[(agent, ref_v)], color="k", ls=style[1:], lw=1, label=f"{agent} ({ref_v})")
+        ax.set_yscale("log")
+        ax.set_title(variant)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("J (curve seeds)")
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(variants):]:
+        ax.axis("off")
+    fig.suptitle(f"{env_id}: learning curves (mean, 95% CI over seeds)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110)
     plt.close(fig)
+    os.replace(tmp, path)
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    """Run the comparison and write ``results.{md,csv,json}`` and ``compare.png`` into ``--out``.
+def ship_models(env_id: str, results: list[dict[str, Any]], rows: list[dict[str, Any]], out: Path,
+                args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Copy the best-seed SAC/TD3/PPO model on oracle and sdre-kf to ``out/models`` with a sidecar."""
+    shipped = []
+    for algo in SHIPPED_ALGOS:
+        for variant in SHIPPED_VARIANTS:
+            rs = [r for r in results if r["agent"] == algo and r["variant"] == variant and r.get("model_path")]
+            rs = [r for r in rs if Path(r["model_path"]).exists()]
+            if not rs:
+                continue
+            best = min(rs, key=lambda r: float(np.mean(list(_episode_J(r).values()))))
+            dest = out / "models" / f"{algo}-{variant}.zip"
+            _atomic_write(dest, Path(best["model_path"]).read_bytes())
+            kwargs = dict(best["variant_kwargs"])
+            side = {"algo": algo, "env_id": env_id, "variant": variant, "seed": int(best["seed"]),
+                    "budget": int(best["budget"]), "hyperparams": best["hyperparams"],
+                    "train_kwargs": best["train_kwargs"], "make_variant_env": kwargs,
+                    "J": float(np.mean(list(_episode_J(best).values()))), "eval_seed": int(best["eval_seed"]),
+                    "episodes": int(best["n_episodes"]),
+                    "usage": "agents.baselines.load_agent(zip); env = agents.variants.make_variant_env(env_id, "
+                             "variant, **make_variant_env); J = -return"}
+            _atomic_write(dest.with_suffix(".json"), json.dumps(side, indent=2))
+            shipped.append(side | {"path": str(dest)})
+    return shipped
 
-    :param argv: command-line arguments (default ``sys.argv[1:]``).
-    :returns: ``{"config", "rows", "jobs", "paths", "markdown"}``: the configuration, the summary rows
-        (:func:`summarize_results`), every job's result (per-episode metrics and trajectories),
-        the written file paths and the Markdown table.
+
+def verify_models(shipped: list[dict[str, Any]], fresh_seed: int = 5000) -> list[dict[str, Any]]:
+    """Reload each shipped model and evaluate it on the reported seeds (must match) and on fresh ones.
+
+    :raises RuntimeError: when a reloaded model does not reproduce its reported J on the reported seeds.
     """
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = _resolve(build_parser().parse_args(argv))
-    jobs = build_jobs(args)
-    if not jobs:
-        raise SystemExit("no jobs: SDRE/LQR need a state variant (an estimator or oracle)")
-    for agent in args.agents:
-        if agent in ("sdre", "lqr") and not any(is_state_variant(v) for v in args.variants):
-            print(f"note: {agent} skipped, it needs a state variant", file=sys.stderr)
+    import warnings
+
+    from agents.baselines.training import load_agent
+    from agents.evaluation import evaluate
+    from agents.variants import make_variant_env
+
+    out = []
+    for s in shipped:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = load_agent(s["path"])
+        env = make_variant_env(s["env_id"], s["variant"], **s["make_variant_env"])
+        same = float(np.mean([-m.episode_return for m in evaluate(model, env, s["episodes"], s["eval_seed"])]))
+        fresh = float(np.mean([-m.episode_return for m in evaluate(model, env, s["episodes"], fresh_seed)]))
+        if not math.isclose(same, s["J"], rel_tol=1e-9, abs_tol=1e-12):
+            raise RuntimeError(f"{s['path']}: reloaded J {same} differs from the reported {s['J']}")
+        out.append({"model": Path(s["path"]).name, "seed": s["seed"], "J_reported": s["J"], "J_same_seeds": same,
+                    "J_fresh": fresh, "fresh_seeds": [fresh_seed, fresh_seed + s["episodes"] - 1]})
+    return out
+
+
+def goals(env_id: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The issue's goals on this system, measured: best learned IQM J / SDRE's J (oracle; sdre-kf) and success."""
+    by = {(r["agent"], r["variant"]): r for r in rows}
+    out = []
+    for variant, bound in (("oracle", 1.5), ("sdre-kf", 2.0)):
+        sdre = by.get(("sdre", variant))
+        learned = [by[(a, variant)] for a in ("sac", "td3", "ppo") if (a, variant) in by]
+        if sdre is None or not learned:
+            continue
+        best = min(learned, key=lambda r: r["J_iqm"])
+        ratio = best["J_iqm"] / sdre["J_iqm"]
+        out.append({"goal": f"{variant}: best learned ({best['agent']}) IQM J / SDRE J", "measured": ratio,
+                    "bound": f"<= {bound}", "status": "met" if ratio <= bound else "missed"})
+        if variant == "oracle":
+            for r in learned:
+                out.append({"goal": f"oracle: {r['agent']} success rate", "measured": r["success"],
+                            "bound": ">= 0.9", "status": "met" if r["success"] >= 0.9 else "missed"})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the comparison; returns the exit status (argparse errors exit with 2 before any job)."""
+    parser = build_parser()
+    args = _resolve(parser.parse_args(argv))
+    if args.backend != "ray" and args.address is not None:
+        parser.error("--address applies to --backend ray only")
     t0 = time.perf_counter()
+    jobs = build_jobs(args)
     results = run_jobs(jobs, backend=args.backend, n_jobs=args.n_jobs, address=args.address,
                        progress=not args.no_progress)
     wall = time.perf_counter() - t0
-    rows = summarize_results(results, reference=args.reference, success_tol=args.success_tol)
-    config = {
-        "command": "python scripts/compare_agents.py " + shlex.join(argv),
-        "env": args.env, "agents": args.agents, "variants": args.variants, "budget": args.budget,
-        "seeds": args.seeds, "episodes": args.episodes, "eval_seed": args.eval_seed,
-        "estimator_tuning": args.estimator_tuning, "hyperparams": args.hyperparams, "reference": args.reference,
-        "success_tol": args.success_tol, "backend": args.backend, "n_jobs": args.n_jobs, "address": args.address,
-        "wall_time_s": wall,
-        "machine": f"{platform.machine()}, {_cpu_count()} CPUs, Python {platform.python_version()}",
-    }
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    md = _markdown(rows, config)
-    paths = {"md": out / "results.md", "csv": out / "results.csv", "json": out / "results.json"}
-    paths["md"].write_text(md)
-    with paths["csv"].open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=_CSV_FIELDS)
-        writer.writeheader()
+    from agents.baselines.tasks import task_settings
+
+    command = "python scripts/compare_agents.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None
+                                                                                      else sys.argv[1:]))
+    for env_id in args.env_ids:
+        res = [r for r in results if r["env_id"] == env_id]
+        rows = summarize_results(res, reference=args.reference, success_tol=args.success_tol)
+        out = args.out / env_id
+        shipped = [] if args.no_cache else ship_models(env_id, res, rows, out, args)
+        verification = [] if args.no_verify else verify_models(shipped)
+        settings = {
+            "command": command.strip(), "env_id": env_id, "agents": args.agents, "variants": args.variants,
+            "budget": args.budget, "budget_unit": "agent steps", "seeds": args.seeds, "episodes": args.episodes,
+            "eval_seed": args.eval_seed, "curve_points": args.curve_points, "curve_episodes": args.curve_episodes,
+            "curve_seed": 2000, "reference": args.reference, "success_tol": args.success_tol,
+            "estimator_tuning": args.estimator_tuning, "task": task_settings(env_id).as_dict(),
+            "hyperparams": {a: hyperparams_for(a, env_id, args.hyperparams) for a in args.agents if a in LEARNED},
+            "quick": bool(args.quick), "wall_time_s": wall,
+            "train_compute_s": float(sum(float(r.get("train_time") or 0) for r in res if not r.get("cached"))),
+            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                        "python": platform.python_version()},
+            "n_jobs": args.n_jobs, "backend": args.backend,
+        }
+        goal_rows = goals(env_id, rows)
+        payload = {"rows": rows, "settings": settings, "goals": goal_rows, "verification": verification,
+                   "curves": {f"{r['agent']}/{r['variant']}/seed{r['seed']}": r.get("curve", []) for r in res
+                              if r["agent"] in LEARNED}}
+        _atomic_write(out / "results.json", json.dumps(payload, indent=2, default=repr))
+        _atomic_write(out / "results.md", _markdown(env_id, rows, settings, verification, goal_rows))
+        if not args.no_plot:
+            _plot(env_id, res, rows, out / "curves.png")
+        print(f"\n{env_id}: wrote {out / 'results.md'}")
         for r in rows:
-            writer.writerow(_csv_row(r))
-    slim_jobs = [{k: v for k, v in res.items() if k != "trajectories"} for res in results]
-    payload = json.loads(json.dumps({"config": config, "rows": rows, "jobs": slim_jobs}, default=repr))
-    paths["json"].write_text(json.dumps(json_safe(payload), indent=1, allow_nan=False))
-    if not args.no_plot:
-        paths["png"] = out / "compare.png"
-        _plot(results, rows, paths["png"], args.reference)
-    print(md)
-    return {"config": config, "rows": rows, "jobs": results, "paths": {k: str(v) for k, v in paths.items()},
-            "markdown": md}
-
-
-def _cpu_count() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            print(f"  {r['agent']:14s} {r['variant']:8s} seeds {r['n_seeds']} J {r['J_iqm']:.3f} "
+                  f"[{r['J_ci95'][0]:.3f}, {r['J_ci95'][1]:.3f}] success {r['success']:.0%} "
+                  f"dJ {_fmt(r['dJ_paired'], '{:+.3f}')}")
+    print(f"total {wall:.0f} s")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

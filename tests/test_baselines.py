@@ -261,7 +261,18 @@ def test_job_validation() -> None:
 
 def test_model_cache_path_keys(tmp_path) -> None:
     base = Job("sac", "pf", seed=3, budget=500, cache_dir=str(tmp_path))
-    assert model_cache_path(base) == tmp_path / ENV / "sac-pf-seed3-budget500.zip"
+    path = model_cache_path(base)
+    assert path.parent == tmp_path / ENV and path.name.startswith("sac-pf-seed3-budget500-")
+    assert model_cache_path(Job("sac", "pf", seed=3, budget=500, cache_dir=str(tmp_path))) == path
+    # the key holds the library version and a digest of the env and estimator sources
+    from agents.baselines.jobs import cache_key, code_digest
+
+    key = cache_key(base)
+    assert key["code"] == code_digest() and len(key["code"]) == 16 and key["version"]
+    for changed in ({"train_kwargs": {"reward_scale": 10.0}}, {"variant_kwargs": {"action_repeat": 5}},
+                    {"seed": 4}, {"budget": 501}):
+        assert model_cache_path(Job(**{**dict(agent="sac", variant="pf", seed=3, budget=500,
+                                              cache_dir=str(tmp_path)), **changed})) != path
     tuned = Job("sac", "pf", seed=3, budget=500, cache_dir=str(tmp_path), hyperparams={"learning_rate": 3e-4})
     assert model_cache_path(tuned) != model_cache_path(base)
     assert model_cache_path(Job("sdre", "pf", cache_dir=str(tmp_path))) is None

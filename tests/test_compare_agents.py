@@ -1,120 +1,141 @@
-"""scripts/compare_agents.py: job building, summary statistics, and one end-to-end run with tiny settings."""
+"""scripts/compare_agents.py: input checks, statistics, outputs, shipped models, cache robustness."""
 
 from __future__ import annotations
 
-import csv
 import importlib.util
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("stable_baselines3", reason="the comparison trains stable-baselines3 agents (extra 'rl')")
-pytest.importorskip("matplotlib", reason="the comparison draws a figure (extra 'plots')")
+pytest.importorskip("stable_baselines3")
 
 ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("compare_agents", ROOT / "scripts" / "compare_agents.py")
+compare = importlib.util.module_from_spec(spec)
+sys.modules["compare_agents"] = compare
+spec.loader.exec_module(compare)  # type: ignore[union-attr]
 
 
-def _load_script():
-    spec = importlib.util.spec_from_file_location("compare_agents", ROOT / "scripts" / "compare_agents.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["compare_agents"] = module
-    spec.loader.exec_module(module)
-    return module
+@pytest.mark.parametrize("bad", [
+    ["--n-jobs", "0"], ["--n-jobs", "-1"], ["--variants", "kalman"], ["--env-ids", "Pendulum-v1"],
+    ["--seeds", "-1"], ["--success-tol", "nan"], ["--success-tol", "-0.1"], ["--reference", "lqr"],
+    ["--hyperparams", "{not json"], ["--hyperparams", '{"dqn": {}}'], ["--hyperparams", '{"sac": 3}'],
+])
+def test_bad_input_exits_2_before_any_job(bad: list[str], monkeypatch, capsys) -> None:
+    def no_jobs(*args, **kwargs):
+        raise AssertionError("a job started")
+
+    monkeypatch.setattr(compare, "run_jobs", no_jobs)
+    with pytest.raises(SystemExit) as exc:
+        compare.main(bad)
+    assert exc.value.code == 2
+    assert "error" in capsys.readouterr().err
 
 
-ca = _load_script()
+def test_help_states_each_default_once(capsys) -> None:
+    with pytest.raises(SystemExit):
+        compare.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for fragment in ("(default 15000)", "(default 0 1 2 3 4)", "(default 30)", "(default 1000)", "(default 2)",
+                     "(default same)", "(default 0.2)", "(default docs/results/compare)"):
+        assert text.count(fragment) == 1, fragment
 
 
-def _args(*argv: str):
-    return ca._resolve(ca.build_parser().parse_args(list(argv)))
+def test_iqm_and_its_bootstrap_ci() -> None:
+    # the IQM of 1..8 is the mean of 3, 4, 5, 6
+    assert compare.iqm(np.arange(1, 9)) == pytest.approx(4.5)
+    assert compare.iqm([5.0]) == 5.0
+    v = np.array([3.1, 2.9, 4.0, 3.3, 10.0])
+    lo, hi = compare.iqm_ci(v, seed=1)
+    assert (lo, hi) == compare.iqm_ci(v, seed=1)  # seeded: the same interval again
+    assert lo <= compare.iqm(v) <= hi and lo >= v.min() and hi <= v.max()
+    # against a percentile bootstrap written out here
+    rng = np.random.default_rng(7)
+    stats = np.sort([compare.iqm(rng.choice(v, v.size)) for _ in range(4000)])
+    ref = (stats[int(0.025 * 4000)], stats[int(0.975 * 4000)])
+    lo7, hi7 = compare.iqm_ci(v, seed=7, n_resamples=4000)
+    assert lo7 == pytest.approx(ref[0], abs=0.25) and hi7 == pytest.approx(ref[1], abs=0.25)
+    assert compare.iqm_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)
 
 
-def test_build_jobs_pairs_agents_with_variants(tmp_path) -> None:
-    args = _args("--agents", "sdre", "lqr", "sac", "--variants", "raw", "stack-2", "pf", "oracle",
-                 "--seeds", "0", "1", "--budget", "100", "--out", str(tmp_path))
-    jobs = ca.build_jobs(args)
-    names = sorted(j.name for j in jobs)
-    assert names == sorted(
-        ["sdre/pf", "sdre/oracle", "lqr/pf", "lqr/oracle"]
-        + [f"sac/{v}/seed{s}" for v in ("raw", "stack-2", "pf", "oracle") for s in (0, 1)]
-    )
-    assert jobs[0].agent == "sac"  # heavy training first
-    pf = next(j for j in jobs if j.name == "sac/pf/seed0")
-    assert pf.variant_kwargs["estimator_kwargs"]["n_particles"] == 500  # the paper's tuning by default
-    assert pf.cache_dir == str(tmp_path / "models")
-    matched = ca.build_jobs(_args("--agents", "sac", "--variants", "pf", "--estimator-tuning", "matched"))
-    assert matched[0].variant_kwargs == {}
+def _res(agent: str, variant: str, seed: int, costs: list[float], final: float = 0.01) -> dict:
+    return {"agent": agent, "variant": variant, "seed": seed, "train_time": 1.0, "cached": False,
+            "episodes": [{"seed": 1000 + i, "episode_return": -c, "terminated": False, "final_error": final}
+                         for i, c in enumerate(costs)]}
 
 
-def test_quick_and_default_configs() -> None:
-    quick = _args("--quick")
-    assert (quick.budget, quick.episodes, quick.agents, quick.variants) == (
-        ca.QUICK["budget"], ca.QUICK["episodes"], ca.QUICK["agents"], ca.QUICK["variants"])
-    assert _args("--quick", "--episodes", "3").episodes == 3  # explicit flags win
-    full = _args()
-    assert (full.budget, full.episodes) == (ca.DEFAULTS["budget"], ca.DEFAULTS["episodes"])
-    with pytest.raises(ValueError):
-        _args("--variants", "nonsense")
+def test_summarize_paired_differences_and_success() -> None:
+    results = [_res("sdre", "sdre-kf", 0, [1.0, 2.0, 3.0]), _res("sdre", "oracle", 0, [0.5, 0.5, 0.5]),
+               _res("td3", "sdre-kf", 0, [2.0, 2.0, 4.0]), _res("td3", "sdre-kf", 1, [2.0, 4.0, 4.0], final=0.5),
+               _res("td3", "raw", 0, [3.0, 3.0, 3.0])]
+    rows = {(r["agent"], r["variant"]): r for r in compare.summarize_results(results)}
+    td3 = rows[("td3", "sdre-kf")]
+    assert td3["n_seeds"] == 2 and td3["J_per_seed"] == pytest.approx([8 / 3, 10 / 3])
+    # per episode, averaged over seeds: (2, 3, 4) - (1, 2, 3) = 1 each: mean 1, SE 0
+    assert td3["dJ_paired"] == pytest.approx(1.0) and td3["dJ_paired_se"] == pytest.approx(0.0)
+    assert td3["success"] == 0.5  # seed 1 ends 0.5 from the target
+    # raw has no SDRE row of its own: it is paired with SDRE on sdre-kf
+    assert rows[("td3", "raw")]["reference"] == "sdre/sdre-kf"
+    assert rows[("td3", "raw")]["dJ_paired"] == pytest.approx(1.0)
+    fixed = {(r["agent"], r["variant"]): r for r in compare.summarize_results(results, reference="oracle")}
+    assert fixed[("td3", "sdre-kf")]["dJ_paired"] == pytest.approx(3.0 - 0.5)
+    for r in rows.values():
+        assert set(r) >= {"agent", "variant", "n_seeds", "J_iqm", "J_ci95", "success", "dJ_paired", "dJ_paired_se"}
 
 
-def _fake(agent: str, variant: str, costs, final=None, terminated=None, seed0: int = 0, budget: int = 0):
-    final = final if final is not None else [0.01] * len(costs)
-    terminated = terminated if terminated is not None else [False] * len(costs)
-    episodes = [
-        {"seed": seed0 + i, "episode_return": -c, "cost": c, "length": 1000, "terminated": t, "final_error": f,
-         "settling_time": 1.0, "peak_control": 1.0, "rms_control": 0.5, "est_mse": [0.1, 0.2],
-         "est_mae": [0.1, 0.2], "policy_time": 1e-5}
-        for i, (c, f, t) in enumerate(zip(costs, final, terminated, strict=True))
-    ]
-    return {"agent": agent, "variant": variant, "budget": budget, "train_time": 2.0 if budget else 0.0,
-            "step_time": 3e-5, "episodes": episodes, "cached": False}
+def test_jobs_of_the_protocol() -> None:
+    args = compare._resolve(compare.build_parser().parse_args([]))
+    jobs = compare.build_jobs(args)
+    kinds = {(j.env_id, j.agent, j.variant) for j in jobs}
+    assert ("SDREVanDerPol-v0", "sdre", "ukf") in kinds and ("SDREPendulum-v0", "recurrent-ppo", "stack-4") in kinds
+    assert ("SDREPendulum-v0", "recurrent-ppo", "oracle") not in kinds
+    assert ("SDREPendulum-v0", "sdre", "raw") not in kinds
+    td3 = [j for j in jobs if j.agent == "td3" and j.variant == "oracle" and j.env_id == "SDREPendulum-v0"]
+    assert sorted(j.seed for j in td3) == [0, 1, 2, 3, 4]
+    # every agent acts at the same rate with the same bound; only training sees scaled rewards
+    sdre = next(j for j in jobs if j.agent == "sdre" and j.variant == "oracle" and j.env_id == "SDREPendulum-v0")
+    assert sdre.variant_kwargs["action_repeat"] == td3[0].variant_kwargs["action_repeat"] == 5
+    assert sdre.variant_kwargs["max_action"] == td3[0].variant_kwargs["max_action"] == 15.0
+    assert "reward_scale" not in td3[0].variant_kwargs and td3[0].train_kwargs["reward_scale"] == 10.0
 
 
-def test_summarize_results_paired_and_success() -> None:
-    results = [
-        _fake("sdre", "sdre-kf", [4.0, 5.0, 6.0]),
-        _fake("sac", "oracle", [5.0, 7.0, 9.0], final=[0.1, 0.3, 0.05], terminated=[False, False, True], budget=10),
-    ]
-    rows = ca.summarize_results(results, reference="sdre/sdre-kf", success_tol=0.2)
-    assert [r["agent"] for r in rows] == ["sdre", "sac"]  # sorted by mean cost
-    sac = rows[1]
-    assert sac["dcost"]["mean"] == pytest.approx(2.0)  # (1 + 2 + 3) / 3, paired on the seeds
-    assert sac["dcost"]["se"] == pytest.approx(np.std([1, 2, 3], ddof=1) / np.sqrt(3))
-    assert sac["success_rate"] == pytest.approx(1 / 3)  # 0.3 is outside the band, the last one terminated
-    assert sac["terminated"] == 1 and sac["train_time_s"] == 2.0
-    assert rows[0]["dcost"]["mean"] == 0.0 and rows[0]["train_time_s"] == 0.0
-    assert sac["cost"]["ci_lo"] == pytest.approx(7.0 - 1.96 * 2.0 / np.sqrt(3))
-    no_ref = ca.summarize_results(results, reference="lqr/pf")
-    assert all(r["dcost"] is None for r in no_ref)
+def test_end_to_end_ship_reload_and_damaged_cache(tmp_path: Path) -> None:
+    argv = ["--env-ids", "SDREPendulum-v0", "--agents", "sdre", "lqr", "td3", "--variants", "oracle",
+            "--budget", "120", "--seeds", "0", "1", "--episodes", "2", "--curve-points", "1", "--curve-episodes", "1",
+            "--n-jobs", "1", "--out", str(tmp_path / "out"), "--cache-dir", str(tmp_path / "cache"),
+            "--no-progress", "--hyperparams", '{"td3": {"learning_starts": 40, "policy_kwargs": {"net_arch": [16]}}}']
+    assert compare.main(argv) == 0
+    out = tmp_path / "out" / "SDREPendulum-v0"
+    data = json.loads((out / "results.json").read_text())
+    rows = {(r["agent"], r["variant"]): r for r in data["rows"]}
+    assert rows[("td3", "oracle")]["n_seeds"] == 2 and rows[("sdre", "oracle")]["dJ_paired"] == 0.0
+    assert data["settings"]["task"]["action_repeat"] == 5 and (out / "results.md").exists()
+    assert (out / "curves.png").stat().st_size > 1000
+    # the shipped best-seed model, reloaded from its sidecar alone, gives the reported J again
+    side = json.loads((out / "models" / "td3-oracle.json").read_text())
+    from agents import evaluate
+    from agents.baselines import load_agent
+    from agents.variants import make_variant_env
 
-
-def test_main_end_to_end(tmp_path) -> None:
-    out = tmp_path / "cmp"
-    common = ["--agents", "sdre", "sac", "--variants", "sdre-kf", "oracle", "--budget", "150", "--episodes", "2",
-              "--out", str(out), "--no-progress", "--hyperparams", '{"sac": {"batch_size": 32}}']
-    res = ca.main([*common, "--n-jobs", "2"])
-    for name in ("results.md", "results.csv", "results.json", "compare.png"):
-        assert (out / name).stat().st_size > 0, name
-    assert {(r["agent"], r["variant"]) for r in res["rows"]} == {
-        ("sdre", "sdre-kf"), ("sdre", "oracle"), ("sac", "sdre-kf"), ("sac", "oracle")}
-    ref = next(r for r in res["rows"] if (r["agent"], r["variant"]) == ("sdre", "sdre-kf"))
-    assert ref["dcost"]["mean"] == 0.0 and ref["success_rate"] == 1.0
-    sdre_oracle = next(r for r in res["rows"] if (r["agent"], r["variant"]) == ("sdre", "oracle"))
-    assert sdre_oracle["est_mse"] is None and ref["est_mse"] is not None
-    with (out / "results.csv").open() as fh:
-        assert len(list(csv.DictReader(fh))) == 4
-    saved = json.loads((out / "results.json").read_text())
-    assert saved["config"]["budget"] == 150 and len(saved["jobs"]) == 4
-    assert "| sdre | sdre-kf |" in (out / "results.md").read_text()
-    # overridden hyperparameters give the cache file a hash suffix
-    assert len(list((out / "models" / "SDREPendulum-v0").glob("sac-oracle-seed0-budget150-*.zip"))) == 1
-
-    # the second run loads the cached models (in this process) and reproduces the learned agents' numbers
-    again = ca.main([*common, "--n-jobs", "1", "--no-plot"])
-    key = lambda r: (r["agent"], r["variant"])  # noqa: E731
-    for a, b in zip(sorted(res["rows"], key=key), sorted(again["rows"], key=key), strict=True):
-        assert a["cost"] == b["cost"]
-        assert b["cached"] == (b["agent"] == "sac")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = load_agent(out / "models" / "td3-oracle.zip")
+    env = make_variant_env(side["env_id"], side["variant"], **side["make_variant_env"])
+    J = np.mean([-m.episode_return for m in evaluate(model, env, side["episodes"], side["eval_seed"])])
+    assert J == pytest.approx(side["J"], rel=1e-12)
+    assert J == pytest.approx(min(rows[("td3", "oracle")]["J_per_seed"]), rel=1e-12)
+    assert data["verification"][0]["J_same_seeds"] == pytest.approx(side["J"], rel=1e-12)
+    # a rerun reuses the cache; a truncated model is reported and retrained, not fatal
+    cached = sorted((tmp_path / "cache" / "SDREPendulum-v0").glob("td3-*.zip"))
+    assert len(cached) == 2
+    cached[0].write_bytes(cached[0].read_bytes()[:100])
+    with pytest.warns(UserWarning, match="unusable"):
+        assert compare.main(argv) == 0
+    again = json.loads((out / "results.json").read_text())
+    rows2 = {(r["agent"], r["variant"]): r for r in again["rows"]}
+    assert rows2[("td3", "oracle")]["cached"] == 1
+    assert rows2[("td3", "oracle")]["J_per_seed"] == pytest.approx(rows[("td3", "oracle")]["J_per_seed"], rel=1e-9)

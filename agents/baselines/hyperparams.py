@@ -181,9 +181,9 @@ def task_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     """The shipped settings of ``algo`` on ``env_id``: the entry of :func:`zoo_file` (the tuned ones,
     :mod:`scripts.tune_baselines`), or, for an algorithm or env without one, the zoo's ``Pendulum-v1``
     defaults with the task's discount (:mod:`agents.baselines.tasks`)."""
-    from agents.baselines.tasks import task_settings
-
     import yaml
+
+    from agents.baselines.tasks import task_settings
 
     file = zoo_file(algo)
     if file.exists() and env_id in (yaml.safe_load(file.read_text()) or {}):

@@ -37,7 +37,7 @@ import numpy as np
 from agents.evaluation import evaluate
 from agents.variants import MODEL_BASED_AGENTS, is_state_variant, make_variant_env, parse_variant
 
-__all__ = ["BACKENDS", "EpisodeRecorder", "Job", "model_cache_path", "run_job", "run_jobs"]
+__all__ = ["BACKENDS", "EpisodeRecorder", "Job", "cache_key", "code_digest", "model_cache_path", "run_job", "run_jobs"]
 
 #: execution backends of :func:`run_jobs`
 BACKENDS: tuple[str, ...] = ("loky", "sequential", "ray")
@@ -61,6 +61,12 @@ class Job:
     :ivar cache_dir: folder of cached models (``None``: train, do not save).
     :ivar n_trajectories: evaluation episodes whose trajectories are returned.
     :ivar progress_bar: show the training progress bar.
+    :ivar train_kwargs: keywords of ``make_variant_env`` for the training env only (e.g. ``reward_scale``,
+        ``initial_state_cov``), on top of ``variant_kwargs`` and ``env_kwargs``.
+    :ivar curve_every: a learning-curve point every this many agent steps (0: none);
+        :class:`~agents.baselines.training.EvalCurveCallback` on ``curve_episodes`` episodes seeded from
+        ``curve_seed`` (not the evaluation seeds).
+    :ivar success_tol: success band on the final state error (state units), for the curve's success rate.
     """
 
     agent: str
@@ -76,6 +82,11 @@ class Job:
     cache_dir: str | None = None
     n_trajectories: int = 1
     progress_bar: bool = False
+    train_kwargs: dict[str, Any] = field(default_factory=dict)
+    curve_every: int = 0
+    curve_episodes: int = 5
+    curve_seed: int = 2000
+    success_tol: float = 0.2
 
     def __post_init__(self) -> None:
         self.agent = self.agent.lower()
@@ -99,22 +110,57 @@ class Job:
         return f"{self.agent}/{self.variant}" if self.is_model_based else f"{self.agent}/{self.variant}/seed{self.seed}"
 
 
-def model_cache_path(job: Job) -> Path | None:
-    """Where the trained model of ``job`` is cached: ``<cache_dir>/<env_id>/<algo>-<variant>-seed<s>-budget<b>.zip``.
+#: the source files whose content is part of every cache key: the simulator, the models, the estimators
+#: and the wrappers (a change to any of them retrains instead of reusing a model trained on other dynamics)
+_KEYED_SOURCES: tuple[str, ...] = ("envs", "models", "estimators", "wrappers.py", "vector_wrappers.py",
+                                   "kernels.py", "riccati.py")
+_source_digest: str | None = None
 
-    Non-default ``hyperparams``, ``env_kwargs`` or ``variant_kwargs`` add a short hash
-    of them to the name, so a changed setting never reuses a stale model.
+
+def code_digest() -> str:
+    """``sdre_gym.__version__`` and a SHA-256 over the env, model, estimator and wrapper sources (16 hex digits)."""
+    global _source_digest
+    if _source_digest is None:
+        import sdre_gym
+
+        root = Path(sdre_gym.__file__).resolve().parent
+        h = hashlib.sha256(str(getattr(sdre_gym, "__version__", "unknown")).encode())
+        for name in _KEYED_SOURCES:
+            target = root / name
+            files = sorted(target.rglob("*.py")) if target.is_dir() else [target]
+            for f in files:
+                if f.exists():
+                    h.update(str(f.relative_to(root)).encode())
+                    h.update(f.read_bytes())
+        _source_digest = h.hexdigest()[:16]
+    return _source_digest
+
+
+def cache_key(job: Job) -> dict[str, Any]:
+    """Everything a cached model depends on: the library version and source digest (:func:`code_digest`),
+    the algorithm, env, variant, seed, budget and every training setting."""
+    import sdre_gym
+
+    return {"version": str(getattr(sdre_gym, "__version__", "unknown")), "code": code_digest(),
+            "agent": job.agent, "env_id": job.env_id, "variant": job.variant, "seed": int(job.seed),
+            "budget": int(job.budget), "hyperparams": job.hyperparams, "env_kwargs": job.env_kwargs,
+            "variant_kwargs": job.variant_kwargs, "train_kwargs": job.train_kwargs,
+            "curve": [int(job.curve_every), int(job.curve_episodes), int(job.curve_seed), float(job.success_tol)]}
+
+
+def model_cache_path(job: Job) -> Path | None:
+    """Where the trained model of ``job`` is cached:
+    ``<cache_dir>/<env_id>/<algo>-<variant>-seed<s>-budget<b>-<hash>.zip``.
+
+    ``<hash>`` is a short hash of :func:`cache_key` (library version, source digest, every
+    setting), so a changed setting or changed env/estimator code never reuses a stale model.
     ``None`` for model-based agents or without a ``cache_dir``.
     """
     if job.cache_dir is None or job.is_model_based:
         return None
     name = f"{job.agent}-{job.variant}-seed{int(job.seed)}-budget{int(job.budget)}"
-    extra = {k: v for k, v in (("hyperparams", job.hyperparams), ("env_kwargs", job.env_kwargs),
-                               ("variant_kwargs", job.variant_kwargs)) if v}
-    if extra:
-        digest = hashlib.sha1(json.dumps(extra, sort_keys=True, default=repr).encode()).hexdigest()[:10]
-        name += f"-{digest}"
-    return Path(job.cache_dir) / job.env_id / f"{name}.zip"
+    digest = hashlib.sha1(json.dumps(cache_key(job), sort_keys=True, default=repr).encode()).hexdigest()[:12]
+    return Path(job.cache_dir) / job.env_id / f"{name}-{digest}.zip"
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -177,25 +223,48 @@ def _make_agent(job: Job) -> tuple[Any, gym.Env, dict[str, Any]]:
 
         env = make_variant_env(job.env_id, job.variant, rescale_action=False, **job.variant_kwargs, **job.env_kwargs)
         cls = SDREAgent if job.agent == "sdre" else LQRAgent
-        return cls.for_env(env), env, {"train_time": 0.0, "cached": False, "model_path": None}
+        return cls.for_env(env), env, {"train_time": 0.0, "cached": False, "model_path": None, "curve": []}
 
-    from agents.baselines.training import load_agent, load_metadata, train_agent
+    from agents.baselines.training import EvalCurveCallback, load_cached, train_agent
 
     path = model_cache_path(job)
-    if path is not None and path.exists() and path.with_suffix(".json").exists():
-        model = load_agent(path)
-        facts = {"train_time": float(load_metadata(path).get("train_time", math.nan)), "cached": True}
+    cached = load_cached(path) if path is not None else None
+    if cached is not None:
+        model, meta = cached
+        facts = {"train_time": float(meta.get("train_time", math.nan)), "cached": True,
+                 "curve": meta.get("curve", [])}
     else:
+        eval_env = lambda: make_variant_env(  # noqa: E731
+            job.env_id, job.variant, rescale_action=True, **job.variant_kwargs, **job.env_kwargs)
+        curve = None
+        if job.curve_every:
+            repeat = int(job.variant_kwargs.get("action_repeat", 1))
+            curve = EvalCurveCallback(eval_env, job.curve_every, job.curve_episodes, job.curve_seed,
+                                      action_repeat=repeat, success_tol=job.success_tol)
+        train_env_kwargs = {k: v for k, v in job.train_kwargs.items() if k not in _VARIANT_KEYS}
+        train_variant_kwargs = {k: v for k, v in job.train_kwargs.items() if k in _VARIANT_KEYS}
         result = train_agent(
             job.agent, job.env_id, job.variant, job.budget, seed=job.seed, hyperparams=job.hyperparams,
-            env_kwargs=job.env_kwargs, variant_kwargs=job.variant_kwargs, progress_bar=job.progress_bar,
-            save_path=path,
+            env_kwargs={**job.env_kwargs, **train_env_kwargs},
+            variant_kwargs={**job.variant_kwargs, **train_variant_kwargs}, progress_bar=job.progress_bar,
+            callback=None if curve is None else curve.sb3(),
         )
         model = result.model
-        facts = {"train_time": result.train_time, "cached": False}
+        if curve is not None and (not curve.curve or curve.curve[-1]["steps"] < result.total_timesteps):
+            curve.evaluate(model, result.total_timesteps)
+        facts = {"train_time": result.train_time, "cached": False, "curve": [] if curve is None else curve.curve}
+        if path is not None:
+            from agents.baselines.training import save_agent
+
+            save_agent(model, path, {**result.metadata(), "curve": facts["curve"], "cache_key": cache_key(job)})
     facts["model_path"] = str(path) if path is not None else None
     env = make_variant_env(job.env_id, job.variant, rescale_action=True, **job.variant_kwargs, **job.env_kwargs)
     return model, env, facts
+
+
+#: keywords of ``make_variant_env`` itself (the rest of ``train_kwargs`` goes to ``gym.make``)
+_VARIANT_KEYS: tuple[str, ...] = ("max_action", "action_repeat", "reward_scale", "estimator_kwargs",
+                                  "include_covariance")
 
 
 def run_job(job: Job | dict[str, Any]) -> dict[str, Any]:

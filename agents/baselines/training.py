@@ -38,6 +38,7 @@ __all__ = [
     "TrainResult",
     "algo_class",
     "load_agent",
+    "load_cached",
     "load_metadata",
     "make_model",
     "save_agent",
@@ -347,10 +348,15 @@ def save_agent(model: Any, path: str | Path, metadata: dict[str, Any] | None = N
         :func:`load_agent` to pick the class; it is filled in from the model when missing).
     :returns: the ``.zip`` path written.
     """
+    import hashlib
+    import os
+
     zpath = _zip_path(path)
     zpath.parent.mkdir(parents=True, exist_ok=True)
-    model.save(zpath)
+    tmp = zpath.with_name(f".{zpath.stem}.tmp{os.getpid()}.zip")
+    model.save(tmp)
     meta = dict(metadata or {})
+    meta["zip_sha256"] = hashlib.sha256(tmp.read_bytes()).hexdigest()
     if "algo" not in meta:
         name = type(model).__name__.lower()
         meta["algo"] = "recurrent-ppo" if name == "recurrentppo" else name
@@ -358,8 +364,43 @@ def save_agent(model: Any, path: str | Path, metadata: dict[str, Any] | None = N
 
     versions = {"stable_baselines3": stable_baselines3.__version__, "python": platform.python_version()}
     meta.setdefault("versions", versions)
-    zpath.with_suffix(".json").write_text(json.dumps(_jsonable(meta), indent=2))
+    # the model first, then its sidecar: a sidecar exists only beside the complete model it describes
+    os.replace(tmp, zpath)
+    side = zpath.with_suffix(".json")
+    side_tmp = side.with_name(f".{side.name}.tmp{os.getpid()}")
+    side_tmp.write_text(json.dumps(_jsonable(meta), indent=2))
+    os.replace(side_tmp, side)
     return zpath
+
+
+def load_cached(path: str | Path) -> tuple[Any, dict[str, Any]] | None:
+    """A model saved by :func:`save_agent` and its metadata, or ``None`` when it cannot be trusted.
+
+    ``None`` (with a warning that names the file and the reason) when the zip or its sidecar is
+    missing, unreadable, truncated or damaged: the sidecar must be valid JSON with ``algo`` and
+    the zip's SHA-256, and the zip must match that hash and load. The caller then retrains.
+    """
+    import hashlib
+    import zipfile
+
+    zpath = _zip_path(path)
+    side = zpath.with_suffix(".json")
+    if not zpath.exists() and not side.exists():
+        return None
+    try:
+        meta = json.loads(side.read_text())
+        if not isinstance(meta, dict) or "algo" not in meta or "zip_sha256" not in meta:
+            raise ValueError("sidecar lacks 'algo' or 'zip_sha256'")
+        if hashlib.sha256(zpath.read_bytes()).hexdigest() != meta["zip_sha256"]:
+            raise ValueError("the zip does not match the SHA-256 in its sidecar (truncated or changed)")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = algo_class(str(meta["algo"])).load(zpath, device="cpu")
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, RuntimeError) as exc:
+        warnings.warn(f"cached model {zpath} is unusable ({type(exc).__name__}: {exc}); retraining it",
+                      UserWarning, stacklevel=2)
+        return None
+    return model, meta
 
 
 def load_metadata(path: str | Path) -> dict[str, Any]:
