@@ -92,6 +92,11 @@ def test_ci_runs_the_test_extra():
     assert lines == [CI_COMMAND]
 
 
+def test_readme_gives_the_ci_command():
+    """The test command a new user reads is the one CI runs."""
+    assert CI_COMMAND in (ROOT / "README.md").read_text()
+
+
 def tracked_files(folder: str) -> list[str]:
     """The files of ``folder`` that a clone has (tracked or new, not ignored), relative to the root."""
     if shutil.which("git") is None or not (ROOT / ".git").exists():
