@@ -176,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", nargs="+", type=_variant, default=None,
                    help=f"observation variants: raw, stack-k, {', '.join(ESTIMATOR_VARIANTS)}, oracle "
                         f"(default {' '.join(d['variants'])})")
+    p.add_argument("--learned-variants", nargs="+", type=_variant, default=None,
+                   help="variants of the learned agents, if fewer than --variants (default: --variants)")
     p.add_argument("--budget", type=_positive_int("--budget"), default=None,
                    help=f"training agent steps per learned agent x variant x seed (default {d['budget']})")
     p.add_argument("--seeds", type=_positive_int("--seeds", 0), nargs="+", default=None,
@@ -209,8 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=BACKENDS, default="loky",
                    help="loky: joblib processes; ray: a Ray cluster; sequential: this process (default loky)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
-    p.add_argument("--out", type=Path, default=Path("docs/results/compare"),
-                   help="output folder, one subfolder per env id (default docs/results/compare)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder, one subfolder per env id (default docs/results/compare; with --quick "
+                        "results/compare-quick)")
     p.add_argument("--cache-dir", type=Path, default=Path("results/compare-cache"),
                    help="trained-model cache (default results/compare-cache)")
     p.add_argument("--no-cache", action="store_true", help="train afresh and save nothing in the cache")
@@ -225,6 +228,10 @@ def _resolve(args: argparse.Namespace) -> argparse.Namespace:
     for key in ("env_ids", "agents", "variants", "budget", "seeds", "episodes", "curve_points", "curve_episodes"):
         if getattr(args, key) is None:
             setattr(args, key, base[key])
+    if args.learned_variants is None:
+        args.learned_variants = list(args.variants)
+    if args.out is None:
+        args.out = Path("results/compare-quick" if args.quick else "docs/results/compare")
     return args
 
 
@@ -273,7 +280,7 @@ def build_jobs(args: argparse.Namespace) -> list[Job]:
         train_kwargs = {"reward_scale": train["reward_scale"], "initial_state_cov": train["initial_state_cov"]}
         every = max(1, args.budget // args.curve_points) if args.curve_points else 0
         for agent in args.agents:
-            for variant in agent_variants(agent, args.variants):
+            for variant in agent_variants(agent, args.variants if agent in ("sdre", "lqr") else args.learned_variants):
                 common = dict(agent=agent, variant=variant, env_id=env_id, n_episodes=args.episodes,
                               eval_seed=args.eval_seed, n_trajectories=0, success_tol=args.success_tol,
                               variant_kwargs={**_estimator_kwargs(env_id, variant, args.estimator_tuning),
@@ -581,6 +588,7 @@ def main(argv: list[str] | None = None) -> int:
         verification = [] if args.no_verify else verify_models(shipped)
         settings = {
             "command": command.strip(), "env_id": env_id, "agents": args.agents, "variants": args.variants,
+            "learned_variants": args.learned_variants,
             "budget": args.budget, "budget_unit": "agent steps", "seeds": args.seeds, "episodes": args.episodes,
             "eval_seed": args.eval_seed, "curve_points": args.curve_points, "curve_episodes": args.curve_episodes,
             "curve_seed": 2000, "reference": args.reference, "success_tol": args.success_tol,

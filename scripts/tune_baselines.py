@@ -311,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-yaml", action="store_true", help="do not write the YAML files")
     p.add_argument("--timeout", type=float, default=None, help="stop starting trials after this many s")
     p.add_argument("--summary-only", action="store_true", help="only rewrite tuning.md and the YAML")
+    p.add_argument("--transfer", nargs=2, metavar=("FROM", "TO"), default=None,
+                   help="write the best settings tuned on env FROM as the YAML entry of env TO (marked as "
+                        "transferred, not tuned there) for every --algos, then exit")
     p.add_argument("--write-start", action="store_true",
                    help="write the untuned starting point (zoo Pendulum-v1 settings, task discount) as the YAML "
                         "entry of every --envs x --algos without a tuned one, then exit")
@@ -339,6 +342,21 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.storage[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
     args.log.parent.mkdir(parents=True, exist_ok=True)
     studies = [(a, e) for e in args.envs for a in args.algos]
+    if args.transfer is not None:
+        src, dst = args.transfer
+        if src not in TASKS or dst not in TASKS:
+            parser.error(f"--transfer needs two of {sorted(TASKS)}, got {src!r} {dst!r}")
+        for algo in args.algos:
+            study = optuna.load_study(study_name=study_name(algo, src), storage=args.storage)
+            done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+            if not done:
+                continue
+            best = min(done, key=lambda t: t.value)
+            write_zoo_yaml(zoo_file(algo, args.hyperparams_dir), dst,
+                           zoo_entry(algo, dst, _best_overrides(algo, best.params), args.final_budget),
+                           f"transferred from the tuning on {src} (study {study_name(algo, src)}, trial "
+                           f"{best.number}); not tuned on {dst}")
+        return 0
     if args.write_start:
         for algo, env_id in studies:
             path = zoo_file(algo, args.hyperparams_dir)

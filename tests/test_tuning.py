@@ -44,6 +44,13 @@ def test_study_resumes_and_ships_yaml(tmp_path: Path) -> None:
     assert hp["learning_rate"] == pytest.approx(best.params["learning_rate"])
     assert hp["n_timesteps"] == 400 and "tuned" in (tmp_path / "hp" / "td3.yml").read_text()
     assert "Total compute" in (tmp_path / "tuning.md").read_text()
+    # the best settings carried over to the other system, marked as not tuned there
+    assert tune.main(_args(tmp_path, "--transfer", "SDREPendulum-v0", "SDREVanDerPol-v0")) == 0
+    text = (tmp_path / "hp" / "td3.yml").read_text()
+    assert "# SDREVanDerPol-v0: transferred from the tuning on SDREPendulum-v0" in text
+    vdp = load_zoo_hyperparams("td3", "SDREVanDerPol-v0", tmp_path / "hp" / "td3.yml")
+    assert vdp["learning_rate"] == pytest.approx(best.params["learning_rate"])
+    assert "max_action: 8.0" in text and "# SDREPendulum-v0: tuned" in text
 
 
 def test_bad_input_exits_2(tmp_path: Path) -> None:
