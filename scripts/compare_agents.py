@@ -565,6 +565,23 @@ def goals(env_id: str, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _code_state() -> dict[str, Any]:
+    """The code that produced the results: the git commit, the files changed against it, the source digest."""
+    import subprocess
+
+    from agents.baselines.jobs import code_digest
+
+    def git(*cmd: str) -> str:
+        try:
+            return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, timeout=30).stdout.rstrip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+    return {"git_commit": git("rev-parse", "HEAD").strip() or None, "changed_files": changed,
+            "code_digest": code_digest()}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the comparison; returns the exit status (argparse errors exit with 2 before any job)."""
     parser = build_parser()
@@ -598,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
             "train_compute_s": float(sum(float(r.get("train_time") or 0) for r in res if not r.get("cached"))),
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                         "python": platform.python_version()},
-            "n_jobs": args.n_jobs, "backend": args.backend,
+            "n_jobs": args.n_jobs, "backend": args.backend, "code": _code_state(),
         }
         goal_rows = goals(env_id, rows)
         payload = {"rows": rows, "settings": settings, "goals": goal_rows, "verification": verification,
