@@ -37,6 +37,9 @@ def test_study_resumes_and_ships_yaml(tmp_path: Path) -> None:
     assert tune.main(_args(tmp_path, "--n-trials", "3")) == 0
     study = optuna.load_study(study_name="td3-SDREPendulum-v0-oracle", storage=f"sqlite:///{tmp_path / 'o.db'}")
     assert len(study.trials) == 3
+    # each run (a resumption) draws new points: no trial repeats another's parameters
+    params = [json.dumps(t.params, sort_keys=True) for t in study.trials]
+    assert len(set(params)) == 3
     from agents.baselines.hyperparams import load_zoo_hyperparams
 
     hp = load_zoo_hyperparams("td3", "SDREPendulum-v0", tmp_path / "hp" / "td3.yml")
