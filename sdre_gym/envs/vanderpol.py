@@ -88,6 +88,29 @@ class SDREVanDerPolEnv(SDREEnv):
     * Truncation: 1000 steps through `gymnasium.make` (10 s at `dt = 0.01`). With
       another `dt`, pass `max_episode_steps` to `gymnasium.make` as well.
 
+    ## Model mismatch and faults
+
+    Each off by default (docs/robustness.md; `SDREEnv.build_config`):
+    `nominal={...}` or a ready model gives the estimator and `SDREAgent.for_env`
+    another model than the simulated truth (`env.unwrapped.nominal_model` beside
+    `env.unwrapped.model`); `param_dist={name: (kind, a, b)}` draws the truth's
+    parameters (`mu`) at every reset, `reset(options={"params": {...}})` sets them
+    for one episode, and `info["params"]` reports those in force; `input_disturbance`
+    adds a constant, step, impulse, sinusoid or callable `d(t, x)` to the applied action
+    (`info["disturbance"]`); `dropout=p` and `delay=k` make measurements missing or late,
+    `outliers=(rate, scale)` makes some noisier (`info["outlier"]`), and
+    `process_noise_scale`/`meas_noise_scale` scale the truth's noise standard deviations
+    away from what the filters assume.
+
+    **What an agent sees when a measurement is missing.** The observation is NaN
+    (`missing_fill="nan"`, the default; it is then outside the observation space, and
+    Gymnasium's env checker says so), or the last measurement received
+    (`missing_fill="hold"`); `info["measurement_missing"]` is True either way. Every
+    estimator wrapper reads a missing measurement as none: it predicts without
+    correcting and counts the step (`diagnostics["missing_measurements"]`), so its
+    estimate, the observation of the estimator variants, is never NaN. A learned agent
+    on the raw observation needs `missing_fill="hold"` (or an estimator).
+
     ## Arguments
 
     | Argument            | Default         | Meaning                                                   |
