@@ -45,7 +45,6 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.wrappers.utils import rescale_box
 
-from sdre_gym.envs.base import RESET, SKIP
 from sdre_gym.envs.vector import SDREVectorEnv
 from sdre_gym.vector_wrappers import EstimatedVectorObservation
 
@@ -135,37 +134,19 @@ class NativeVecEnv(VecEnv):
         return np.array(obs, dtype=np.float64)
 
     def _reset_copies(self, done: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Reset the copies ``done`` now: the vector env's own kernel run with ``RESET`` for them and
-        ``SKIP`` for the others, then their estimators.
-
-        The kernel run draws one noise row per copy; with ``rng="per-env"`` the generators of the
-        copies not reset are put back to their state before the draw, so their streams go on as if
-        nothing had happened (and each reset copy drew its reset noise, as a single env's ``reset()``).
+        """Reset the copies ``done`` now, through the vector env's partial reset
+        (``reset(options={"reset_mask": done})``): only they draw their reset noise, from their own
+        generators with ``rng="per-env"`` (as a single env's ``reset()``), and an estimator wrapper
+        resets only their estimators; the other copies are untouched.
 
         :returns: the observations ``(N, d)`` after the reset (the rows of the ``done`` copies are
             their new episodes' first observations) and the true states ``(N, n)``.
         """
-        base = self._base
-        N = self.num_envs
-        idx = np.flatnonzero(done)
-        mode = np.full(N, SKIP, dtype=np.int8)
-        mode[idx] = RESET
-        gens = base._gens
-        kept = [] if gens is None else [(g, g.bit_generator.state) for g, d in zip(gens, done, strict=True) if not d]
-        _, Y, _, _, _ = base._run(mode, np.zeros((N, base.config.shape[1])))
-        for g, state in kept:
-            g.bit_generator.state = state
-        base._steps[idx] = 0
-        base._prev_done[idx] = False
-        states = base.state
+        obs, info = self.venv.reset(options={"reset_mask": done.copy()})
+        states = np.asarray(info["state"], dtype=np.float64)
         if self.observation_mode == "state":
-            return states, states
-        if self._est is None:
-            return Y, states
-        est = self._est
-        mean = est.estimator.reset(est._prior_means, est._prior_cov, mask=done.copy())
-        est._prev_done[idx] = False
-        return est._observation(mean), states
+            return states.copy(), states
+        return np.asarray(obs, dtype=np.float64), states
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self) -> np.ndarray:
