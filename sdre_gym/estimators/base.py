@@ -211,6 +211,8 @@ class Estimator:
         self._lifetime = np.zeros(len(self.counters), dtype=np.int64)
         self._all = np.ones(1, dtype=bool)
         self._miss = np.zeros(1, dtype=bool)
+        #: the model's parameter vector as one row ``(1, k)``, shared by every copy
+        self._params = np.ascontiguousarray(model.rows().params.reshape(1, -1))
         #: wall time spent in :meth:`update` since construction, in s, and the number of calls, both
         #: without the first call (which compiles the kernel in a fresh process; its time is
         #: :attr:`first_update_seconds`)
@@ -224,31 +226,18 @@ class Estimator:
         """The model's row functions (:class:`~sdre_gym.kernels.ModelRows`)."""
         return self.model.rows()
 
-    @property
-    def _params(self) -> np.ndarray:
-        """The model's parameter vector as one row ``(1, k)``, shared by every copy."""
-        p = self.__dict__.get("_params_cache")
-        if p is None:
-            p = np.ascontiguousarray(self.rows.params.reshape(1, -1))
-            self.__dict__["_params_cache"] = p
-        return p
-
     def _kernel(self) -> Any:
         """This filter's update kernel (built once per instance from :meth:`_build_kernel`)."""
         k = self.__dict__.get("_kernel_cache")
         if k is None:
-            k = self._build_kernel()
-            self.__dict__["_kernel_cache"] = k
+            k = self.__dict__["_kernel_cache"] = self._build_kernel()
         return k
 
     def _build_kernel(self) -> Any:
         raise NotImplementedError
 
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state.pop("_kernel_cache", None)  # compiled closures: rebuilt on demand
-        state.pop("_params_cache", None)
-        return state
+    def __getstate__(self) -> dict[str, Any]:  # compiled closures and typed lists (``*_cache``): rebuilt on demand
+        return {k: v for k, v in self.__dict__.items() if not k.endswith("_cache")}
 
     # ----------------------------------------------------------------- public API
     def reset(self, mean: Any, cov: Any, seed: SeedLike = None, mask: Any = None) -> np.ndarray:

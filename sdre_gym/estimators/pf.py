@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numba.typed import List as TypedList
 
-from sdre_gym.estimators.base import Estimator, SeedLike, discrete_noise
+from sdre_gym.estimators.base import Estimator, SeedLike, check_integer, check_real, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     chol_psd,
@@ -422,30 +422,6 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
 
 
 # ------------------------------------------------------------------------------------ the filter
-def _as_float(value: Any, name: str) -> float:
-    try:
-        if isinstance(value, bool | np.bool_ | str):
-            raise TypeError
-        return float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a real number, got {value!r}") from exc
-
-
-def _as_int(value: Any, name: str, low: int) -> int:
-    bad = isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer | float | np.floating)
-    if not bad:
-        f = float(value)
-        bad = not (math.isfinite(f) and f == int(f) and f >= low)
-    if bad:
-        raise ValueError(f"{name} must be an integer in [{low}, inf), got {value!r}")
-    return int(value)
-
-
-def _check(ok: bool, name: str, bound: str, value: Any) -> None:
-    if not ok:
-        raise ValueError(f"{name} must be in {bound}, got {value!r}")
-
-
 class ParticleFilter(Estimator):
     """Bootstrap particle filter (paper Sec. III-B) with moment-preserving regularisation.
 
@@ -525,26 +501,25 @@ class ParticleFilter(Estimator):
         integrator: str = "heun",
         nan_policy: str = "skip",
     ) -> None:
-        P = self.n_particles = _as_int(n_particles, "n_particles", 2)
+        P = self.n_particles = check_integer(n_particles, "n_particles", 2)
         super().__init__(model, nan_policy=nan_policy)
         n = self.n_state
-        self.process_inflation = inflation = _as_float(process_inflation, "process_inflation")
-        _check(math.isfinite(inflation) and inflation >= 1.0, "process_inflation", "[1, inf)", process_inflation)
+        self.process_inflation = inflation = check_real(process_inflation, "process_inflation", "[1, inf)",
+                                                        lambda v: math.isfinite(v) and v >= 1.0)
         self.process_cov, self.meas_cov = discrete_noise(model, process_cov, meas_cov, inflation)
-        self.resample_threshold = thr = _as_float(resample_threshold, "resample_threshold")
-        _check(0.0 < thr <= 1.0, "resample_threshold", "(0, 1]", resample_threshold)
+        self.resample_threshold = thr = check_real(resample_threshold, "resample_threshold", "(0, 1]",
+                                                   lambda v: 0.0 < v <= 1.0)
         h_opt = kernel_bandwidth(P, n)
-        self.regularization = reg = _as_float(regularization, "regularization")
-        _check(0.0 <= reg < 1.0 / h_opt, "regularization",
-               f"[0, {1.0 / h_opt:.6g}) (bandwidth h = regularization * {h_opt:.6g} below 1)", regularization)
+        self.regularization = reg = check_real(
+            regularization, "regularization", f"[0, {1.0 / h_opt:.6g}) (bandwidth h = regularization * "
+            f"{h_opt:.6g} below 1)", lambda v: 0.0 <= v < 1.0 / h_opt)
         #: the Liu-West bandwidth ``h`` and shrinkage ``a = sqrt(1 - h^2)``
         self.bandwidth = reg * h_opt
         self.shrinkage = math.sqrt(1.0 - self.bandwidth**2)
-        self.min_log_likelihood = mll = _as_float(min_log_likelihood, "min_log_likelihood")
-        _check(mll < 0.0, "min_log_likelihood", "[-inf, 0)", min_log_likelihood)  # NaN fails too
-        self.recover_after = _as_int(recover_after, "recover_after", 1)
-        self.escape_factor = esc = _as_float(escape_factor, "escape_factor")
-        _check(esc >= 1.0, "escape_factor", "[1, inf]", escape_factor)
+        self.min_log_likelihood = mll = check_real(min_log_likelihood, "min_log_likelihood", "[-inf, 0)",
+                                                   lambda v: v < 0.0)
+        self.recover_after = check_integer(recover_after, "recover_after", 1)
+        self.escape_factor = esc = check_real(escape_factor, "escape_factor", "[1, inf]", lambda v: v >= 1.0)
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
         self.integrator = integrator
@@ -575,16 +550,11 @@ class ParticleFilter(Estimator):
         return pf_kernel(self.rows, self.integrator)
 
     def _gen_arg(self) -> Any:
-        """The generators as the kernel takes them (a typed list for compiled kernels)."""
+        """The generators as the kernel takes them (a typed list for compiled kernels; not pickled)."""
         g = self.__dict__.get("_gen_cache")
         if g is None:
             g = self.__dict__["_gen_cache"] = TypedList(self._gens) if self.rows.jit else list(self._gens)
         return g
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = super().__getstate__()
-        state.pop("_gen_cache", None)  # rebuilt on demand, around the same Generator objects
-        return state
 
     def _generator(self, seed: Any, copy: int | None) -> np.random.Generator:
         """The generator for one copy: ``copy`` is its index in a batch (``None``: one filter)."""

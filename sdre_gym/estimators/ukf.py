@@ -38,13 +38,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike, discrete_noise
+from sdre_gym.estimators.base import Estimator, SeedLike, all_finite, check_real, discrete_noise
 from sdre_gym.kernels import ModelRows, chol_solve_rows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
 from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import as_finite_array
 
 __all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "merwe_weights", "chol_jitter", "sigma_points",
-           "weighted_outer", "resolved", "all_finite", "ukf_kernel"]
+           "weighted_outer", "resolved", "ukf_kernel"]
 
 #: relative diagonal jitters tried, in order, by :func:`chol_jitter` (times ``trace / n``)
 JITTERS: tuple[float, ...] = (1e-12, 1e-9, 1e-6, 1e-3, 1.0)
@@ -64,26 +63,15 @@ def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[f
     :raises ValueError: naming the parameter and its range, or if ``alpha**2 (n + kappa)`` is not
         a positive normal number.
     """
-    a = _real(alpha, "alpha")
-    if not 0.0 < a <= 1.0:
-        raise ValueError(f"alpha must be in (0, 1], got {alpha!r}")
-    b = _real(beta, "beta")
-    if not b >= 0.0:
-        raise ValueError(f"beta must be in [0, inf), got {beta!r}")
-    k = float(max(3 - n, 0)) if kappa is None else _real(kappa, "kappa")
-    if not n + k > 0.0:
-        raise ValueError(f"kappa must be in (-n, inf) = ({-n}, inf), got {kappa!r}")
+    a = check_real(alpha, "alpha", "(0, 1]", lambda v: 0.0 < v <= 1.0, finite=True)
+    b = check_real(beta, "beta", "[0, inf)", lambda v: v >= 0.0, finite=True)
+    k = float(max(3 - n, 0)) if kappa is None else check_real(kappa, "kappa", f"(-n, inf) = ({-n}, inf)",
+                                                              lambda v: n + v > 0.0, finite=True)
     spread = a**2 * (n + k)
     if not (math.isfinite(spread) and spread >= np.finfo(float).tiny and math.isfinite(0.5 / spread)):
         raise ValueError(f"alpha**2 * (n + kappa) must be a positive normal number, got {spread!r} "
                          f"(alpha={alpha!r}, kappa={kappa!r})")
     return a, b, k
-
-
-def _real(value: Any, name: str) -> float:
-    if isinstance(value, bool) or np.iscomplexobj(value):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
-    return float(as_finite_array(value, name, ()))
 
 
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -183,19 +171,6 @@ def resolved(x: np.ndarray, P: np.ndarray, spread: float) -> bool:  # pragma: no
 
 
 @njit
-def all_finite(x: np.ndarray, P: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """Whether ``x (n,)`` and ``P (n, n)`` hold only finite numbers."""
-    n = x.shape[0]
-    for a in range(n):
-        if not math.isfinite(x[a]):
-            return False
-        for b in range(n):
-            if not math.isfinite(P[a, b]):
-                return False
-    return True
-
-
-@njit
 def weighted_outer(D: np.ndarray, E: np.ndarray, Wc: np.ndarray, noise: np.ndarray, out: np.ndarray,
                    sym: bool) -> None:  # pragma: no cover - compiled
     """``out (d, e) = sum_s Wc_s D_s E_s' + noise`` for deviations ``D (2n+1, d)``, ``E (2n+1, e)``;
@@ -232,7 +207,7 @@ def _factor_scaled(Pm: np.ndarray, spread: float, M: np.ndarray, L: np.ndarray) 
 @njit
 def _estimate_kind(x: np.ndarray, P: np.ndarray, spread: float) -> int:  # pragma: no cover - compiled
     """The failure kind of an estimate: 0 (none), ``_NOT_FINITE`` or ``_UNRESOLVED``."""
-    if not all_finite(x, P):
+    if not (all_finite(x.reshape(1, x.shape[0])) and all_finite(P)):
         return _NOT_FINITE
     return 0 if resolved(x, P, spread) else _UNRESOLVED
 
@@ -243,15 +218,6 @@ def _fail(status: np.ndarray, i: int, stage: int, kind: int) -> bool:  # pragma:
     if kind:
         status[i] = 4 * stage + kind
     return kind != 0
-
-
-@njit
-def _store(xs: np.ndarray, Ps: np.ndarray, x: np.ndarray, P: np.ndarray) -> None:  # pragma: no cover
-    """``x[:] = xs``, ``P[:] = Ps``."""
-    for a in range(x.shape[0]):
-        x[a] = xs[a]
-        for b in range(x.shape[0]):
-            P[a, b] = Ps[a, b]
 
 
 # ------------------------------------------------------------------------------ the kernel
@@ -306,7 +272,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
                 if _fail(status, i, _PREDICTED, _estimate_kind(xp, Pp, spread)):
                     failed += 1
                 else:
-                    _store(xp, Pp, x, Pi)
+                    x[:], Pi[:] = xp, Pp
                 continue
             # ---- correct: sigma points of N(x-, P-) (regenerated) through h
             code = _factor_scaled(Pp, spread, M, L)
@@ -356,7 +322,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             if _fail(status, i, _UPDATED, _estimate_kind(xn, Pn, spread)):
                 failed += 1
             else:
-                _store(xn, Pn, x, Pi)
+                x[:], Pi[:] = xn, Pn
         return failed
 
     return jit_if(ukf, rows.jit)
