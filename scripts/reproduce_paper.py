@@ -595,7 +595,8 @@ def _publish(tmp: Path, out: Path) -> None:
 
 
 def _write_outputs(folder: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> str:
-    """``results.json`` (atomically), ``results.csv`` and ``report.md`` in ``folder``; returns the report."""
+    """``results.json``, ``results.csv`` and ``report.md`` in ``folder`` (the run's temporary folder, which
+    :func:`_publish` puts in place as a whole); returns the report."""
     (folder / "results.json").write_text(json.dumps(json_safe(results), indent=1, allow_nan=False))
     with open(folder / "results.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
