@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "HALF_MAX",
     "as_finite_array",
     "check_int",
     "check_positive",
@@ -40,17 +41,22 @@ def as_finite_array(value: Any, name: str, shape: tuple[int, ...] | None = None)
     return arr
 
 
-def check_positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
-    """Return ``value`` as a float, checking that it is finite and > 0 (or >= 0).
+#: half the largest float: a bound ``b`` up to this keeps the width ``2 b`` of a box ``[-b, b]`` finite
+HALF_MAX = 0.5 * float(np.finfo(np.float64).max)
 
+
+def check_positive(value: Any, name: str, *, allow_zero: bool = False, high: float = math.inf) -> float:
+    """Return ``value`` as a float, checking that it is finite and > 0 (or >= 0), and at most ``high``.
+
+    :param high: the largest allowed value (e.g. :data:`HALF_MAX` for the half-width of a box).
     :raises ValueError: naming ``name`` and the allowed range.
     """
     try:
         v = float(value)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a real number, got {value!r}") from exc
-    bound = "(0, inf)" if not allow_zero else "[0, inf)"
-    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+    bound = ("[0, " if allow_zero else "(0, ") + ("inf)" if high == math.inf else f"{high:.4g}]")
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero) or v > high:
         raise ValueError(f"{name} must be finite and in {bound}, got {value!r}")
     return v
 

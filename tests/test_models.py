@@ -315,12 +315,19 @@ def make(env_id: str, **kwargs):
         ({"m": 1e308}, ("m", "l")),  # m l^2 overflows: was OverflowError
         ({"m": 1e308, "l": 1e308}, ("m", "l")),
         ({"k": 1e308}, ("k", "m")),
-        ({"max_torque": 1e308}, ("max_torque",)),  # the action box's width overflows (was OverflowError on sample)
+        # the width of the action box or of the safe region overflows (was OverflowError on sample)
+        ({"max_torque": 1e308}, ("max_torque",)),
+        ({"max_angle_error": 1e308}, ("max_angle_error",)),
+        ({"max_speed": 1e308}, ("max_speed",)),
+        ({"env": "SDREVanDerPol-v0", "max_action": 1e308}, ("max_action",)),
+        ({"env": "SDREVanDerPol-v0", "max_state": 1e308}, ("max_state",)),
+        ({"env": "SDREVanDerPol-v0", "mu": 1e309}, ("mu",)),
     ],
 )
-def test_extreme_pendulum_parameters_are_value_errors_that_name_them(kwargs, named):
+def test_extreme_model_parameters_are_value_errors_that_name_them(kwargs, named):
+    kwargs = dict(kwargs)
     with pytest.raises(ValueError) as exc:
-        make("SDREPendulum-v0", **kwargs)
+        make(kwargs.pop("env", "SDREPendulum-v0"), **kwargs)
     for name in named:
         assert f"{name}=" in str(exc.value) or f"{name} must" in str(exc.value), str(exc.value)
 
@@ -334,10 +341,22 @@ def test_a_tiny_max_angle_error_blames_itself_not_state_low():
 def test_the_largest_finite_parameters_that_make_sense_still_build():
     env = make("SDREPendulum-v0", m=1e-300)  # 1/(m l^2) = 4e299 is finite: a valid (if extreme) model
     assert env.unwrapped.model.m == 1e-300
-    env = make("SDREPendulum-v0", max_torque=1e300)
-    assert env.action_space.contains(env.action_space.sample())
-    env = make("SDREVanDerPol-v0", max_action=1e300)
-    assert env.action_space.contains(env.action_space.sample())
+    from sdre_gym.validation import HALF_MAX
+
+    for env in (make("SDREPendulum-v0", max_torque=HALF_MAX, max_angle_error=HALF_MAX, max_speed=HALF_MAX),
+                make("SDREVanDerPol-v0", max_action=HALF_MAX, max_state=HALF_MAX)):
+        env.reset(seed=0)
+        for space in (env.action_space, env.observation_space):
+            assert space.contains(space.sample())
+    # a user model's bounds: a box too wide to sample names them; an infinite bound is unbounded, allowed
+    with pytest.raises(ValueError, match="state_high - state_low must be finite"):
+        ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0]]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1,
+                 state_low=-1e308, state_high=1e308)
+    with pytest.raises(ValueError, match="action_high - action_low must be finite"):
+        ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0]]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1,
+                 action_low=-1e308, action_high=1e308)
+    ODEModel(lambda x, u: np.array([x[1], -x[0] + u[0]]), lambda x: x[:1], n_state=2, n_action=1, n_obs=1,
+             state_low=-np.inf, state_high=np.inf)
 
 
 @pytest.mark.parametrize("env_id", ["SDREPendulum-v0", "SDREVanDerPol-v0"])

@@ -90,11 +90,21 @@ class SDCModel:
         self.state_high = self._bound(state_high, "state_high", n)
         if np.any(self.state_low >= self.state_high):
             raise ValueError("state_low must be below state_high in every component")
+        both = np.isfinite(self.state_low) & np.isfinite(self.state_high)
+        with np.errstate(over="ignore"):
+            state_width = self.state_high - self.state_low
+        if not np.all(np.isfinite(state_width)[both]):
+            raise ValueError(
+                "state_high - state_low must be finite where both are finite (a wider box cannot be sampled), "
+                f"got state_low={self.state_low.tolist()}, state_high={self.state_high.tolist()}"
+            )
         self.action_low = as_finite_array(np.broadcast_to(action_low, (m,)), "action_low", (m,))
         self.action_high = as_finite_array(np.broadcast_to(action_high, (m,)), "action_high", (m,))
         if np.any(self.action_low >= self.action_high):
             raise ValueError("action_low must be below action_high in every component")
-        if not np.all(np.isfinite(self.action_high - self.action_low)):
+        with np.errstate(over="ignore"):
+            action_width = self.action_high - self.action_low
+        if not np.all(np.isfinite(action_width)):
             raise ValueError(
                 "action_high - action_low must be finite in every component (an action box wider than "
                 f"{_DBL_MAX:.3g} cannot be sampled), got action_low={self.action_low.tolist()}, "

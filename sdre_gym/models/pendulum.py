@@ -23,11 +23,9 @@ import numpy as np
 
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import check_positive
+from sdre_gym.validation import HALF_MAX, check_positive
 
 __all__ = ["PendulumModel"]
-
-_DBL_MAX = float(np.finfo(np.float64).max)
 
 
 
@@ -81,10 +79,11 @@ class PendulumModel(SDCModel):
     :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``).
     :param Q: state weight (paper: ``diag(10, 10)``).
     :param R: action weight (paper: ``0.1``).
-    :param max_torque: symmetric action bound in N m (default 50: the SDRE
+    :param max_torque: symmetric action bound in N m, in ``(0, HALF_MAX]`` (default 50: the SDRE
         controller peaks at 9.7 N m, on the first step, in the paper's scenario).
-    :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad.
-    :param max_speed: safe region ``|omega| <= max_speed`` rad/s.
+    :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad, in ``(0, HALF_MAX]``.
+    :param max_speed: safe region ``|omega| <= max_speed`` rad/s, in ``(0, HALF_MAX]``
+        (:data:`sdre_gym.validation.HALF_MAX`: every box keeps a finite width).
     :param substeps: RK4 sub-steps per sample interval.
     """
 
@@ -115,11 +114,10 @@ class PendulumModel(SDCModel):
         self.l = check_positive(l, "l")
         self.k = check_positive(k, "k", allow_zero=True)
         self.g = check_positive(g, "g", allow_zero=True)
-        max_torque = check_positive(max_torque, "max_torque")
-        if not math.isfinite(2.0 * max_torque):  # the action box [-max_torque, max_torque] has a finite width
-            raise ValueError(f"max_torque must be in (0, {0.5 * _DBL_MAX:.3g}] N m, got {max_torque!r}")
-        max_angle_error = check_positive(max_angle_error, "max_angle_error")
-        max_speed = check_positive(max_speed, "max_speed")
+        # half-widths of the action box and the safe region: their boxes must have a finite width (to be sampled)
+        max_torque = check_positive(max_torque, "max_torque", high=HALF_MAX)
+        max_angle_error = check_positive(max_angle_error, "max_angle_error", high=HALF_MAX)
+        max_speed = check_positive(max_speed, "max_speed", high=HALF_MAX)
         # the derived coefficients of the dynamics must be finite (and 1/(m l^2) positive)
         l2 = self.l * self.l
         ml2 = self.m * l2

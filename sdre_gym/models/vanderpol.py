@@ -12,18 +12,13 @@ there), so the Riccati solution stays finite and the gain goes smoothly to 0.
 
 from __future__ import annotations
 
-import math
 from typing import Any
-
-import numpy as np
 
 from sdre_gym.kernels import njit
 from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import check_positive
+from sdre_gym.validation import HALF_MAX, check_positive
 
 __all__ = ["VanDerPolModel"]
-
-_DBL_MAX = float(np.finfo(np.float64).max)
 
 
 @njit
@@ -71,9 +66,10 @@ class VanDerPolModel(SDCModel):
     :param meas_cov: ``Sigma_v`` (default ``0.01``).
     :param Q: state weight (paper: ``I``).
     :param R: action weight (paper: ``0.1``).
-    :param max_action: symmetric action bound (default 20; the full-state SDRE controller
+    :param max_action: symmetric action bound, in ``(0, HALF_MAX]`` (default 20; the full-state SDRE controller
         peaks at 6.1 on the first step in the paper's scenario, about 2.9 on the SDRE-KF estimate).
-    :param max_state: safe region ``|x_i| <= max_state``.
+    :param max_state: safe region ``|x_i| <= max_state``, in ``(0, HALF_MAX]``
+        (:data:`sdre_gym.validation.HALF_MAX`: every box keeps a finite width).
     :param substeps: RK4 sub-steps per sample interval.
     """
 
@@ -97,10 +93,9 @@ class VanDerPolModel(SDCModel):
         substeps: int = 1,
     ) -> None:
         self.mu = check_positive(mu, "mu", allow_zero=True)
-        max_action = check_positive(max_action, "max_action")
-        if not math.isfinite(2.0 * max_action):  # the action box [-max_action, max_action] has a finite width
-            raise ValueError(f"max_action must be in (0, {0.5 * _DBL_MAX:.3g}], got {max_action!r}")
-        max_state = check_positive(max_state, "max_state")
+        # half-widths of the action box and the safe region: their boxes must have a finite width (to be sampled)
+        max_action = check_positive(max_action, "max_action", high=HALF_MAX)
+        max_state = check_positive(max_state, "max_state", high=HALF_MAX)
         super().__init__(
             dt=dt,
             process_cov=process_cov,
