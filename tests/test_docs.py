@@ -23,7 +23,7 @@ DOCS = ROOT / "docs"
 
 #: pages the nav lists that other work adds; until they are in the tree, the build uses a stand-in
 #: (with a warning) and links to them are accepted. Remove an entry once its page is committed.
-PENDING_PAGES = {"rl.md": "RL comparison", "robustness.md": "Robustness"}
+PENDING_PAGES = {"rl.md": "RL comparison"}
 
 #: folders that scripts write into (git-ignored, absent from a clone): paths there name outputs, not files
 GENERATED = ("results", "build")
@@ -193,8 +193,13 @@ def _tree_copy(dest: Path) -> Path:
                 (dest / name).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(src, dest / name)
     else:
-        shutil.copytree(ROOT, dest, dirs_exist_ok=True,
-                        ignore=shutil.ignore_patterns(".git", ".venv", "__pycache__", *GENERATED, "*.egg-info"))
+        caches = shutil.ignore_patterns(".git", ".venv", "__pycache__", "*.egg-info", ".*_cache")
+
+        def ignore(folder: str, names: list[str]) -> set[str]:
+            top = set(GENERATED) & set(names) if Path(folder) == ROOT else set()  # results/ at the top only
+            return set(caches(folder, names)) | top
+
+        shutil.copytree(ROOT, dest, dirs_exist_ok=True, ignore=ignore)
     return dest
 
 
