@@ -597,10 +597,9 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         self._xrow[:] = x
 
     def _info(self, reason: str | None, y: np.ndarray) -> dict[str, Any]:
-        info = {"state": self._xrow.copy(), "action": self._urow.copy(), "measurement": y.copy(),
-                "t": self._k * self.dt, "termination_reason": reason}
-        info.update(self._pert.info(True))
-        return info
+        extra = self._pert.info(True)
+        return {"state": self._xrow.copy(), "action": self._urow.copy(), "measurement": y.copy(),
+                "t": self._k * self.dt, "termination_reason": reason, **extra}
 
     # --------------------------------------------------------------- gym API
     def reset(

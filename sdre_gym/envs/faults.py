@@ -344,6 +344,8 @@ class Perturbations:
         self.values = np.tile(np.array(space.base, dtype=np.float64), (N, 1))
         self.models: list[SDCModel | None] = [None] * N
         self.changed = False  # some copy runs on parameters other than the env's
+        self._params0 = dict(zip(space.names, space.base, strict=True))  # copy 0's, as info reports them
+        self._reports = faults.on  # info carries fault keys
         self.F = np.zeros((N, faults.n_uniforms)) if faults.n_uniforms else None
         self._fault_rng: np.random.Generator | list[np.random.Generator] | None = None
         k = faults.delay
@@ -434,6 +436,7 @@ class Perturbations:
                 self.models[i], self.P[i] = model, model.rows().params
             self.values[i] = [values[k] for k in space.names]
         self.changed = any(m is not None for m in self.models)
+        self._params0 = dict(zip(space.names, self.values[0].tolist(), strict=True))
 
     def disturb(self, t: np.ndarray, X: np.ndarray, dt: float) -> None:
         """Before a step: the disturbances ``D`` at the times ``t (N,)`` (s) and states ``X (N, n)``."""
@@ -478,11 +481,12 @@ class Perturbations:
         (dropout or delay), ``"outlier"``, ``"disturbance"`` where switched on. Scalars and ``(m,)``
         for a single env, ``(N,)`` and ``(N, m)`` arrays for a vector env."""
         f = self.faults
-        names = self.space.names
         if single:
-            out: dict[str, Any] = {"params": dict(zip(names, self.values[0].tolist(), strict=True))}
+            out: dict[str, Any] = {"params": self._params0.copy()}
         else:
-            out = {"params": {k: self.values[:, j].copy() for j, k in enumerate(names)}}
+            out = {"params": {k: self.values[:, j].copy() for j, k in enumerate(self.space.names)}}
+        if not self._reports:
+            return out
         if f.dropout > 0.0 or f.delay > 0:
             out["measurement_missing"] = bool(self.missing[0]) if single else self.missing.copy()
         if f.outlier_rate > 0.0:
