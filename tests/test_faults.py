@@ -442,3 +442,15 @@ def test_fault_levels_share_the_noise_of_a_seed() -> None:
             np.testing.assert_array_equal(x1, x2)
             if not kw.get("dropout") and not kw.get("outliers", (0,))[0]:
                 np.testing.assert_array_equal(o1, o2)
+
+
+def test_shared_rng_vector_env_draws_each_copy_its_own_parameters() -> None:
+    def draws(seed):
+        venv = gym.make_vec("SDREVanDerPol-v0", num_envs=8, param_dist={"mu": ("uniform", 0.5, 1.5)})
+        _, info = venv.reset(seed=seed)
+        return info["params"]["mu"]
+
+    a, b = draws(4), draws(4)
+    np.testing.assert_array_equal(a, b)
+    assert len(set(a.tolist())) == 8 and np.all((0.5 <= a) & (a <= 1.5))
+    assert not np.array_equal(a, draws(5))
