@@ -41,8 +41,8 @@ from gymnasium import spaces
 
 from sdre_gym.envs.faults import Faults, ParamSpace, Perturbations, build_nominal
 from sdre_gym.kernels import ModelRows, flow_kernel, kernel_factory, quiet_if_python
-from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import as_finite_array, check_covariance
+from sdre_gym.models.base import MAX_SUBSTEPS, SDCModel
+from sdre_gym.validation import as_finite_array, check_covariance, check_int
 
 __all__ = ["SDREEnv", "SimConfig", "sim_config", "simulator_kernel", "observation_bounds", "psd_factor",
            "check_int", "check_state", "check_actions", "initial_states", "TERMINATION_REASONS", "MAX_SUBSTEPS",
@@ -54,8 +54,6 @@ SKIP, STEP, RESET, RESET_EXACT = -1, 0, 1, 2
 TERMINATION_REASONS: tuple[str | None, ...] = (None, "left_safe_region", "non_finite_state")
 #: the keys of ``reset(options=...)`` (``"reset_mask"``: the vector env only)
 RESET_OPTIONS = ("initial_state", "params", "reset_mask")
-#: the largest number of RK4 sub-steps per sample interval an env accepts
-MAX_SUBSTEPS = 1_000_000
 #: observation bounds are the measured safe region padded by this many measurement standard deviations
 OBS_PAD_SIGMAS = 10.0
 INTEGRATORS = ("rk4", "euler-maruyama")
@@ -69,20 +67,6 @@ _RESETTING.flags.writeable = _ZERO_STEPS.flags.writeable = False
 
 
 # ---------------------------------------------------------------------- validation helpers
-def check_int(value: Any, name: str, low: int = 1, high: int = 2**62) -> int:
-    """``value`` as an int in ``[low, high]``: an integer, or a float with an integral value.
-
-    :raises ValueError: naming ``name`` and the range for anything else (a string, ``None``,
-        NaN, inf, ``1.5``, a bool, a value out of range).
-    """
-    ok = not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer | float | np.floating)
-    if ok and isinstance(value, float | np.floating):
-        ok = math.isfinite(value) and float(value).is_integer()
-    if ok and low <= int(value) <= high:
-        return int(value)
-    raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
-
-
 def check_scale(value: Any, name: str) -> float:
     """A noise scale factor: a finite float ``>= 0``. :raises ValueError: naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) or not (
