@@ -156,47 +156,95 @@ def kernel_factory(build: Callable[..., Any]) -> Callable[..., Any]:
 
 
 # ------------------------------------------------------------------------------ the flow
+@njit(inline="always")
+def _stage_tangent(J: np.ndarray, Dprev: np.ndarray, c: float, out: np.ndarray) -> None:  # pragma: no cover
+    """``out = J (I + c Dprev)``: the tangent of an RK4 stage."""
+    n = J.shape[0]
+    for a in range(n):
+        for b in range(n):
+            s = J[a, b]
+            for q in range(n):
+                s += c * (J[a, q] * Dprev[q, b])
+            out[a, b] = s
+
+
 @kernel_factory
-def flow_kernel(rows: ModelRows) -> Callable[..., None]:
-    """The RK4 flow of one state under zero-order hold, ``k`` steps of ``h`` seconds.
+def flow_kernel(rows: ModelRows, tangent: bool = False) -> Callable[..., None]:
+    """The RK4 flow of one state under zero-order hold, ``k`` steps of ``h`` seconds, and with
+    ``tangent`` its exact Jacobian: the one RK4 of the library.
 
-    ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` receives
-    ``Phi(x, u)``; ``work`` is scratch space. ``out`` may be ``x`` itself. For a
-    discrete-time model (``rows.step``) the flow is its map, applied once (``h`` and ``k``
-    are ignored: a map has one step).
+    ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` receives ``Phi(x, u)``;
+    ``work`` is scratch space. ``out`` may be ``x`` itself. With ``tangent``,
+    ``flowjac(x, u, p, h, k, out, F (n, n), work, D (6, n, n), Fu (n, m), H (p, n))`` also writes
+    ``F = d Phi / dx``, each RK4 stage differentiated with the model's ``jac`` row:
+    ``F = prod_j (I + h/6 (D1 + 2 D2 + 2 D3 + D4))`` with ``D1 = J(x)``, ``D2 = J(x2)(I + h/2 D1)``,
+    ``D3 = J(x3)(I + h/2 D2)``, ``D4 = J(x4)(I + h D3)`` (``D``, ``Fu``, ``H`` scratch); ``out`` is
+    the same operations' value either way. For a discrete-time model (``rows.step``) the flow is
+    its map, applied once (``h`` and ``k`` are ignored: a map has one step), and ``F`` its
+    Jacobian ``dF/dx`` from the ``jac`` row.
     """
-    if rows.step is not None:
-        step = rows.step
-
-        def flow_map(x, u, p, h, k, out, work):  # pragma: no cover - run as is
-            step(x, u, p, work[4])
-            for j in range(x.shape[0]):
-                out[j] = work[4, j]
-
-        return jit_if(flow_map, rows.jit, inline=True)
-    f = rows.f
+    f, jac, step = rows.f, rows.jac, rows.step
     n_const = rows.dims[0] if rows.dims is not None else 0
 
-    def flow(x, u, p, h, k, out, work):  # pragma: no cover - compiled or run as is
+    def flow_map(x, u, p, h, k, out, F, work, D, Fu, H):  # pragma: no cover - run as is
+        if tangent:
+            jac(x, u, p, F, Fu, H)  # dF/dx at x, before out (possibly x itself) is written
+        step(x, u, p, work[4])
+        for j in range(x.shape[0]):
+            out[j] = work[4, j]
+
+    def rk4(x, u, p, h, k, out, F, work, D, Fu, H):  # pragma: no cover - compiled or run as is
         n = n_const if n_const else x.shape[0]  # a constant where the rows declare it: loops unroll
         k1, k2, k3, k4, z = work[0], work[1], work[2], work[3], work[4]
         for j in range(n):
             out[j] = x[j]
+        if tangent:
+            D1, D2, D3, D4, J, T = D[0], D[1], D[2], D[3], D[4], D[5]
+            for j in range(n):
+                for c in range(n):
+                    F[j, c] = 1.0 if j == c else 0.0
         h2 = 0.5 * h
         h6 = h / 6.0
         for _ in range(k):
             f(out, u, p, k1)
+            if tangent:
+                jac(out, u, p, D1, Fu, H)
             for j in range(n):
                 z[j] = out[j] + h2 * k1[j]
             f(z, u, p, k2)
+            if tangent:
+                jac(z, u, p, J, Fu, H)
+                _stage_tangent(J, D1, h2, D2)
             for j in range(n):
                 z[j] = out[j] + h2 * k2[j]
             f(z, u, p, k3)
+            if tangent:
+                jac(z, u, p, J, Fu, H)
+                _stage_tangent(J, D2, h2, D3)
             for j in range(n):
                 z[j] = out[j] + h * k3[j]
             f(z, u, p, k4)
+            if tangent:
+                jac(z, u, p, J, Fu, H)
+                _stage_tangent(J, D3, h, D4)
             for j in range(n):
                 out[j] = out[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            if tangent:
+                for a in range(n):  # J = I + h/6 (D1 + 2 D2 + 2 D3 + D4): this step's Jacobian
+                    for c in range(n):
+                        J[a, c] = (1.0 if a == c else 0.0) + h6 * (D1[a, c] + 2.0 * D2[a, c] + 2.0 * D3[a, c]
+                                                                   + D4[a, c])
+                matmul(J, F, T)
+                for a in range(n):
+                    for c in range(n):
+                        F[a, c] = T[a, c]
+
+    body = jit_if(rk4 if step is None else flow_map, rows.jit, inline=True)
+    if tangent:
+        return body
+
+    def flow(x, u, p, h, k, out, work):  # pragma: no cover - compiled or run as is
+        body(x, u, p, h, k, out, work, work, work, work, work)  # the tangent's arguments: unused
 
     return jit_if(flow, rows.jit, inline=True)
 

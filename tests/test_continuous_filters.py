@@ -24,10 +24,10 @@ from sdre_gym.estimators.base import MAX_SUBSTEPS
 from sdre_gym.estimators.ekf import (
     DiscreteExtendedKalmanFilter,
     ExtendedKalmanFilter,
-    flow_jacobian_kernel,
     joseph_update,
 )
 from sdre_gym.estimators.sdre_kf import SDREKalmanFilter, phi_correction
+from sdre_gym.kernels import flow_kernel
 from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel
 from sdre_gym.models.base import SDCModel
 from sdre_gym.riccati import RiccatiError, is_observable
@@ -394,8 +394,8 @@ def test_flow_jacobian_is_the_flow_and_its_derivative(which: str) -> None:
         x = model.x_target + rng.normal(size=2)
         u = rng.normal(size=1)
         x_next, F, k = np.empty(2), np.empty((2, 2)), model.substeps
-        flow_jacobian_kernel(model.rows())(x, u, model.rows().params, model.dt / k, k, x_next, F, np.empty((5, 2)),
-                                           np.empty((6, 2, 2)), np.zeros((2, 1)), np.zeros((1, 2)))
+        flow_kernel(model.rows(), True)(x, u, model.rows().params, model.dt / k, k, x_next, F, np.empty((5, 2)),
+                                        np.empty((6, 2, 2)), np.zeros((2, 1)), np.zeros((1, 2)))
         np.testing.assert_array_equal(x_next, model.flow(x, u))  # the same operations as the one RK4
         eps = 1e-6
         F_fd = np.stack([(model.flow(x + eps * d, u) - model.flow(x - eps * d, u)) / (2 * eps) for d in np.eye(2)],

@@ -13,7 +13,7 @@ The discretisation is the SDRE-KF's Lie splitting (:mod:`sdre_gym.estimators.sdr
 each part exact for the frozen linearisation: per sub-step of ``h = dt / substeps``,
 
 1. *predict*: ``x^- = Phi_h(x_hat, u)`` with the model's RK4 flow and ``P^- = F P F' + W h``,
-   ``F = dPhi_h / dx`` the exact Jacobian of that flow (:func:`flow_jacobian_kernel`);
+   ``F = dPhi_h / dx`` the exact Jacobian of that flow (:func:`sdre_gym.kernels.flow_kernel`);
 2. *correct*: with ``C`` at ``x^-``, ``P' = -P C' R_c^{-1} C P`` and the mean's correction
    over ``h`` are the information-form update ``P(h)^{-1} = P^{-1} + h C' R_c^{-1} C``, a
    Kalman update with measurement covariance ``R_c / h`` (:func:`joseph_update`).
@@ -43,7 +43,7 @@ from sdre_gym.estimators.base import Estimator, SeedLike, check_substeps, contin
 from sdre_gym.kernels import (
     ModelRows,
     chol_solve_rows,
-    jit_if,
+    flow_kernel,
     kernel_factory,
     matmul,
     njit,
@@ -52,89 +52,7 @@ from sdre_gym.kernels import (
 )
 from sdre_gym.models.base import SDCModel
 
-__all__ = ["ExtendedKalmanFilter", "DiscreteExtendedKalmanFilter", "flow_jacobian_kernel", "predict_covariance",
-           "joseph_update", "ekf_kernel"]
-
-
-# ---------------------------------------------------------------------- the RK4 flow's Jacobian
-@njit(inline="always")
-def _stage_tangent(J: np.ndarray, Dprev: np.ndarray, c: float, out: np.ndarray) -> None:  # pragma: no cover
-    """``out = J (I + c Dprev)``: the tangent of an RK4 stage."""
-    n = J.shape[0]
-    for a in range(n):
-        for b in range(n):
-            s = J[a, b]
-            for q in range(n):
-                s += c * (J[a, q] * Dprev[q, b])
-            out[a, b] = s
-
-
-@kernel_factory
-def flow_jacobian_kernel(rows: ModelRows) -> Any:
-    """The RK4 flow of one state and its exact Jacobian, ``k`` steps of ``h`` seconds.
-
-    ``flowjac(x (n,), u (m,), p, h, k, out (n,), F (n, n), work (5, n), D (6, n, n), Fu (n, m),
-    H (p, n))``: ``out`` receives ``Phi(x, u)``, bit for bit :func:`sdre_gym.kernels.flow_kernel`'s
-    value (the same operations), ``F`` its Jacobian ``d Phi / dx``: each RK4 stage
-    differentiated with the model's ``jac`` row, ``F = prod_j (I + h/6 (D1 + 2 D2 + 2 D3 + D4))``
-    with ``D1 = J(x)``, ``D2 = J(x2)(I + h/2 D1)``, ``D3 = J(x3)(I + h/2 D2)``,
-    ``D4 = J(x4)(I + h D3)``. ``work``, ``D``, ``Fu``, ``H`` are scratch; ``out`` may be ``x``.
-    For a discrete-time model (``rows.step``) ``out`` is the map ``F(x, u)`` applied once and
-    ``F`` its Jacobian ``dF/dx`` from the ``jac`` row (``h`` and ``k`` ignored, as
-    :func:`sdre_gym.kernels.flow_kernel` does).
-    """
-    f, jac = rows.f, rows.jac
-    if rows.step is not None:
-        step = rows.step
-
-        def flowjac_map(x, u, p, h, k, out, F, work, D, Fu, H):  # pragma: no cover - run as is
-            jac(x, u, p, F, Fu, H)  # dF/dx at x, before out (possibly x itself) is written
-            step(x, u, p, work[4])
-            for j in range(x.shape[0]):
-                out[j] = work[4, j]
-
-        return jit_if(flowjac_map, rows.jit, inline=True)
-    n_c = rows.dims[0] if rows.dims is not None else 0
-
-    def flowjac(x, u, p, h, k, out, F, work, D, Fu, H):  # pragma: no cover - compiled or run as is
-        n = n_c or x.shape[0]
-        k1, k2, k3, k4, z = work[0], work[1], work[2], work[3], work[4]
-        D1, D2, D3, D4, J, T = D[0], D[1], D[2], D[3], D[4], D[5]
-        for j in range(n):
-            out[j] = x[j]
-            for c in range(n):
-                F[j, c] = 1.0 if j == c else 0.0
-        h2 = 0.5 * h
-        h6 = h / 6.0
-        for _ in range(k):
-            f(out, u, p, k1)
-            jac(out, u, p, D1, Fu, H)
-            for j in range(n):
-                z[j] = out[j] + h2 * k1[j]
-            f(z, u, p, k2)
-            jac(z, u, p, J, Fu, H)
-            _stage_tangent(J, D1, h2, D2)
-            for j in range(n):
-                z[j] = out[j] + h2 * k2[j]
-            f(z, u, p, k3)
-            jac(z, u, p, J, Fu, H)
-            _stage_tangent(J, D2, h2, D3)
-            for j in range(n):
-                z[j] = out[j] + h * k3[j]
-            f(z, u, p, k4)
-            jac(z, u, p, J, Fu, H)
-            _stage_tangent(J, D3, h, D4)
-            for j in range(n):
-                out[j] = out[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-            for a in range(n):  # J = I + h/6 (D1 + 2 D2 + 2 D3 + D4): this step's Jacobian
-                for c in range(n):
-                    J[a, c] = (1.0 if a == c else 0.0) + h6 * (D1[a, c] + 2.0 * D2[a, c] + 2.0 * D3[a, c] + D4[a, c])
-            matmul(J, F, T)
-            for a in range(n):
-                for c in range(n):
-                    F[a, c] = T[a, c]
-
-    return jit_if(flowjac, rows.jit, inline=True)
+__all__ = ["ExtendedKalmanFilter", "DiscreteExtendedKalmanFilter", "predict_covariance", "joseph_update", "ekf_kernel"]
 
 
 # ------------------------------------------------------------------------- covariance steps
@@ -229,7 +147,7 @@ def ekf_kernel(rows: ModelRows) -> Any:
     """
     hrow, jac = rows.h, rows.jac
     res_y = residual_rows(rows)[0]
-    flowjac = flow_jacobian_kernel(rows)
+    flowjac = flow_kernel(rows, True)  # the RK4 flow and its exact Jacobian
     n_c, m_c, p_c = rows.dims or (0, 0, 0)  # constants where declared: the compiled loops unroll
 
     def update(X, Pc, U, Y, miss, active, P, QR, hm, ms, k, col, counts):  # pragma: no cover
