@@ -1,24 +1,13 @@
 """State estimators behind one interface: SDRE-KF, EKF, PF, UKF (and a discrete EKF cross-check).
 
-Every estimator is an :class:`Estimator`: ``reset(mean, cov, seed=None)``, then
-``update(u, y) -> mean`` once per sample interval (``u`` the action applied
-over the interval, ``y`` the measurement at its end), with ``mean``, ``cov``
-and ``diagnostics``. Build one by name with :func:`make_estimator`.
-
-Each class serves one env and a batch alike: a prior mean ``(n,)`` gives one
-filter, a prior mean ``(N, n)`` gives ``N`` independent copies over a leading
-axis (see :mod:`sdre_gym.estimators.base`).
-:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` runs the same
-classes beside the native vector envs.
-
-Noise parameters: every filter takes ``process_cov`` (its ``Q``) and ``meas_cov``
-(the covariance ``R`` of the *sampled* measurement, default ``model.meas_cov``).
-The continuous filters (``sdre-kf``, ``ekf``) read ``process_cov`` as an intensity
-``W`` (default ``model.process_cov * dt``) and use ``R_c = R dt``; the discrete ones
-(``pf``, ``ukf``, ``dekf``) read it as ``Sigma_w``, the noise on the derivative, and
-use ``process_cov * dt**2`` per step (default ``model.process_cov``). Both defaults
-are the env's true noise. :func:`paper_tuning` is the paper's deliberately inflated
-tuning (``docs/design.md``, "Reading the paper's numbers" and "The filters' time model").
+Every estimator is an :class:`Estimator` (:mod:`sdre_gym.estimators.base`): ``reset(mean, cov,
+seed=None)``, then ``update(u, y) -> mean`` once per sample interval, for one env (a prior mean
+``(n,)``) or a batch (``(N, n)``; the native vector envs use the same classes through
+:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`). Build one by name with
+:func:`make_estimator`. How each filter reads ``process_cov`` and ``meas_cov`` (continuous
+filters: an intensity and ``R_c = R dt``; discrete ones: ``Sigma_w``, ``Sigma_w dt^2`` per step;
+both defaults the env's true noise) is in ``docs/design.md``, "The filters' time model";
+:func:`paper_tuning` is the paper's deliberately inflated tuning ("Reading the paper's numbers").
 """
 
 from __future__ import annotations
@@ -75,7 +64,7 @@ PAPER_N_PARTICLES = 500
 #: prior covariance ``P0 = PAPER_PRIOR_COV * I`` that reproduces the paper's figures (docs/design.md)
 PAPER_PRIOR_COV = 1.0
 
-_SYSTEMS = {"pendulum": "pendulum", "vanderpol": "vanderpol", "vdp": "vanderpol"}
+_SYSTEMS = ("pendulum", "vanderpol", "vdp")
 
 
 def make_estimator(name: str, model: SDCModel, **kwargs: Any) -> Estimator:
@@ -111,8 +100,8 @@ def paper_tuning(
 ) -> dict[str, Any]:
     """The filter tuning that reproduces the paper (``docs/design.md``, "Reading the paper's numbers").
 
-    ``process_cov = 0.1 I`` and ``meas_cov = 0.1`` for every filter, read per
-    filter as in this module's table (continuous filters: intensity ``0.1 I``
+    ``process_cov = 0.1 I`` and ``meas_cov = 0.1`` for every filter, each read as the
+    filter reads its noise (continuous filters: intensity ``0.1 I``
     and ``R_c = 0.1 dt``; discrete filters: per-step ``0.1 dt^2 I``), plus 500
     particles for the PF. The prior that goes with it is ``P0 = I`` around the
     env's ``prior_mean`` (pendulum: the initial state; Van der Pol: the target
@@ -130,12 +119,7 @@ def paper_tuning(
     key = key.removeprefix("sdre")
     if key not in _SYSTEMS:
         raise ValueError(f"system must be 'pendulum' or 'vanderpol', got {system!r}")
-    n = 2
-    out: dict[str, Any] = {
-        "process_cov": PAPER_PROCESS_COV * np.eye(n),
-        "meas_cov": np.array([[PAPER_MEAS_COV]]),
-    }
-    if estimator is not None:
-        if estimator_key(estimator) == "pf":
-            out["n_particles"] = int(n_particles)
+    out: dict[str, Any] = {"process_cov": PAPER_PROCESS_COV * np.eye(2), "meas_cov": np.array([[PAPER_MEAS_COV]])}
+    if estimator is not None and estimator_key(estimator) == "pf":
+        out["n_particles"] = int(n_particles)
     return out

@@ -43,7 +43,7 @@ from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = ["Estimator", "SeedLike", "scan_inputs", "all_finite", "MAX_SUBSTEPS", "check_substeps", "check_real",
-           "check_integer", "continuous_noise", "discrete_noise"]
+           "continuous_noise", "discrete_noise"]
 
 #: what ``reset(..., seed=...)`` accepts: an int, a SeedSequence, a Generator or None
 SeedLike = int | np.random.SeedSequence | np.random.Generator | None
@@ -89,20 +89,6 @@ def check_real(value: Any, name: str, bound: str, ok: Callable[[float], bool], *
     if not ok(v):
         raise ValueError(f"{name} must be in {bound}, got {value!r}")
     return v
-
-
-def check_integer(value: Any, name: str, low: int) -> int:
-    """``value`` as an ``int`` in ``[low, inf)``: an integer or an integral float, not a ``bool``.
-
-    :raises ValueError: naming ``name`` and the range.
-    """
-    bad = isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer | float | np.floating)
-    if not bad:
-        f = float(value)
-        bad = not (math.isfinite(f) and f == int(f) and f >= low)
-    if bad:
-        raise ValueError(f"{name} must be an integer in [{low}, inf), got {value!r}")
-    return int(value)
 
 
 def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -381,8 +367,12 @@ class Estimator:
 
     # ---------------------------------------------------------------- to override
     def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        """Reset copies ``idx (k,)`` from validated ``mean (k, n)`` and ``cov (k, n, n)``."""
-        raise NotImplementedError
+        """Reset copies ``idx (k,)`` from validated ``mean (k, n)`` and ``cov (k, n, n)``; by default
+        the prior is the estimate (filters that propagate a covariance ``_P``)."""
+        N, n = self.num_envs, self.n_state
+        if self._P is None or self._P.shape[0] != N:
+            self._P = np.zeros((N, n, n))
+        self._X[idx], self._P[idx] = mean, cov
 
     def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
         """One interval: ``U (N, m)``, ``Y (N, p)``; ``miss (N,)`` rows without a measurement

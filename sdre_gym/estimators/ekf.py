@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike, check_substeps, continuous_noise, discrete_noise
+from sdre_gym.estimators.base import Estimator, check_substeps, continuous_noise, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     chol_solve_rows,
@@ -206,13 +206,6 @@ class _JosephKalmanFilter(Estimator):
 
     def _build_kernel(self) -> Any:
         return ekf_kernel(self.rows)
-
-    def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        del seed
-        N, n = self.num_envs, self.n_state
-        if self._P is None or self._P.shape[0] != N:
-            self._P = np.zeros((N, n, n))
-        self._X[idx], self._P[idx] = mean, cov
 
     def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
         self._kernel()(self._X, self._P, U, Y, miss, active, self._params, self._QR, self._hm, self._ms, self._k,

@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numba.typed import List as TypedList
 
-from sdre_gym.estimators.base import Estimator, SeedLike, check_integer, check_real, discrete_noise
+from sdre_gym.estimators.base import Estimator, SeedLike, check_real, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     chol_psd,
@@ -40,6 +40,7 @@ from sdre_gym.kernels import (
     residual_rows,
 )
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import check_int
 
 __all__ = ["ParticleFilter", "pf_kernel", "heun_kernel", "systematic_resample", "kernel_bandwidth",
            "INTEGRATORS", "LOG_WEIGHT_FLOOR", "MAX_INFLATION"]
@@ -501,7 +502,7 @@ class ParticleFilter(Estimator):
         integrator: str = "heun",
         nan_policy: str = "skip",
     ) -> None:
-        P = self.n_particles = check_integer(n_particles, "n_particles", 2)
+        P = self.n_particles = check_int(n_particles, "n_particles", 2)
         super().__init__(model, nan_policy=nan_policy)
         n = self.n_state
         self.process_inflation = inflation = check_real(process_inflation, "process_inflation", "[1, inf)",
@@ -518,7 +519,7 @@ class ParticleFilter(Estimator):
         self.shrinkage = math.sqrt(1.0 - self.bandwidth**2)
         self.min_log_likelihood = mll = check_real(min_log_likelihood, "min_log_likelihood", "[-inf, 0)",
                                                    lambda v: v < 0.0)
-        self.recover_after = check_integer(recover_after, "recover_after", 1)
+        self.recover_after = check_int(recover_after, "recover_after", 1)
         self.escape_factor = esc = check_real(escape_factor, "escape_factor", "[1, inf]", lambda v: v >= 1.0)
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")

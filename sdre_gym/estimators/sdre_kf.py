@@ -1,20 +1,18 @@
 """The SDRE Kalman filter: paper Sec. III-C, eqs. (14)-(16).
 
 The steady-state Kalman-Bucy filter of the frozen SDC model, its gain re-solved at the
-estimate (eq. 15)::
+estimate (the paper evaluates ``A``, ``C``, ``K_f`` at the true state, which a filter does not
+know; with the target ``x*``, ``A(x_hat)(x_hat - x*) + B(x_hat) u = f(x_hat, u)`` and
+``h(x*) + C(x_hat)(x_hat - x*) = h(x_hat)``, eq. 14)::
 
     x_hat' = A(x_hat)(x_hat - x*) + B(x_hat) u + L(x_hat) (y - h(x_hat))      eq. (15), line 1
     L      = S C(x_hat)' R_c^{-1}                                            eq. (15), line 2
     0      = A S + S A' - S C' R_c^{-1} C S + W      (A, C at x_hat)          eq. (15), line 3
 
-The paper evaluates ``A``, ``C``, ``K_f`` at the *true* state, which a filter does not know;
-here they are evaluated at the estimate. With the target ``x*``, ``A(x_hat)(x_hat - x*) +
-B(x_hat) u = f(x_hat, u)`` and ``h(x*) + C(x_hat)(x_hat - x*) = h(x_hat)`` (eq. 14).
-
-**Discretisation.** The measurement ``y_{k+1}`` is held over the sample interval, split
-into ``substeps`` sub-steps of ``h = dt / substeps`` s. Line 1 of eq. (15) is a model part
-``f(x_hat, u)`` plus a correction part ``L (y - h(x_hat))``; each sub-step solves the two in
-turn (a Lie splitting), each *exactly* rather than with an Euler step:
+**Discretisation** (``docs/design.md``, "The filters' time model"). The measurement ``y_{k+1}``
+is held over the sample interval, split into ``substeps`` sub-steps of ``h = dt / substeps`` s;
+each sub-step solves the model part and the correction part of line 1 in turn (a Lie
+splitting), each *exactly*:
 
 1. *predict*: ``x^- = Phi_h(x_hat, u)``, the model's RK4 flow with ``u`` held
    (:func:`sdre_gym.kernels.flow_kernel`), the flow the simulator integrates;
@@ -22,32 +20,18 @@ turn (a Lie splitting), each *exactly* rather than with an Euler step:
 3. *correct*: the frozen correction ODE ``x' = L (y - h(x^-) - C (x - x^-))`` has the
    solution ``x^+ = x^- + L h phi(C L h) (y - h(x^-))``, ``phi(Z) = Z^{-1} (I - e^{-Z})``
    (:func:`phi_correction`). ``C L`` has real eigenvalues ``>= 0``, so ``h phi(C L h)`` is
-   bounded by ``h`` and by ``(C L)^{-1}``: the step is stable however large the gain.
+   bounded by ``h`` and by ``(C L)^{-1}``: the step is stable however large the gain (an Euler
+   step of line 1 is not, and its truncation error biases a driven mean).
 
-An Euler step of line 1 diverges for a large gain (small ``R_c``) unless the interval is
-cut into many sub-steps, and its truncation error biases a driven mean at the paper's
-``dt``; the splitting is as accurate as the exact discrete Kalman filter on a linear model.
+The innovation ``y - h(x^-)`` is the model's measurement residual
+(:func:`sdre_gym.kernels.residual_rows`: angle outputs wrapped).
 
-Noise: ``W = process_cov`` is the process-noise *intensity*; ``meas_cov = R`` is the
-sampled-measurement covariance, of intensity ``R_c = R dt``. Every innovation
-``y - h(x^-)`` is the model's measurement residual (:func:`sdre_gym.kernels.residual_rows`:
-angle outputs wrapped).
-
-**Discrete-time models.** For a :class:`~sdre_gym.models.DiscreteModel` (``x_{k+1} =
-F(x_k, u_k) + w_k``) the filter is the discrete SDRE-KF, one step per sample:
-
-1. *predict*: ``x^- = F(x_hat, u)`` (the model's flow is its map);
-2. *gain*: with the SDC matrices ``A(x^-)``, ``C(x^-)`` of the map, ``P`` the stabilising
-   solution of the filter's discrete algebraic Riccati equation
-   ``P = A P A' - A P C' (C P C' + R)^{-1} C P A' + Q_d`` (the steady-state predicted
-   covariance, :func:`sdre_gym.riccati.discrete_kalman_gain`), ``K = P C' (C P C' + R)^{-1}``;
-3. *correct*: ``x^+ = x^- + K (y - h(x^-))``.
-
-Noise for a discrete model is read as by the discrete filters: ``process_cov`` is
-``Sigma_w`` (default ``model.process_cov``) and ``Q_d = process_cov dt^2`` the per-step
-covariance (the model's ``step_cov`` by default); ``meas_cov = R`` is used as is.
+**Discrete-time models** (:class:`~sdre_gym.models.DiscreteModel`, ``x_{k+1} = F(x_k, u_k) + w_k``):
+the discrete SDRE-KF, one step per sample: *predict* ``x^- = F(x_hat, u)``; *gain* ``P`` the
+stabilising solution of the filter DARE ``P = A P A' - A P C' (C P C' + R)^{-1} C P A' + Q_d`` at
+the map's SDC matrices ``A(x^-)``, ``C(x^-)`` (:func:`sdre_gym.riccati.discrete_kalman_gain`),
+``K = P C' (C P C' + R)^{-1}``; *correct* ``x^+ = x^- + K (y - h(x^-))``.
 """
-
 
 from __future__ import annotations
 

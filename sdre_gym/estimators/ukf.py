@@ -196,6 +196,17 @@ _KINDS = ("", "is not finite",
 
 
 @njit
+def _estimate_kind(x: np.ndarray, P: np.ndarray, spread: float) -> int:  # pragma: no cover - compiled
+    """The failure kind of an estimate ``x (n,)``, ``P (n, n)``: 0 (none), ``_NOT_FINITE`` or ``_UNRESOLVED``."""
+    for a in range(x.shape[0]):
+        if not math.isfinite(x[a]):
+            return _NOT_FINITE
+    if not all_finite(P):
+        return _NOT_FINITE
+    return 0 if resolved(x, P, spread) else _UNRESOLVED
+
+
+@njit
 def _factor_scaled(Pm: np.ndarray, spread: float, M: np.ndarray, L: np.ndarray) -> int:  # pragma: no cover
     """:func:`chol_jitter` of ``M = spread * Pm`` into ``L``; its code."""
     for a in range(Pm.shape[0]):
@@ -205,19 +216,20 @@ def _factor_scaled(Pm: np.ndarray, spread: float, M: np.ndarray, L: np.ndarray) 
 
 
 @njit
-def _estimate_kind(x: np.ndarray, P: np.ndarray, spread: float) -> int:  # pragma: no cover - compiled
-    """The failure kind of an estimate: 0 (none), ``_NOT_FINITE`` or ``_UNRESOLVED``."""
-    if not (all_finite(x.reshape(1, x.shape[0])) and all_finite(P)):
-        return _NOT_FINITE
-    return 0 if resolved(x, P, spread) else _UNRESOLVED
-
-
-@njit
 def _fail(status: np.ndarray, i: int, stage: int, kind: int) -> bool:  # pragma: no cover - compiled
     """Record failure ``kind`` (0: none) at ``stage`` for copy ``i``; whether there was one."""
     if kind:
         status[i] = 4 * stage + kind
     return kind != 0
+
+
+@njit
+def _store(xs: np.ndarray, Ps: np.ndarray, x: np.ndarray, P: np.ndarray) -> None:  # pragma: no cover
+    """``x[:] = xs``, ``P[:] = Ps`` (as loops: slice copies are slower in compiled code)."""
+    for a in range(x.shape[0]):
+        x[a] = xs[a]
+        for b in range(x.shape[0]):
+            P[a, b] = Ps[a, b]
 
 
 # ------------------------------------------------------------------------------ the kernel
@@ -272,7 +284,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
                 if _fail(status, i, _PREDICTED, _estimate_kind(xp, Pp, spread)):
                     failed += 1
                 else:
-                    x[:], Pi[:] = xp, Pp
+                    _store(xp, Pp, x, Pi)
                 continue
             # ---- correct: sigma points of N(x-, P-) (regenerated) through h
             code = _factor_scaled(Pp, spread, M, L)
@@ -322,7 +334,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             if _fail(status, i, _UPDATED, _estimate_kind(xn, Pn, spread)):
                 failed += 1
             else:
-                x[:], Pi[:] = xn, Pn
+                _store(xn, Pn, x, Pi)
         return failed
 
     return jit_if(ukf, rows.jit)
@@ -394,13 +406,9 @@ class UnscentedKalmanFilter(Estimator):
         return ukf_kernel(self.rows)
 
     def _reset(self, idx: np.ndarray, mean: np.ndarray, cov: np.ndarray, seed: SeedLike) -> None:
-        del seed  # the UKF draws no random numbers
-        N, n = self.num_envs, self.n_state
-        if self._P is None or self._P.shape != (N, n, n):
-            self._P = np.zeros((N, n, n))
-            self._status = np.zeros(N, dtype=np.int64)
-        self._X[idx] = mean
-        self._P[idx] = cov
+        super()._reset(idx, mean, cov, seed)  # the UKF draws no random numbers
+        if self._status.shape[0] != self.num_envs:
+            self._status = np.zeros(self.num_envs, dtype=np.int64)
 
     def _update(self, U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray) -> None:
         failed = self._kernel()(self._X, self._P, U, Y, miss, active, self._params, self._counts,
