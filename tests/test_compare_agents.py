@@ -41,7 +41,7 @@ def test_help_states_each_default_once(capsys) -> None:
         compare.main(["--help"])
     text = " ".join(capsys.readouterr().out.split())
     for fragment in ("(default 15000)", "(default 0 1 2 3 4)", "(default 30)", "(default 1000)", "(default 2)",
-                     "(default same)", "(default 0.2)", "(default docs/results/compare)"):
+                     "(default same)", "(default 0.2)", "(default docs/results/compare;"):
         assert text.count(fragment) == 1, fragment
 
 
