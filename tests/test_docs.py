@@ -13,17 +13,12 @@ import re
 import shutil
 import subprocess
 import sys
-import warnings
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-
-#: pages the nav lists that other work adds; until they are in the tree, the build uses a stand-in
-#: (with a warning) and links to them are accepted. Remove an entry once its page is committed.
-PENDING_PAGES = {"rl.md": "RL comparison"}
 
 #: folders that scripts write into (git-ignored, absent from a clone): paths there name outputs, not files
 GENERATED = ("results", "build")
@@ -85,8 +80,6 @@ def test_every_relative_link_points_to_a_file_a_clone_has() -> None:
             rel = resolved.relative_to(ROOT) if resolved.is_relative_to(ROOT) else None
             if rel is None:
                 bad.append(f"{md.relative_to(ROOT)}: {target} points outside the repository")
-            elif rel.parent == Path("docs") and rel.name in PENDING_PAGES and not resolved.exists():
-                warnings.warn(f"{md.relative_to(ROOT)} links to {rel}, which is not written yet", stacklevel=1)
             elif not resolved.exists():
                 bad.append(f"{md.relative_to(ROOT)}: {target} does not exist")
             elif _ignored(resolved):
@@ -211,10 +204,6 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
             pytest.skip(f"{module} is not installed: pip install -e '.[docs]' (mkdocs, mkdocs-material, "
                         "mkdocstrings-python) to build the docs")
     tree = _tree_copy(tmp_path_factory.mktemp("tree"))
-    for name, title in PENDING_PAGES.items():
-        if not (tree / "docs" / name).exists():
-            warnings.warn(f"docs/{name} is not written yet: the build uses a stand-in", stacklevel=1)
-            (tree / "docs" / name).write_text(f"# {title}\n\nTo be written.\n")
     out = tmp_path_factory.mktemp("site")
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
     res = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(tree / "mkdocs.yml"),
