@@ -23,8 +23,8 @@ nav:
   - Estimators: estimators.md
   - Wrapping any env: wrapping.md
   - Agents and the RL comparison:
-      - Agents and RLlib: rllib.md
       - RL comparison: rl.md
+      - Agents and RLlib: rllib.md
   - Robustness: robustness.md
   - Reproducing the paper: reproduce.md
   - Benchmarks: benchmarks.md
