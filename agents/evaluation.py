@@ -50,8 +50,10 @@ class EpisodeMetrics:
     :ivar settling_time: first time after which ``||x - x*|| <= settle_tol`` for the
         rest of the episode (``inf`` if never).
     :ivar peak_control: ``max_k |u_k|``; ``rms_control``: ``sqrt(mean_k |u_k|^2)``.
-    :ivar est_mse, est_mae: per-state mean squared / absolute estimation error over
-        the episode (``nan`` when the env reports no ``estimation_error``).
+    :ivar est_mse: per-state mean squared estimation error over the episode (``nan`` when
+        the env reports no ``estimation_error``).
+    :ivar est_mae: per-state mean absolute estimation error over the episode (``nan`` when
+        the env reports no ``estimation_error``).
     :ivar policy_time: mean wall time of one ``predict`` call, in s.
     :ivar trajectory: with ``evaluate(..., record=True)``: ``"t" (T+1,)`` in s, ``"x" (T+1, n)`` the true
         state, ``"obs" (T+1, d)`` the observations (the estimates, under an estimator wrapper),

@@ -95,8 +95,12 @@ def _saturated(K, j, x, xt, lo, hi):  # pragma: no cover - compiled
 def feedback_row(K, x, xt, lo, hi, clip, u):  # pragma: no cover - compiled
     """State feedback ``u = -K (x - xt)`` of one state (paper eq. 3), clipped to ``[lo, hi]``.
 
-    :param K: gain ``(m, n)``. :param x: state ``(n,)`` (finite). :param xt: target ``(n,)``.
-    :param lo, hi: action bounds ``(m,)``. :param clip: clip to the bounds.
+    :param K: gain ``(m, n)``.
+    :param x: state ``(n,)`` (finite).
+    :param xt: target ``(n,)``.
+    :param lo: action bounds ``(m,)``.
+    :param hi: action bounds ``(m,)``.
+    :param clip: clip to the bounds.
     :param u: output ``(m,)``.
     :returns: ``True`` where the product overflowed (then ``u`` is the bound on the side of
         its sign, see :func:`_saturated`).
@@ -328,7 +332,9 @@ class _ModelPolicy:
     :param Q: state weight ``(n, n)`` (default: the model's, the paper's).
     :param R: action weight ``(m, m)`` (default: the model's).
     :param clip: clip actions to ``[action_low, action_high]``.
-    :param action_low, action_high: bounds ``(m,)`` (default: the model's; ``for_env`` uses
+    :param action_low: bounds ``(m,)`` (default: the model's; ``for_env`` uses
+        the env's action space).
+    :param action_high: bounds ``(m,)`` (default: the model's; ``for_env`` uses
         the env's action space).
     """
 
@@ -457,8 +463,9 @@ class SDREAgent(_ModelPolicy):
     :param model: the SDC model to control with.
     :param Q: state weight ``(n, n)`` (default: the model's, the paper's).
     :param R: action weight ``(m, m)`` (default: the model's).
-    :param clip: clip actions to ``[action_low, action_high]``.
-    :param action_low, action_high: bounds (default: the model's; ``for_env`` uses the env's action space).
+    :param kwargs: ``clip`` (clip actions to ``[action_low, action_high]``, default ``True``),
+        ``action_low`` and ``action_high`` (bounds; default: the model's; ``for_env`` uses the env's
+        action space).
     """
 
     counters: ClassVar[tuple[str, ...]] = ("fallback_steps", "overflow_steps")

@@ -87,7 +87,10 @@ def quiet_if_python(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
 class ModelRows:
     """A model's row functions (the protocol in the module docstring) and how to run them.
 
-    :param f, h, sdc, jac: the row functions.
+    :param f: the drift row function.
+    :param h: the measurement row function.
+    :param sdc: the SDC-matrix row function.
+    :param jac: the Jacobian row function.
     :param params: the parameter vector ``p`` ``(k,)`` handed to every row function.
     :param jit: the row functions are numba-compiled; kernels built on them are compiled too.
     :param companion: for every state, ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` and
@@ -101,9 +104,10 @@ class ModelRows:
         declared). Kernels may close over them, so compiled loops have constant bounds.
     :param step: a discrete-time model's map (then ``flow_kernel`` applies it once, whatever
         the step length: every part that steps a model steps it the same way).
-    :param res_y, res_x, mean_x: residuals and the weighted mean, for models with angles;
-        ``None`` where the plain difference and mean apply (read them through
-        :func:`residual_rows`).
+    :param res_y: the measurement residual, for models with angles (``None``: the plain difference).
+    :param res_x: the state residual, for models with angles (``None``: the plain difference).
+    :param mean_x: the weighted state mean, for models with angles (``None``: the plain mean).
+        Read the three through :func:`residual_rows`.
     """
 
     f: Callable[..., Any]

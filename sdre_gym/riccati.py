@@ -131,7 +131,9 @@ def is_controllable(A: np.ndarray, B: np.ndarray, rtol: float = 1e-9) -> bool:
     the scaled controllability matrix counts when it exceeds ``rtol``. Controllability
     is sufficient, not necessary, for a stabilising Riccati solution (stabilisability is).
 
-    :param A: ``(n, n)``. :param B: ``(n, m)``. :param rtol: relative tolerance.
+    :param A: ``(n, n)``.
+    :param B: ``(n, m)``.
+    :param rtol: relative tolerance.
     """
     A = as_finite_array(A, "A")
     B = as_finite_array(B, "B")
@@ -203,9 +205,12 @@ def companion_care(a: Any, c: Any, s: Any, q11: Any, q12: Any, q22: Any) -> tupl
     cancellation and exact as ``s -> 0``: the Lyapunov limit. Each entry is one call of
     the compiled :func:`companion_care_row`.
 
-    :param a, c: entries of the companion matrix; scalars or arrays that broadcast together.
+    :param a: entries of the companion matrix; scalars or arrays that broadcast together.
+    :param c: entries of the companion matrix; scalars or arrays that broadcast together.
     :param s: ``b^2 / r >= 0`` for ``B = [0, b]'``, ``R = r``.
-    :param q11, q12, q22: entries of the symmetric weight ``Q``.
+    :param q11: entry (1, 1) of the symmetric weight ``Q``.
+    :param q12: entry (1, 2) of ``Q``.
+    :param q22: entry (2, 2) of ``Q``.
     :returns: ``(p1, p2, p3)``: floats for scalar input, else arrays of the broadcast shape.
     :raises RiccatiError: naming the first entry with no stabilising solution (or one whose
         solution overflows).
@@ -224,8 +229,12 @@ def observer_companion_care(
     ``T = [[0, 1], [1, c]]`` maps it onto the companion control equation (see
     :func:`observer_companion_care_row`). ``(A, C)`` is observable for every ``g != 0``.
 
-    :param a, c: entries of the companion matrix; scalars or arrays that broadcast together.
-    :param g: the measurement coefficient. :param w11, w12, w22: entries of the symmetric ``W``.
+    :param a: entries of the companion matrix; scalars or arrays that broadcast together.
+    :param c: entries of the companion matrix; scalars or arrays that broadcast together.
+    :param g: the measurement coefficient.
+    :param w11: entries of the symmetric ``W``.
+    :param w12: entries of the symmetric ``W``.
+    :param w22: entries of the symmetric ``W``.
     :param r: the measurement-noise intensity, ``> 0``.
     :returns: ``(s11, s12, s22)``: floats for scalar input, else arrays of the broadcast shape.
     :raises RiccatiError: naming the first entry where ``(A, C)`` is not detectable.
@@ -274,7 +283,10 @@ def scaled_care_residual(A: Any, B: Any, Q: Any, R: Any, P: Any) -> float:
     ``S = B R^{-1} B'``: of the order of the unit roundoff for a solution that is exact to
     rounding. (A small residual does not imply a small error on an ill-conditioned problem.)
 
-    :param A: ``(n, n)``. :param B: ``(n, m)``. :param Q: ``(n, n)``. :param R: ``(m, m)``.
+    :param A: ``(n, n)``.
+    :param B: ``(n, m)``.
+    :param Q: ``(n, n)``.
+    :param R: ``(m, m)``.
     :param P: ``(n, n)`` candidate solution.
     :returns: the scaled residual (``inf`` when it is not finite).
     """
@@ -442,7 +454,11 @@ def lqr_gain(
 ) -> tuple[np.ndarray, np.ndarray]:
     """LQR gain ``K = R^{-1} B' P`` and ``P`` (paper eq. 3); the control law is ``u = -K (x - x*)``.
 
-    :param A, B, Q, R, method: as :func:`solve_care`.
+    :param A: as :func:`solve_care`.
+    :param B: as :func:`solve_care`.
+    :param Q: as :func:`solve_care`.
+    :param R: as :func:`solve_care`.
+    :param method: as :func:`solve_care`.
     :param validate: check the inputs (skip only in hot loops with known-good inputs).
     :returns: ``(K (m, n), P (n, n))``.
     :raises RiccatiError: when ``(A, B)`` is not stabilisable.
@@ -477,7 +493,8 @@ def kalman_gain(
     ``x_hat' = f(x_hat, u) + L (y - h(x_hat))``. ``(A, C)`` need only be detectable
     (an unobservable mode must be stable), not observable.
 
-    :param A: ``(n, n)``. :param C: ``(p, n)``.
+    :param A: ``(n, n)``.
+    :param C: ``(p, n)``.
     :param W: ``(n, n)`` process-noise intensity (PSD).
     :param V: ``(p, p)`` measurement-noise intensity (PD).
     :param method: as :func:`solve_care` (``"auto"`` takes the observer closed form for a
@@ -552,7 +569,11 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> np.n
 def dlqr_gain(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Discrete LQR gain ``K = (R + B'PB)^{-1} B'PA`` and ``P`` (:func:`solve_dare`); ``u = -K (x - x*)``.
 
-    :param A, B, Q, R, validate: as :func:`solve_dare`.
+    :param A: as :func:`solve_dare`.
+    :param B: as :func:`solve_dare`.
+    :param Q: as :func:`solve_dare`.
+    :param R: as :func:`solve_dare`.
+    :param validate: as :func:`solve_dare`.
     :returns: ``(K (m, n), P (n, n))``.
     :raises RiccatiError: when ``(A, B)`` is not stabilisable.
     """
@@ -569,7 +590,8 @@ def discrete_kalman_gain(A: Any, C: Any, Q: Any, R: Any, *, validate: bool = Tru
     the steady state of ``P^- = A (P^- - K C P^-) A' + Q``. The correction of a prediction
     ``x^-`` is ``x^+ = x^- + K (y - h(x^-))``. ``(A, C)`` need only be detectable.
 
-    :param A: ``(n, n)`` state-transition matrix. :param C: ``(p, n)``.
+    :param A: ``(n, n)`` state-transition matrix.
+    :param C: ``(p, n)``.
     :param Q: ``(n, n)`` per-step process covariance (PSD).
     :param R: ``(p, p)`` measurement covariance (PD).
     :param validate: check the inputs (skip only in hot loops with known-good inputs).

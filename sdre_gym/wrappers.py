@@ -422,7 +422,8 @@ def make_estimated(
     :param noise_std: measurement-noise standard deviation, > 0 (rad for the angle).
     :param estimator: a registry name or an Estimator.
     :param dropout: probability of a missing measurement, in ``[0, 1]``.
-    :param prior_mean, prior_cov: override the prior (default: the env's start distribution).
+    :param prior_mean: override the prior (default: the env's start distribution).
+    :param prior_cov: override the prior (default: the env's start distribution).
     :param estimator_kwargs: the estimator's keywords (with a name).
     :param make_kwargs: keywords of ``gymnasium.make``.
     :raises ValueError: for an env id or an ``observe`` without a recipe.

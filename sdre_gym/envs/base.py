@@ -1,6 +1,6 @@
 """The simulator of every sdre-gym env: one step kernel, one configuration, one generic env.
 
-Simulation (``docs/design.md``, "Models"), one sample interval ``dt`` per step::
+Simulation (``docs/design.md``, "Model convention"), one sample interval ``dt`` per step::
 
     "rk4" (default):   x_{k+1} = Phi_dt(x_k, u_k) + dt * Lw z_k,            Lw Lw' = Sigma_w
     "euler-maruyama":  x_{k+1} = x_k + f(x_k, u_k) dt + sqrt(dt) G z_k,     G G' = intensity
@@ -190,7 +190,8 @@ class SimConfig:
 
     :param prior_follows_initial: ``prior_mean`` was not given: a single env moves it to the
         state set by ``reset(options={"initial_state": ...})``.
-    :param obs_low, obs_high: observation bounds ``(p,)`` (:func:`observation_bounds`).
+    :param obs_low: observation bounds ``(p,)`` (:func:`observation_bounds`).
+    :param obs_high: observation bounds ``(p,)`` (:func:`observation_bounds`).
     :param custom_region: the model overrides :meth:`SDCModel.in_safe_region` (the envs then
         check that too, after the box ``[state_low, state_high]``).
     :param constants: the kernel's constants ``(14, q, q)``, ``q = max(n, m, p, 4)``, one slice
@@ -202,7 +203,9 @@ class SimConfig:
         unless ``nominal`` was given).
     :param param_space: the truth's physical parameters and their per-episode distribution.
     :param faults: the measurement and input faults (:class:`~sdre_gym.envs.faults.Faults`).
-    :param process_noise_scale, meas_noise_scale: factors on the truth's noise standard
+    :param process_noise_scale: factors on the truth's noise standard
+        deviations (the nominal covariances are what the filters assume).
+    :param meas_noise_scale: factors on the truth's noise standard
         deviations (the nominal covariances are what the filters assume).
     """
 
@@ -492,7 +495,9 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         :param outliers: ``(rate, scale)``: with probability ``rate`` a measurement's noise standard
             deviation is ``scale`` (``>= 1``) times larger.
         :param missing_fill: ``"nan"`` or ``"hold"``: what the observation holds while missing.
-        :param process_noise_scale, meas_noise_scale: factors ``>= 0`` on the truth's noise
+        :param process_noise_scale: factors ``>= 0`` on the truth's noise
+            standard deviations; the nominal covariances stay what the filters assume.
+        :param meas_noise_scale: factors ``>= 0`` on the truth's noise
             standard deviations; the nominal covariances stay what the filters assume.
         :raises ValueError: naming the offending argument."""
         names = ("initial_state_cov", "prior_cov", "integrator", "process_intensity")

@@ -2,7 +2,7 @@
 
 The envs simulate a *truth* and hand their estimators and controllers a *nominal* model
 (``nominal=``; the truth itself by default). Everything here works on a batch of ``N`` copies;
-the single env is a batch of one (``docs/design.md``, "Robustness").
+the single env is a batch of one (``docs/design.md``, "Robustness: mismatch, randomised parameters and faults").
 
 **Random draws.** At a reset with ``param_dist``, a copy first draws the episode's parameters from
 its own generator (one draw per parameter, in the order of ``param_dist``), then the ``n + p``

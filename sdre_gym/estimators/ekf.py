@@ -219,9 +219,11 @@ class ExtendedKalmanFilter(_JosephKalmanFilter):
     **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``.
 
     :param model: the SDC model (its ``f``, ``h`` and Jacobian rows).
-    :param process_cov, meas_cov, substeps, nan_policy: as for
-        :class:`~sdre_gym.estimators.sdre_kf.SDREKalmanFilter` (intensity ``W``, default
-        ``model.process_cov * dt``; ``R``, used as ``R_c = R * dt``; sub-steps per interval).
+    :param process_cov: the intensity ``W`` (default ``model.process_cov * dt``), as for
+        :class:`~sdre_gym.estimators.sdre_kf.SDREKalmanFilter`.
+    :param meas_cov: ``R``, used as ``R_c = R * dt`` (default ``model.meas_cov``).
+    :param substeps: sub-steps per interval.
+    :param nan_policy: as for :class:`~sdre_gym.estimators.sdre_kf.SDREKalmanFilter`.
     :raises ValueError: on a bad option (naming it and its range), or for a discrete-time
         model (use ``"dekf"``, ``"ukf"``, ``"pf"`` or ``"sdre-kf"`` there).
     """

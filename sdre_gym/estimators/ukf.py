@@ -78,7 +78,10 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
     """Mean and covariance weights of the ``2 n + 1`` Merwe scaled sigma points, with the same
     floating-point operations as filterpy's ``MerweScaledSigmaPoints``.
 
-    :param n: state dimension. :param alpha, beta, kappa: from :func:`sigma_point_parameters`.
+    :param n: state dimension.
+    :param alpha: from :func:`sigma_point_parameters`.
+    :param beta: from :func:`sigma_point_parameters`.
+    :param kappa: from :func:`sigma_point_parameters`.
     :returns: ``(Wm (2n+1,), Wc (2n+1,), n + lambda)``.
     """
     lam = alpha**2 * (n + kappa) - n
@@ -358,7 +361,8 @@ class UnscentedKalmanFilter(Estimator):
     :param meas_cov: measurement covariance ``R (p, p)``, symmetric PD, default ``model.meas_cov``.
     :param alpha: sigma-point spread, in ``(0, 1]`` (default 1: with ``kappa = 3 - n``, points
         ``sqrt(3)`` standard deviations out).
-    :param beta: prior-knowledge weight, in ``[0, inf)``. :param kappa: secondary scaling, in
+    :param beta: prior-knowledge weight, in ``[0, inf)``.
+    :param kappa: secondary scaling, in
         ``(-n, inf)``, default ``max(3 - n, 0)``.
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     :raises ValueError: naming the parameter and its range.

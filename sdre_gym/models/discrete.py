@@ -47,12 +47,16 @@ class DiscreteModel(ODEModel):
     :param F: ``F(x (n,), u (m,)) -> (n,)``, the next state; ``F(x_target, 0)`` must equal
         ``x_target``.
     :param h: ``h(x (n,)) -> (p,)``.
-    :param n_state, n_action, n_obs: dimensions, integers in ``[1, MAX_DIM]``.
+    :param n_state: state dimension ``n``, an integer in ``[1, MAX_DIM]``.
+    :param n_action: action dimension ``m``, an integer in ``[1, MAX_DIM]``.
+    :param n_obs: measurement dimension ``p``, an integer in ``[1, MAX_DIM]``.
     :param x_target: the fixed point ``x* (n,)`` (default 0).
     :param dt: the step in seconds (default 1: a map without a physical step).
     :param process_cov: per-step covariance of ``w_k``, ``(n, n)`` PSD (default ``1e-4 I``).
     :param meas_cov: ``(p, p)`` PD (default ``1e-2 I``).
-    :param jac_x, jac_u, jac_h: optional Jacobians of one state (``dF/dx``, ``dF/du``, ``dh/dx``).
+    :param jac_x: optional Jacobian ``dF/dx`` of one state.
+    :param jac_u: optional Jacobian ``dF/du`` of one state.
+    :param jac_h: optional Jacobian ``dh/dx`` of one state.
     :param kwargs: the other :class:`~sdre_gym.models.ODEModel` keywords (``Q``, ``R``,
         ``state_low``/``state_high``, ``action_low``/``action_high``, ``n_quad``, ``diff``,
         ``state_names``, ``angle_states``, ``angle_outputs``).

@@ -106,9 +106,13 @@ class ODEModel(SDCModel):
         and satisfy ``f(x*, 0) = 0``. Vectorised ``f`` (any leading axes) is used
         directly when ``vectorized=True``.
     :param h: ``h(x (n,)) -> (p,)``, the noise-free measurement.
-    :param n_state, n_action, n_obs: dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
+    :param n_state: state dimension ``n``, an integer in ``[1, MAX_DIM]``.
+    :param n_action: action dimension ``m``, an integer in ``[1, MAX_DIM]``.
+    :param n_obs: measurement dimension ``p``, an integer in ``[1, MAX_DIM]``.
     :param x_target: the equilibrium ``x* (n,)`` (default 0).
-    :param jac_x, jac_u, jac_h: optional analytic Jacobians of one state.
+    :param jac_x: optional analytic Jacobian ``df/dx`` of one state.
+    :param jac_u: optional analytic Jacobian ``df/du`` of one state.
+    :param jac_h: optional analytic Jacobian ``dh/dx`` of one state.
     :param n_quad: Gauss-Legendre nodes for the integral factorisation, in ``[1, MAX_QUAD]``.
     :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see
         :func:`numerical_jacobian`).
@@ -116,8 +120,17 @@ class ODEModel(SDCModel):
     :param angle_states: indices of state components that are angles: every filter wraps their
         residuals to ``(-pi, pi]`` and averages them on the circle.
     :param angle_outputs: indices of measured components that are angles (innovations wrapped).
-    :param kwargs: the :class:`SDCModel` parameters (``dt``, ``process_cov``,
-        ``meas_cov``, ``Q``, ``R``, bounds); each has a neutral default.
+    :param dt: the sample interval in s.
+    :param process_cov: ``Sigma_w`` ``(n, n)``, noise on the derivative (neutral default).
+    :param meas_cov: ``Sigma_v`` ``(p, p)`` (neutral default).
+    :param Q: state weight ``(n, n)`` (neutral default).
+    :param R: action weight ``(m, m)`` (neutral default).
+    :param state_low: lower state bound ``(n,)`` (default ``-inf``).
+    :param state_high: upper state bound ``(n,)`` (default ``inf``).
+    :param action_low: lower action bound ``(m,)`` (default ``-inf``).
+    :param action_high: upper action bound ``(m,)`` (default ``inf``).
+    :param substeps: RK4 sub-steps per interval.
+    :param state_names: names of the state components (default ``x1, x2, ...``).
     :raises ValueError: when ``f(x*, 0)`` is not zero (no SDC form around x*).
     """
 

@@ -58,7 +58,12 @@ def pendulum_v1(
     The env itself is noise-free; ``process_std`` (per step, both states) and ``meas_std`` are
     what the filters assume (the measurement noise you add with ``NoisyObservation``).
 
-    :param g, m, l, dt, max_speed, max_torque: the env's constants (its defaults).
+    :param g: the env's constants (its defaults).
+    :param m: the env's constants (its defaults).
+    :param l: the env's constants (its defaults).
+    :param dt: the env's constants (its defaults).
+    :param max_speed: the env's constants (its defaults).
+    :param max_torque: the env's constants (its defaults).
     :param process_std: per-step process-noise standard deviation assumed by the filters, > 0.
     :param meas_std: measurement-noise standard deviation of the angle (rad), > 0.
     :param measure: ``"angle"`` or ``"full"``.
