@@ -60,7 +60,8 @@ from typing import Any  # noqa: E402
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:  # run as a file (python scripts/x.py): import the checkout's packages
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
@@ -352,7 +353,16 @@ def ppo_throughput(env_id: str, num_envs: int, timesteps: int, seed: int) -> dic
 
 
 # ------------------------------------------------------------------------------ main
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark from the command line (:func:`run`); returns the exit status, 0.
+
+    :param argv: command-line arguments (``None``: ``sys.argv[1:]``).
+    """
+    run(argv)
+    return 0
+
+
+def run(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark, print the tables, write JSON; returns the results dict.
 
     :param argv: command-line arguments (``None``: ``sys.argv[1:]``).
@@ -643,4 +653,4 @@ def markdown(results: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

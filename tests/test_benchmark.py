@@ -14,7 +14,7 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     out = tmp_path / "sub" / "bench.json"
-    results = module.main(["--steps", "5", "--repeats", "1", "--n-particles", "20", "--vector-sizes", "1", "4",
+    results = module.run(["--steps", "5", "--repeats", "1", "--n-particles", "20", "--vector-sizes", "1", "4",
                            "--vector-steps", "3", "--out", str(out), "--docs", str(tmp_path / "bench.md")])
     on_disk = json.loads(out.read_text())
     page = (tmp_path / "bench.md").read_text()
