@@ -56,7 +56,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
+if not __package__ and str(ROOT) not in sys.path:  # run as a file from a checkout
     sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
@@ -168,7 +168,7 @@ def _env_id(text: str) -> str:
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface; every default is stated once, in its help line."""
     d = DEFAULTS
-    p = argparse.ArgumentParser(prog="compare_agents.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env-ids", nargs="+", type=_env_id, default=None,
                    help=f"systems (default {' '.join(d['env_ids'])})")
     p.add_argument("--agents", nargs="+", choices=AGENTS, default=None,

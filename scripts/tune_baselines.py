@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
+if not __package__ and str(ROOT) not in sys.path:  # run as a file from a checkout
     sys.path.insert(0, str(ROOT))
 
 from agents.baselines.hyperparams import HYPERPARAMS_DIR, fit_to_budget, zoo_file  # noqa: E402
