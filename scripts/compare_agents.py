@@ -63,6 +63,7 @@ import numpy as np  # noqa: E402
 
 from agents.baselines.jobs import BACKENDS, Job, run_jobs  # noqa: E402
 from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant, variants_for  # noqa: E402
+from sdre_gym.scripting import int_at_least  # noqa: E402
 
 __all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "iqm", "iqm_ci", "main",
            "summarize_results"]
@@ -103,19 +104,6 @@ _ORDER = {"sac": 0, "td3": 1, "recurrent-ppo": 2, "ppo": 3, "sdre": 4, "lqr": 5}
 
 
 # ----------------------------------------------------------------------------- command line
-def _positive_int(name: str, low: int = 1) -> Any:
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= {low}, got {text!r}") from exc
-        if v < low:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= {low}, got {v}")
-        return v
-
-    return parse
-
-
 def _tolerance(text: str) -> float:
     try:
         v = float(text)
@@ -178,17 +166,17 @@ def build_parser() -> argparse.ArgumentParser:
                         f"(default {' '.join(d['variants'])})")
     p.add_argument("--learned-variants", nargs="+", type=_variant, default=None,
                    help="variants of the learned agents, if fewer than --variants (default: --variants)")
-    p.add_argument("--budget", type=_positive_int("--budget"), default=None,
+    p.add_argument("--budget", type=int_at_least(1, "--budget"), default=None,
                    help=f"training agent steps per learned agent x variant x seed (default {d['budget']})")
-    p.add_argument("--seeds", type=_positive_int("--seeds", 0), nargs="+", default=None,
+    p.add_argument("--seeds", type=int_at_least(0, "--seeds"), nargs="+", default=None,
                    help=f"training seeds, >= 0 (default {' '.join(map(str, d['seeds']))})")
-    p.add_argument("--episodes", type=_positive_int("--episodes"), default=None,
+    p.add_argument("--episodes", type=int_at_least(1, "--episodes"), default=None,
                    help=f"evaluation episodes per job (default {d['episodes']})")
-    p.add_argument("--eval-seed", type=_positive_int("--eval-seed", 0), default=1000,
+    p.add_argument("--eval-seed", type=int_at_least(0, "--eval-seed"), default=1000,
                    help="evaluation episode i is reset with eval_seed + i (default 1000)")
-    p.add_argument("--curve-points", type=_positive_int("--curve-points", 0), default=None,
+    p.add_argument("--curve-points", type=int_at_least(0, "--curve-points"), default=None,
                    help=f"learning-curve evaluations per training run, 0: none (default {d['curve_points']})")
-    p.add_argument("--curve-episodes", type=_positive_int("--curve-episodes"), default=None,
+    p.add_argument("--curve-episodes", type=int_at_least(1, "--curve-episodes"), default=None,
                    help=f"episodes per learning-curve point, seeded from 2000 (default {d['curve_episodes']})")
     p.add_argument("--quick", action="store_true",
                    help=f"smoke run: {' '.join(QUICK['agents'])} on {' '.join(QUICK['variants'])} of "
@@ -206,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "for raw and stack-k) or a fixed one (default same)")
     p.add_argument("--success-tol", type=_tolerance, default=SUCCESS_TOL,
                    help=f"success band on ||x_T - x*|| in state units (default {SUCCESS_TOL})")
-    p.add_argument("--n-jobs", type=_positive_int("--n-jobs"), default=2,
+    p.add_argument("--n-jobs", type=int_at_least(1, "--n-jobs"), default=2,
                    help="parallel jobs, >= 1 (default 2)")
     p.add_argument("--backend", choices=BACKENDS, default="loky",
                    help="loky: joblib processes; ray: a Ray cluster; sequential: this process (default loky)")

@@ -78,6 +78,7 @@ import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
 from agents.evaluation import evaluate, json_safe  # noqa: E402
 from sdre_gym.estimators import paper_tuning  # noqa: E402
+from sdre_gym.scripting import out_problem, publish  # noqa: E402
 from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
 SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
@@ -502,37 +503,6 @@ def system_dt(system: str) -> float:
     return float({"pendulum": PendulumModel, "vanderpol": VanDerPolModel}[system]().dt)
 
 
-def out_problem(out: Path) -> str | None:
-    """Why ``out`` cannot take this script's outputs, or ``None``.
-
-    ``out`` must be a folder of this script's outputs, an empty folder or a new path; the nearest existing
-    folder above it must accept a new folder (the run is written into a temporary folder beside ``out``).
-    Creating and removing a probe folder there tests that, for any user and file system.
-    """
-    path = Path(os.path.abspath(out.expanduser()))
-    if path.is_symlink() or path.exists():
-        if not path.is_dir() or path.is_symlink():
-            return f"--out {out}: exists and is not a folder"
-        try:
-            foreign = sorted(p.name for p in path.iterdir() if not (p.is_file() and _OUTPUT_NAME.fullmatch(p.name)))
-        except OSError as exc:
-            return f"--out {out}: cannot be read ({exc.strerror})"
-        if foreign:
-            return (f"--out {out}: holds files that this script did not write ({', '.join(foreign[:3])}"
-                    f"{', ...' if len(foreign) > 3 else ''}); a run replaces the whole folder, so choose a new or "
-                    "empty folder or one of an earlier run")
-    above = path.parent
-    while not (above.exists() or above.is_symlink()):
-        above = above.parent
-    if not above.is_dir():
-        return f"--out {out}: lies under {above}, which is not a folder"
-    try:
-        os.rmdir(tempfile.mkdtemp(prefix=".sdre-gym-probe-", dir=above))
-    except OSError as exc:
-        return f"--out {out}: cannot create a folder in {above} ({exc.strerror})"
-    return None
-
-
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     """The command line; every invalid value is refused here (argparse error, exit 2), before any work."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -576,27 +546,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error(f"--pf-regularization must be in [0, inf), got {args.pf_regularization!r}")
     if not args.no_figures and importlib.util.find_spec("matplotlib") is None:
         p.error('figures need matplotlib (pip install "sdre-gym[plots]"); or pass --no-figures')
-    problem = out_problem(args.out)
+    problem = out_problem(args.out, _OUTPUT_NAME)
     if problem:
         p.error(problem)
     return args
 
 
-def _publish(tmp: Path, out: Path) -> None:
-    """Put the complete run in ``tmp`` in the place of ``out``: an earlier run's folder is renamed aside,
-    ``tmp`` renamed to ``out`` (both renames within one folder), and the earlier run deleted."""
-    aside = None
-    if out.exists():
-        aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, aside / out.name)
-    os.replace(tmp, out)
-    if aside is not None:
-        shutil.rmtree(aside, ignore_errors=True)
-
-
 def _write_outputs(folder: Path, results: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     """``results.json``, ``results.csv`` and ``report.md`` in ``folder`` (the run's temporary folder, which
-    :func:`_publish` puts in place as a whole); returns the report."""
+    :func:`~sdre_gym.scripting.publish` puts in place as a whole); returns the report."""
     (folder / "results.json").write_text(json.dumps(json_safe(results), indent=1, allow_nan=False))
     with open(folder / "results.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
@@ -714,7 +672,7 @@ def reproduce(argv: list[str] | None = None) -> dict[str, Any]:
         os.chmod(tmp, 0o777 & ~umask)  # a folder as mkdir makes it (mkdtemp's is private)
         report = _write_outputs(tmp, results, rows)
         figures = [] if args.no_figures else make_figures(results, traces, errors, refs, tmp, args.format)
-        _publish(tmp, out)
+        publish(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -58,8 +58,8 @@ import argparse
 import csv
 import json
 import math
-import os
 import platform
+import re
 import shutil
 import sys
 import tempfile
@@ -74,6 +74,7 @@ import sdre_gym  # noqa: F401 - registers the envs
 from agents.evaluation import evaluate, json_safe
 from agents.sdre import SDREAgent
 from sdre_gym.estimators import paper_tuning
+from sdre_gym.scripting import int_at_least, out_problem, publish
 
 __all__ = ["FAULTS", "FILTERS", "SYSTEMS", "LOST_TOL", "SUCCESS_TOL", "build_parser", "fault_kwargs",
            "levels_for", "run_cell", "run_study", "main"]
@@ -94,6 +95,8 @@ OUTLIER_SCALE = 10.0
 SUCCESS_TOL = 0.2
 #: a run has lost track when its RMS estimation error (Euclidean, state units) over the last second exceeds this
 LOST_TOL = 0.5
+#: the names of the files a run writes (``--out`` may hold only these: a run replaces the folder whole)
+OUTPUT_NAME = re.compile(r"(results\.json|results\.csv|report\.md|(" + "|".join(FAULTS) + r")\.(png|pdf|svg))")
 #: the paper systems' nominal parameters swept by ``param``
 PARAMS = {"pendulum": {"m": 0.5, "l": 1.5}, "vanderpol": {"mu": 0.7}}
 
@@ -342,32 +345,13 @@ def write_outputs(results: dict[str, Any], out: Path, fmt: str, figures: bool = 
         write_report(results, tmp / "report.md")
         if figures:
             write_figures(results, tmp, fmt)
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-        os.replace(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 
 # ------------------------------------------------------------------------------ command line
-def _positive_int(low: int):  # noqa: ANN202 - an argparse type
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {v}")
-        return v
-
-    return parse
-
-
 def _duration(text: str) -> float:
     try:
         v = float(text)
@@ -384,11 +368,11 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("results/robustness"), help="output folder")
     p.add_argument("--quick", action="store_true", help="10 runs per cell, three levels per fault")
-    p.add_argument("--runs", type=_positive_int(2), default=None,
+    p.add_argument("--runs", type=int_at_least(2), default=None,
                    help="closed-loop runs per cell (default: 30, or 10 with --quick)")
-    p.add_argument("--seed", type=_positive_int(0), default=0, help="run i uses env seed SEED + i")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="run i uses env seed SEED + i")
     p.add_argument("--duration", type=_duration, default=10.0, help="seconds per run (dt = 0.01 s)")
-    p.add_argument("--particles", type=_positive_int(2), default=500, help="PF particles")
+    p.add_argument("--particles", type=int_at_least(2), default=500, help="PF particles")
     p.add_argument("--systems", nargs="+", choices=list(SYSTEMS), default=list(SYSTEMS), help="systems")
     p.add_argument("--filters", nargs="+", choices=list(FILTERS), default=list(FILTERS), help="filters")
     p.add_argument("--faults", nargs="+", choices=list(FAULTS), default=list(FAULTS), help="faults")
@@ -398,25 +382,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _check_out(p: argparse.ArgumentParser, out: Path) -> None:
-    parent = out.resolve().parent
-    for folder in (out.resolve(), *out.resolve().parents):
-        if folder.exists():
-            if not folder.is_dir():
-                p.error(f"--out {out}: {folder} is not a folder")
-            if not os.access(folder, os.W_OK):
-                p.error(f"--out {out}: {folder} is not writable")
-            break
-    del parent
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the study from the command line; returns the exit status."""
     p = build_parser()
     args = p.parse_args(argv)
     if args.runs is None:
         args.runs = 10 if args.quick else 30
-    _check_out(p, args.out)
+    problem = out_problem(args.out, OUTPUT_NAME)
+    if problem:
+        p.error(problem)
     if not args.no_figures:
         try:
             import matplotlib  # noqa: F401

@@ -111,3 +111,13 @@ def test_an_interrupted_write_leaves_the_previous_run_whole(quick_run, tmp_path,
         rob.write_outputs(res2, out, "png", figures=False)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir()] == ["study"]  # no temporary folder left behind
+
+
+def test_an_out_holding_other_files_is_refused_and_left_alone(tmp_path) -> None:
+    """A run replaces --out whole, so a folder with files the study did not write is refused."""
+    (tmp_path / "notes.txt").write_text("keep me")
+    with pytest.raises(SystemExit) as exc:
+        rob.main([*TINY, "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    assert (tmp_path / "notes.txt").read_text() == "keep me"
+    assert rob.OUTPUT_NAME.fullmatch("delay.svg") and not rob.OUTPUT_NAME.fullmatch("notes.txt")
