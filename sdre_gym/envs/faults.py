@@ -310,12 +310,6 @@ class Faults:
         return (self.disturbance is not None or self.dropout > 0.0 or self.delay > 0
                 or self.outlier_rate > 0.0)
 
-    def describe(self) -> dict[str, Any]:
-        """The faults as plain values (for result files)."""
-        d = self.disturbance
-        return {"input_disturbance": None if d is None else d.kind, "dropout": self.dropout, "delay": self.delay,
-                "outliers": (self.outlier_rate, self.outlier_scale), "missing_fill": self.missing_fill}
-
 
 class Perturbations:
     """The per-copy state of the parameter draws and the faults of ``N`` copies: one per env

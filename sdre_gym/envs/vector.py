@@ -134,7 +134,9 @@ class SDREVectorEnv(VectorEnv):
             :meth:`~sdre_gym.envs.faults.Perturbations.deliver`).
         """
         pert = self._pert
-        active = None if not (mode == SKIP).any() else mode != SKIP
+        active = mode != SKIP
+        if active.all():
+            active = None
         pert.draw(self.np_random if self._gens is None else self._gens, self._Z, resetting, fixed, active)
         pert.disturb(self._steps * self.dt, self._X, self.dt)
         N, (_, m, p) = self.num_envs, self.config.shape
@@ -168,9 +170,8 @@ class SDREVectorEnv(VectorEnv):
             self._pert.seed(None if seed is None else int(seed), self.np_random)
             return
         if seed is None:
-            if self._gens is None:
+            if self._gens is None:  # the faults' generator is then drawn from these on first use
                 self._gens = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
-                self._pert.seed([int(g.integers(2**62)) for g in self._gens], self._gens[0])
             return
         if isinstance(seed, int | np.integer):
             seeds = [check_int(seed, "seed", 0) + i for i in range(self.num_envs)]
