@@ -409,11 +409,12 @@ class _ModelPolicy:
         if not (flags.c_contiguous and flags.writeable):
             obs = np.array(obs)
         ndim = obs.ndim
-        if ndim == 1 and obs.shape[0] >= self._n:
-            return obs.reshape(1, -1), True
-        if ndim == 2 and obs.shape[1] >= self._n:
-            return obs, False
         n = self._n
+        if (ndim == 1 and obs.shape[0] >= n) or (ndim == 2 and obs.shape[1] >= n):
+            X = obs.reshape(1, -1) if ndim == 1 else obs
+            if self.model.angle_states:  # whole turns of an angle state are no error, nor a new SDC point
+                X = np.ascontiguousarray(self._xt + self.model.residual_x(X[:, :n], self._xt))
+            return X, ndim == 1
         raise ValueError(f"observation must have shape ({n},) or (N, {n}) (extra columns ignored), got {obs.shape}")
 
     def _act(self, X: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract

@@ -9,7 +9,8 @@ complex-step differentiation), and every estimator runs on that model.
 The second is ``gym.make("Pendulum-v1")``, a discrete-time map with a wrapping
 angle: :func:`sdre_gym.make_estimated` observes only its angle with noise, filters it
 with the matching :class:`~sdre_gym.models.DiscreteModel`, and SDRE control on the
-estimate holds it upright within the env's own ±2 N m.
+estimate holds it upright within the env's own ±2 N m; swinging freely, every filter tracks its
+angle within 2x the UKF's error.
 
 Run: ``python scripts/wrap_any_env.py``.
 """
@@ -118,6 +119,29 @@ def pendulum_v1(seeds: int = 10, estimator: str = "sdre-kf") -> list[float]:
     return final
 
 
+def track_pendulum_v1(seeds: int = 10, estimators: tuple[str, ...] = ("ukf", "sdre-kf", "dekf", "pf")
+                      ) -> dict[str, float]:
+    """Pendulum-v1 swinging freely from the env's whole start range under small random torques, only its
+    angle observed (noise 0.05 rad); returns each estimator's RMS angle error over steps 100..299 of all
+    seeded episodes (rad), every filter with the model's own noise."""
+    rms = {}
+    for name in estimators:
+        errors = []
+        for seed in range(seeds):
+            env = sdre_gym.make_estimated("Pendulum-v1", observe="angle", noise_std=0.05, estimator=name)
+            obs, info = env.reset(seed=seed, options={"x_init": np.pi, "y_init": 1.0})
+            torques = np.random.default_rng(seed).uniform(-0.3, 0.3, (300, 1)).astype(np.float32)
+            for k in range(300):
+                obs, reward, terminated, truncated, info = env.step(torques[k])
+                if k >= 100:  # the angle error, wrapped: the env keeps its angle unwrapped
+                    errors.append(np.remainder(obs[0] - env.unwrapped.state[0] + np.pi, 2 * np.pi) - np.pi)
+        rms[name] = float(np.sqrt(np.mean(np.square(errors))))
+    print("Pendulum-v1, RMS angle error: " + ", ".join(f"{k} {v:.4f} rad ({v / rms[estimators[0]]:.2f}x)"
+                                                       for k, v in rms.items()))
+    return rms
+
+
 if __name__ == "__main__":
     main()
     pendulum_v1()
+    track_pendulum_v1()

@@ -69,3 +69,35 @@ def test_without_angle_residuals_the_innovation_is_corrupted() -> None:
         ukf.reset(x0, P0)
         errors[name] = abs(float(_wrap(ukf.update(np.zeros(1), y)[0] - true)))
     assert errors["angles"] < MEAS_STD and errors["plain"] > MEAS_STD, errors  # deterministic
+
+
+def test_whole_turns_of_an_angle_state_change_neither_the_sdc_matrices_nor_the_sdre_action() -> None:
+    """Pendulum-v1 keeps its angle unwrapped: after a revolution the upright is theta = 2 pi. The SDC
+    matrices (the integral factorisation about the target), the SDRE and LQR actions and the SDRE-KF's
+    gain must read theta = 2 pi k + 0.1 as 0.1 rad from upright. Before the fix the factorisation
+    integrated the Jacobian over the whole turn (A[1, 0] of 0.012 instead of 0.75) and the controller
+    pushed with the full torque (the wrong way at -2 pi + 0.1) to unwind the turn."""
+    from agents import LQRAgent, SDREAgent
+    from sdre_gym.estimators import SDREKalmanFilter
+
+    model = pendulum_v1()
+    sdre, lqr = SDREAgent(model), LQRAgent(model)
+    near = np.array([0.1, -0.2])
+    for k in (-2, -1, 1, 3):
+        turned = near + [2.0 * math.pi * k, 0.0]
+        np.testing.assert_allclose(model.A(turned), model.A(near), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(model.C(turned), model.C(near), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(model.error(turned), near, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sdre.predict(turned)[0], sdre.predict(near)[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(lqr.predict(turned)[0], lqr.predict(near)[0], rtol=0, atol=1e-9)
+        batch = np.stack([near, turned])
+        u = sdre.predict(batch)[0]
+        assert u[0, 0] == pytest.approx(u[1, 0], abs=1e-9)
+    assert abs(sdre.predict(near)[0][0]) < 2.0  # not saturated: the reference is a real small-angle action
+    est = {}
+    for k in (0, 2):
+        f = SDREKalmanFilter(model)
+        f.reset(near + [2.0 * math.pi * k, 0.0], np.eye(2))
+        est[k] = (f.update(np.array([0.5]), np.array([0.12])).copy(), f.gain.copy())
+    np.testing.assert_allclose(est[2][1], est[0][1], rtol=0, atol=1e-12)  # the same gain
+    np.testing.assert_allclose(est[2][0] - est[0][0], [4.0 * math.pi, 0.0], rtol=0, atol=1e-9)

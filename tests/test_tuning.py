@@ -56,6 +56,17 @@ def test_study_resumes_and_ships_yaml(tmp_path: Path) -> None:
     assert "max_action: 8.0" in text and "# SDREPendulum-v0: tuned" in text
 
 
+def test_a_trial_left_running_by_a_stopped_run_is_failed_on_resume(tmp_path: Path) -> None:
+    """A run stopped mid-trial leaves that trial RUNNING in the SQLite study; the next run fails it and
+    runs the trials still owed, so --n-trials counts only trials that really finished."""
+    storage = f"sqlite:///{tmp_path / 'o.db'}"
+    study = optuna.create_study(study_name="td3-SDREPendulum-v0-oracle", storage=storage, direction="minimize")
+    study.ask()  # what a killed run leaves behind
+    assert tune.main(_args(tmp_path, "--n-trials", "1", "--no-yaml")) == 0
+    states = [t.state for t in optuna.load_study(study_name=study.study_name, storage=storage).trials]
+    assert states[0] == optuna.trial.TrialState.FAIL and len(states) == 2 and states[1].is_finished()
+
+
 def test_bad_input_exits_2(tmp_path: Path) -> None:
     for bad in (["--n-trials", "0"], ["--trial-budget", "-5"], ["--algos", "dqn"], ["--seed", "-1"]):
         with pytest.raises(SystemExit) as exc:

@@ -55,34 +55,18 @@ def test_the_pendulum_v1_recipe_holds_gymnasiums_pendulum_upright(capsys: pytest
 
 
 def test_every_estimator_tracks_pendulum_v1_from_a_noisy_angle() -> None:
-    """Pendulum-v1 with only its wrapped angle observed (sd 0.05 rad), small random torques, swinging through
-    the wrap: the DEKF and the PF track within 2x the UKF's RMS angle error (the continuous-time EKF refuses a
-    map, by design). The SDRE-KF's frozen steady-state gain needs a larger process noise to follow the swing
-    (with the model's own 1e-3 per step it loses the swing: ~0.7 rad RMS); with process_cov = 0.4 I it tracks,
-    at about 2.2x the UKF's error, short of 2x."""
+    """Pendulum-v1 with only its wrapped angle observed (sd 0.05 rad), small random torques, from the env's
+    whole start range (it swings and turns over): the SDRE-KF, the DEKF and the PF, each with the model's own
+    noise, track within 2x the UKF's RMS angle error (the continuous-time EKF refuses a map, by design). The
+    SDRE-KF's gain is solved at the estimate's SDC matrices, which must not count the whole turns of the
+    env's unwrapped angle: before that was fixed its error was 0.7 rad RMS here."""
     import gymnasium as gym
-    import numpy as np
 
     import sdre_gym
 
-    rms = {}
-    for name in ("ukf", "sdre-kf", "dekf", "pf"):
-        errs = []
-        kwargs = {"process_cov": 0.4 * np.eye(2)} if name == "sdre-kf" else None
-        for seed in range(3):
-            env = sdre_gym.make_estimated("Pendulum-v1", observe="angle", noise_std=0.05, estimator=name,
-                                          estimator_kwargs=kwargs)
-            obs, _ = env.reset(seed=seed, options={"x_init": np.pi, "y_init": 1.0})
-            rng = np.random.default_rng(seed)
-            for k in range(300):
-                obs, *_ = env.step(rng.uniform(-0.3, 0.3, (1,)).astype(np.float32))
-                if k >= 100:
-                    d = obs[0] - env.unwrapped.state[0]
-                    errs.append(np.remainder(d + np.pi, 2 * np.pi) - np.pi)
-        rms[name] = float(np.sqrt(np.mean(np.square(errs))))
+    rms = load_script().track_pendulum_v1(seeds=3)
     assert rms["ukf"] < 0.05, rms
-    assert rms["dekf"] <= 2.0 * rms["ukf"] and rms["pf"] <= 2.0 * rms["ukf"], rms
-    assert rms["sdre-kf"] <= 2.5 * rms["ukf"], rms
+    assert all(rms[name] <= 2.0 * rms["ukf"] for name in ("sdre-kf", "dekf", "pf")), rms
     with pytest.raises(ValueError, match="continuous-time filter"):
         sdre_gym.make_estimated("Pendulum-v1", estimator="ekf")
     with pytest.raises(ValueError, match="env_id must be one of"):

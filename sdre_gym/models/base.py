@@ -292,8 +292,8 @@ class SDCModel:
 
     # ------------------------------------------------------------ derived tools
     def error(self, x: np.ndarray) -> np.ndarray:
-        """State error ``x - x*`` (``(..., n)``)."""
-        return np.asarray(x, dtype=np.float64) - self.x_target
+        """State error ``x - x*`` (``(..., n)``), angle states wrapped (:meth:`residual_x`)."""
+        return self.residual_x(x, self.x_target)
 
     def flow(
         self,

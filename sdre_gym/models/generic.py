@@ -291,7 +291,7 @@ class ODEModel(SDCModel):
     # -- SDC matrices by the integral factorisation
     @_batched
     def A(self, x: Array) -> Array:
-        e = x - self.x_target
+        e = self.residual_x(x, self.x_target)  # an angle state's whole turns do not count
         u0 = np.zeros(self.n_action)
         out = np.zeros((self.n_state, self.n_state))
         for s, w in zip(self._s, self._w, strict=True):
@@ -304,7 +304,7 @@ class ODEModel(SDCModel):
 
     @_batched
     def C(self, x: Array) -> Array:
-        e = x - self.x_target
+        e = self.residual_x(x, self.x_target)
         out = np.zeros((self.n_obs, self.n_state))
         for s, w in zip(self._s, self._w, strict=True):
             out += w * self._jh1(self.x_target + s * e)
