@@ -66,7 +66,7 @@ from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant,
 from sdre_gym.scripting import int_at_least  # noqa: E402
 
 __all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "iqm", "iqm_ci", "main",
-           "summarize_results"]
+           "readme_table", "summarize_results", "write_readme_table"]
 
 #: success: not terminated and ``||x_T - x*|| <= SUCCESS_TOL`` at the last step (state units)
 SUCCESS_TOL = 0.2
@@ -208,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plot", action="store_true", help="skip the learning-curve PNGs")
     p.add_argument("--no-verify", action="store_true", help="skip reloading the shipped models")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--write-readme", action="store_true",
+                   help="only rewrite the README's comparison table from the results.json files under --out, "
+                        "then exit")
     return p
 
 
@@ -570,10 +573,61 @@ def _code_state() -> dict[str, Any]:
             "code_digest": code_digest()}
 
 
+README_MARKERS = ("<!-- compare-table:start -->", "<!-- compare-table:end -->")
+
+
+def readme_table(out: Path, variants: tuple[str, ...] = SHIPPED_VARIANTS) -> str:
+    """The README's comparison table, from ``<out>/<env-id>/results.json`` of each system that has one:
+    every agent on ``variants`` (IQM J with its 95% CI over seeds, success, seeds), then the goals."""
+    lines = ["| system | variant | agent | seeds | J (IQM) | 95% CI | success |", "|---|---|---|---|---|---|---|"]
+    goal_lines: list[str] = []
+    settings_lines: list[str] = []
+    for env_id in DEFAULTS["env_ids"]:
+        path = out / env_id / "results.json"
+        if not path.exists():
+            continue
+        data = json.loads(path.read_text())
+        system = env_id.removeprefix("SDRE").removesuffix("-v0")
+        for variant in variants:
+            for r in (r for r in data["rows"] if r["variant"] == variant):
+                lo, hi = r["J_ci95"]
+                lines.append(f"| {system} | {variant} | {r['agent']} | {r['n_seeds']} | {r['J_iqm']:.3f} | "
+                             f"[{lo:.3f}, {hi:.3f}] | {r['success']:.0%} |")
+        goal_lines += [f"- {system}, {g['goal']}: {g['measured']:.3f} (goal {g['bound']}): {g['status']}"
+                       for g in data["goals"]]
+        used = data["settings"].get("hyperparams", {})
+        current = all(json.loads(json.dumps(hyperparams_for(a, env_id, None), default=repr)) == used[a]
+                      for a in used)
+        seeds = data["settings"]["seeds"]
+        settings_lines.append(
+            f"- {system}: {len(seeds)} training seed{'s' if len(seeds) > 1 else ''} per learned agent x variant, "
+            + ("with the shipped (tuned) settings" if current else
+               "with earlier settings than the shipped YAML (in its results.json; a rerun refreshes it)"))
+    return "\n".join(lines + [""] + settings_lines + goal_lines) + "\n"
+
+
+def write_readme_table(out: Path, readme: Path = ROOT / "README.md") -> None:
+    """Replace the text between :data:`README_MARKERS` in ``readme`` with :func:`readme_table` (atomically).
+
+    :raises ValueError: when ``readme`` lacks the markers.
+    """
+    text = readme.read_text()
+    start, end = README_MARKERS
+    if start not in text or end not in text:
+        raise ValueError(f"{readme} has no {start} ... {end} block")
+    head, rest = text.split(start, 1)
+    tail = rest.split(end, 1)[1]
+    _atomic_write(readme, f"{head}{start}\n{readme_table(out)}{end}{tail}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the comparison; returns the exit status (argparse errors exit with 2 before any job)."""
     parser = build_parser()
     args = _resolve(parser.parse_args(argv))
+    if args.write_readme:
+        write_readme_table(args.out)
+        print(f"rewrote the comparison table of {ROOT / 'README.md'} from {args.out}")
+        return 0
     if args.backend != "ray" and args.address is not None:
         parser.error("--address applies to --backend ray only")
     t0 = time.perf_counter()

@@ -139,3 +139,24 @@ def test_end_to_end_ship_reload_and_damaged_cache(tmp_path: Path) -> None:
     rows2 = {(r["agent"], r["variant"]): r for r in again["rows"]}
     assert rows2[("td3", "oracle")]["cached"] == 1
     assert rows2[("td3", "oracle")]["J_per_seed"] == pytest.approx(rows[("td3", "oracle")]["J_per_seed"], rel=1e-9)
+
+
+def test_the_readme_table_is_the_committed_results(tmp_path: Path) -> None:
+    """The README's comparison table is what --write-readme makes of docs/results/compare/*/results.json:
+    a changed result without a refreshed README (or a hand edit of the table) fails here."""
+    readme = (ROOT / "README.md").read_text()
+    start, end = compare.README_MARKERS
+    block = readme.split(start)[1].split(end)[0]
+    table = compare.readme_table(ROOT / "docs" / "results" / "compare")
+    assert block.strip() == table.strip()
+    data = json.loads((ROOT / "docs/results/compare/SDREPendulum-v0/results.json").read_text())
+    sac = next(r for r in data["rows"] if r["agent"] == "sac" and r["variant"] == "oracle")
+    assert f"| Pendulum | oracle | sac | {sac['n_seeds']} | {sac['J_iqm']:.3f} |" in table
+    # --write-readme rewrites only the block, atomically, and refuses a file without the markers
+    copy = tmp_path / "README.md"
+    copy.write_text(readme.replace(block, "\nstale\n"))
+    compare.write_readme_table(ROOT / "docs" / "results" / "compare", copy)
+    assert copy.read_text() == readme
+    (tmp_path / "plain.md").write_text("no markers")
+    with pytest.raises(ValueError, match="compare-table"):
+        compare.write_readme_table(ROOT / "docs" / "results" / "compare", tmp_path / "plain.md")
