@@ -160,3 +160,27 @@ def test_the_readme_table_is_the_committed_results(tmp_path: Path) -> None:
     (tmp_path / "plain.md").write_text("no markers")
     with pytest.raises(ValueError, match="compare-table"):
         compare.write_readme_table(ROOT / "docs" / "results" / "compare", tmp_path / "plain.md")
+
+
+@pytest.mark.parametrize(("env_id", "name"), [("SDREPendulum-v0", "sac-oracle"), ("SDREVanDerPol-v0", "sac-sdre-kf")])
+def test_a_committed_model_reproduces_its_reported_cost(env_id: str, name: str) -> None:
+    """A model shipped in docs/results/compare/<env-id>/models/, loaded with load_agent and stepped in the env
+    its sidecar describes, gives the reported J again on the reported seeds (to 1e-9): a change of the env,
+    the estimators or the wrappers that moves a committed result fails here, until the comparison is rerun.
+    (The script's verification reloads every shipped model the same way; two keep the suite short.)"""
+    import warnings
+
+    from agents import evaluate
+    from agents.baselines import load_agent
+    from agents.variants import make_variant_env
+
+    models = ROOT / "docs" / "results" / "compare" / env_id / "models"
+    assert {p.stem for p in models.glob("*.json")} >= {f"{a}-{v}" for a in ("sac", "td3", "ppo")
+                                                       for v in ("oracle", "sdre-kf")}
+    meta = json.loads((models / f"{name}.json").read_text())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = load_agent(models / f"{name}.zip")
+    env = make_variant_env(meta["env_id"], meta["variant"], **meta["make_variant_env"])
+    J = np.mean([-m.episode_return for m in evaluate(model, env, meta["episodes"], meta["eval_seed"])])
+    assert J == pytest.approx(meta["J"], rel=1e-9)
