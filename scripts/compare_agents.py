@@ -50,7 +50,9 @@ import math
 import os
 import platform
 import shlex
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -63,7 +65,7 @@ import numpy as np  # noqa: E402
 
 from agents.baselines.jobs import BACKENDS, Job, run_jobs  # noqa: E402
 from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant, variants_for  # noqa: E402
-from sdre_gym.scripting import int_at_least  # noqa: E402
+from sdre_gym.scripting import int_at_least, publish  # noqa: E402
 
 __all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "iqm", "iqm_ci", "main",
            "readme_table", "summarize_results", "write_readme_table"]
@@ -513,26 +515,37 @@ def ship_models(env_id: str, results: list[dict[str, Any]], rows: list[dict[str,
 def verify_models(shipped: list[dict[str, Any]], fresh_seed: int = 5000) -> list[dict[str, Any]]:
     """Reload each shipped model and evaluate it on the reported seeds (must match) and on fresh ones.
 
+    The evaluation runs on one torch thread, as the jobs' did: with more threads the policy's float32 sums
+    are taken in another order, and J moves in its eighth digit.
+
     :raises RuntimeError: when a reloaded model does not reproduce its reported J on the reported seeds.
     """
     import warnings
+
+    import torch
 
     from agents.baselines.training import load_agent
     from agents.evaluation import evaluate
     from agents.variants import make_variant_env
 
     out = []
-    for s in shipped:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            model = load_agent(s["path"])
-        env = make_variant_env(s["env_id"], s["variant"], **s["make_variant_env"])
-        same = float(np.mean([-m.episode_return for m in evaluate(model, env, s["episodes"], s["eval_seed"])]))
-        fresh = float(np.mean([-m.episode_return for m in evaluate(model, env, s["episodes"], fresh_seed)]))
-        if not math.isclose(same, s["J"], rel_tol=1e-9, abs_tol=1e-12):
-            raise RuntimeError(f"{s['path']}: reloaded J {same} differs from the reported {s['J']}")
-        out.append({"model": Path(s["path"]).name, "seed": s["seed"], "J_reported": s["J"], "J_same_seeds": same,
-                    "J_fresh": fresh, "fresh_seeds": [fresh_seed, fresh_seed + s["episodes"] - 1]})
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for s in shipped:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                model = load_agent(s["path"])
+            env = make_variant_env(s["env_id"], s["variant"], **s["make_variant_env"])
+            same = float(np.mean([-m.episode_return for m in evaluate(model, env, s["episodes"], s["eval_seed"])]))
+            fresh = float(np.mean([-m.episode_return for m in evaluate(model, env, s["episodes"], fresh_seed)]))
+            if not math.isclose(same, s["J"], rel_tol=1e-9, abs_tol=1e-12):
+                raise RuntimeError(f"{s['path']}: reloaded J {same} differs from the reported {s['J']}")
+            out.append({"model": Path(s["path"]).name, "seed": s["seed"], "J_reported": s["J"],
+                        "J_same_seeds": same, "J_fresh": fresh,
+                        "fresh_seeds": [fresh_seed, fresh_seed + s["episodes"] - 1]})
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 
@@ -635,45 +648,64 @@ def main(argv: list[str] | None = None) -> int:
     results = run_jobs(jobs, backend=args.backend, n_jobs=args.n_jobs, address=args.address,
                        progress=not args.no_progress)
     wall = time.perf_counter() - t0
-    from agents.baselines.tasks import task_settings
 
     command = "python scripts/compare_agents.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None
                                                                                       else sys.argv[1:]))
     for env_id in args.env_ids:
         res = [r for r in results if r["env_id"] == env_id]
         rows = summarize_results(res, reference=args.reference, success_tol=args.success_tol)
-        out = args.out / env_id
-        shipped = [] if args.no_cache else ship_models(env_id, res, rows, out, args)
-        verification = [] if args.no_verify else verify_models(shipped)
-        settings = {
-            "command": command.strip(), "env_id": env_id, "agents": args.agents, "variants": args.variants,
-            "learned_variants": args.learned_variants,
-            "budget": args.budget, "budget_unit": "agent steps", "seeds": args.seeds, "episodes": args.episodes,
-            "eval_seed": args.eval_seed, "curve_points": args.curve_points, "curve_episodes": args.curve_episodes,
-            "curve_seed": 2000, "reference": args.reference, "success_tol": args.success_tol,
-            "estimator_tuning": args.estimator_tuning, "task": task_settings(env_id).as_dict(),
-            "hyperparams": {a: hyperparams_for(a, env_id, args.hyperparams) for a in args.agents if a in LEARNED},
-            "quick": bool(args.quick), "wall_time_s": wall,
-            "train_compute_s": float(sum(float(r.get("train_time") or 0) for r in res if not r.get("cached"))),
-            "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                        "python": platform.python_version()},
-            "n_jobs": args.n_jobs, "backend": args.backend, "code": _code_state(),
-        }
-        goal_rows = goals(env_id, rows)
-        payload = {"rows": rows, "settings": settings, "goals": goal_rows, "verification": verification,
-                   "curves": {f"{r['agent']}/{r['variant']}/seed{r['seed']}": r.get("curve", []) for r in res
-                              if r["agent"] in LEARNED}}
-        _atomic_write(out / "results.json", json.dumps(payload, indent=2, default=repr))
-        _atomic_write(out / "results.md", _markdown(env_id, rows, settings, verification, goal_rows))
-        if not args.no_plot:
-            _plot(env_id, res, rows, out / "curves.png")
-        print(f"\n{env_id}: wrote {out / 'results.md'}")
+        # every output goes into a temporary folder beside <out>/<env-id>, which takes that folder's place only
+        # when complete and verified: a stopped or failed run leaves the earlier results as they were
+        final = args.out / env_id
+        final.parent.mkdir(parents=True, exist_ok=True)
+        out = Path(tempfile.mkdtemp(prefix=f".{env_id}.tmp-", dir=final.parent))
+        try:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(out, 0o777 & ~umask)  # a folder as mkdir makes it (mkdtemp's is private)
+            _write_env_results(env_id, res, rows, out, args, command, wall)
+            publish(out, final)
+        finally:
+            if out.exists():
+                shutil.rmtree(out, ignore_errors=True)
+        print(f"\n{env_id}: wrote {final / 'results.md'}")
         for r in rows:
             print(f"  {r['agent']:14s} {r['variant']:8s} seeds {r['n_seeds']} J {r['J_iqm']:.3f} "
                   f"[{r['J_ci95'][0]:.3f}, {r['J_ci95'][1]:.3f}] success {r['success']:.0%} "
                   f"dJ {_fmt(r['dJ_paired'], '{:+.3f}')}")
     print(f"total {wall:.0f} s")
     return 0
+
+
+def _write_env_results(env_id: str, res: list[dict[str, Any]], rows: list[dict[str, Any]], out: Path,
+                       args: argparse.Namespace, command: str, wall: float) -> None:
+    """Ship and verify the models of one system and write its results.json, results.md and curves into ``out``."""
+    from agents.baselines.tasks import task_settings
+
+    shipped = [] if args.no_cache else ship_models(env_id, res, rows, out, args)
+    verification = [] if args.no_verify else verify_models(shipped)
+    settings = {
+        "command": command.strip(), "env_id": env_id, "agents": args.agents, "variants": args.variants,
+        "learned_variants": args.learned_variants,
+        "budget": args.budget, "budget_unit": "agent steps", "seeds": args.seeds, "episodes": args.episodes,
+        "eval_seed": args.eval_seed, "curve_points": args.curve_points, "curve_episodes": args.curve_episodes,
+        "curve_seed": 2000, "reference": args.reference, "success_tol": args.success_tol,
+        "estimator_tuning": args.estimator_tuning, "task": task_settings(env_id).as_dict(),
+        "hyperparams": {a: hyperparams_for(a, env_id, args.hyperparams) for a in args.agents if a in LEARNED},
+        "quick": bool(args.quick), "wall_time_s": wall,
+        "train_compute_s": float(sum(float(r.get("train_time") or 0) for r in res if not r.get("cached"))),
+        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                    "python": platform.python_version()},
+        "n_jobs": args.n_jobs, "backend": args.backend, "code": _code_state(),
+    }
+    goal_rows = goals(env_id, rows)
+    payload = {"rows": rows, "settings": settings, "goals": goal_rows, "verification": verification,
+               "curves": {f"{r['agent']}/{r['variant']}/seed{r['seed']}": r.get("curve", []) for r in res
+                          if r["agent"] in LEARNED}}
+    _atomic_write(out / "results.json", json.dumps(payload, indent=2, default=repr))
+    _atomic_write(out / "results.md", _markdown(env_id, rows, settings, verification, goal_rows))
+    if not args.no_plot:
+        _plot(env_id, res, rows, out / "curves.png")
 
 
 if __name__ == "__main__":

@@ -141,6 +141,29 @@ def test_end_to_end_ship_reload_and_damaged_cache(tmp_path: Path) -> None:
     assert rows2[("td3", "oracle")]["J_per_seed"] == pytest.approx(rows[("td3", "oracle")]["J_per_seed"], rel=1e-9)
 
 
+def test_a_failed_verification_leaves_the_earlier_results_as_they_were(tmp_path: Path, monkeypatch) -> None:
+    """The outputs of a system are written beside its folder and take its place only when complete: a
+    verification that fails (or a run stopped before the end) leaves the earlier folder untouched."""
+    out = tmp_path / "out" / "SDREPendulum-v0"
+    (out / "models").mkdir(parents=True)
+    (out / "results.json").write_text("earlier")
+    (out / "models" / "td3-oracle.zip").write_bytes(b"earlier")
+
+    def fails(shipped, fresh_seed=5000):
+        raise RuntimeError("reloaded J differs")
+
+    monkeypatch.setattr(compare, "verify_models", fails)
+    argv = ["--env-ids", "SDREPendulum-v0", "--agents", "sdre", "td3", "--variants", "oracle", "--budget", "60",
+            "--seeds", "0", "--episodes", "1", "--curve-points", "0", "--n-jobs", "1", "--out", str(tmp_path / "out"),
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--no-plot",
+            "--hyperparams", '{"td3": {"learning_starts": 20, "policy_kwargs": {"net_arch": [8]}}}']
+    with pytest.raises(RuntimeError, match="differs"):
+        compare.main(argv)
+    assert (out / "results.json").read_text() == "earlier"
+    assert (out / "models" / "td3-oracle.zip").read_bytes() == b"earlier"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["SDREPendulum-v0"]  # no temporary left
+
+
 def test_the_readme_table_is_the_committed_results(tmp_path: Path) -> None:
     """The README's comparison table is what --write-readme makes of docs/results/compare/*/results.json:
     a changed result without a refreshed README (or a hand edit of the table) fails here."""
@@ -177,10 +200,17 @@ def test_a_committed_model_reproduces_its_reported_cost(env_id: str, name: str) 
     models = ROOT / "docs" / "results" / "compare" / env_id / "models"
     assert {p.stem for p in models.glob("*.json")} >= {f"{a}-{v}" for a in ("sac", "td3", "ppo")
                                                        for v in ("oracle", "sdre-kf")}
+    import torch
+
     meta = json.loads((models / f"{name}.json").read_text())
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the comparison's jobs evaluated (float32 sums in their order)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         model = load_agent(models / f"{name}.zip")
     env = make_variant_env(meta["env_id"], meta["variant"], **meta["make_variant_env"])
-    J = np.mean([-m.episode_return for m in evaluate(model, env, meta["episodes"], meta["eval_seed"])])
+    try:
+        J = np.mean([-m.episode_return for m in evaluate(model, env, meta["episodes"], meta["eval_seed"])])
+    finally:
+        torch.set_num_threads(threads)
     assert J == pytest.approx(meta["J"], rel=1e-9)
