@@ -50,9 +50,7 @@ import math
 import os
 import platform
 import shlex
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -65,7 +63,7 @@ import numpy as np  # noqa: E402
 
 from agents.baselines.jobs import BACKENDS, Job, run_jobs  # noqa: E402
 from agents.variants import ESTIMATOR_VARIANTS, is_state_variant, parse_variant, variants_for  # noqa: E402
-from sdre_gym.scripting import int_at_least, publish  # noqa: E402
+from sdre_gym.scripting import int_at_least, staged  # noqa: E402
 
 __all__ = ["DEFAULTS", "QUICK", "SUCCESS_TOL", "build_jobs", "build_parser", "iqm", "iqm_ci", "main",
            "readme_table", "summarize_results", "write_readme_table"]
@@ -657,17 +655,8 @@ def main(argv: list[str] | None = None) -> int:
         # every output goes into a temporary folder beside <out>/<env-id>, which takes that folder's place only
         # when complete and verified: a stopped or failed run leaves the earlier results as they were
         final = args.out / env_id
-        final.parent.mkdir(parents=True, exist_ok=True)
-        out = Path(tempfile.mkdtemp(prefix=f".{env_id}.tmp-", dir=final.parent))
-        try:
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(out, 0o777 & ~umask)  # a folder as mkdir makes it (mkdtemp's is private)
+        with staged(final) as out:
             _write_env_results(env_id, res, rows, out, args, command, wall)
-            publish(out, final)
-        finally:
-            if out.exists():
-                shutil.rmtree(out, ignore_errors=True)
         print(f"\n{env_id}: wrote {final / 'results.md'}")
         for r in rows:
             print(f"  {r['agent']:14s} {r['variant']:8s} seeds {r['n_seeds']} J {r['J_iqm']:.3f} "

@@ -58,9 +58,7 @@ import json
 import math
 import os
 import re
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -78,7 +76,7 @@ import sdre_gym  # noqa: E402,F401  (registers the envs)
 from agents import SDREAgent  # noqa: E402
 from agents.evaluation import evaluate, json_safe  # noqa: E402
 from sdre_gym.estimators import paper_tuning  # noqa: E402
-from sdre_gym.scripting import out_problem, publish  # noqa: E402
+from sdre_gym.scripting import out_problem, staged  # noqa: E402
 from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
 SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
@@ -664,18 +662,9 @@ def reproduce(argv: list[str] | None = None) -> dict[str, Any]:
     progress.close()
     results["settings"]["wall_time_s"] = time.perf_counter() - t_start
     # everything goes into a temporary folder beside --out and takes its place only when complete
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)  # a folder as mkdir makes it (mkdtemp's is private)
+    with staged(out) as tmp:
         report = _write_outputs(tmp, results, rows)
         figures = [] if args.no_figures else make_figures(results, traces, errors, refs, tmp, args.format)
-        publish(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     if not args.no_figures:
         results["figures"] = [str(out / p.name) for p in figures]
     if not args.quiet:

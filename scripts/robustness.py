@@ -60,9 +60,7 @@ import json
 import math
 import platform
 import re
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -74,7 +72,7 @@ import sdre_gym  # noqa: F401 - registers the envs
 from agents.evaluation import evaluate, json_safe
 from agents.sdre import SDREAgent
 from sdre_gym.estimators import paper_tuning
-from sdre_gym.scripting import int_at_least, out_problem, publish
+from sdre_gym.scripting import int_at_least, out_problem, staged
 
 __all__ = ["FAULTS", "FILTERS", "SYSTEMS", "LOST_TOL", "SUCCESS_TOL", "build_parser", "fault_kwargs",
            "levels_for", "run_cell", "run_study", "main"]
@@ -337,18 +335,12 @@ def write_figures(results: dict[str, Any], folder: Path, fmt: str) -> list[str]:
 
 def write_outputs(results: dict[str, Any], out: Path, fmt: str, figures: bool = True) -> None:
     """Write every output into a temporary folder beside ``out``, then move it into place whole."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with staged(out) as tmp:
         (tmp / "results.json").write_text(json.dumps(json_safe(results), indent=1))
         write_csv(results, tmp / "results.csv")
         write_report(results, tmp / "report.md")
         if figures:
             write_figures(results, tmp, fmt)
-        publish(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 # ------------------------------------------------------------------------------ command line

@@ -9,14 +9,15 @@ interrupted run leaves the earlier one as it was. Because the swap replaces the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["int_at_least", "out_problem", "publish"]
+__all__ = ["int_at_least", "out_problem", "publish", "staged"]
 
 
 def int_at_least(low: int, name: str = "value") -> Callable[[str], int]:
@@ -77,3 +78,23 @@ def publish(tmp: Path, out: Path) -> None:
     os.replace(tmp, out)
     if aside is not None:
         shutil.rmtree(aside, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def staged(out: Path) -> Iterator[Path]:
+    """A temporary folder beside ``out`` to write a run into; it is :func:`publish`-ed in the place of
+    ``out`` when the ``with`` block completes, and deleted when the block raises (``out`` untouched).
+
+    The folder has the permissions ``mkdir`` would give it (``mkdtemp``'s own are private).
+    """
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        yield tmp
+        publish(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
