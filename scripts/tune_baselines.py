@@ -369,14 +369,14 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     if not args.summary_only:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
+        storage = optuna.storages.get_storage(args.storage)
         for algo, env_id in studies:
             study = optuna.create_study(
-                study_name=study_name(algo, env_id), storage=args.storage, load_if_exists=True, direction="minimize",
+                study_name=study_name(algo, env_id), storage=storage, load_if_exists=True, direction="minimize",
                 pruner=optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1))
             finished = sum(t.state.is_finished() for t in study.get_trials(deepcopy=False))
             # a trial still RUNNING was left by a run that was stopped mid-trial (one run tunes a study at a
             # time): it is failed, and not counted, so the trials owed are still run
-            storage = optuna.storages.get_storage(args.storage)
             study_id = storage.get_study_id_from_name(study.study_name)
             for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
                 trial_id = storage.get_trial_id_from_study_id_trial_number(study_id, t.number)
