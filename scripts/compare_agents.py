@@ -83,7 +83,7 @@ DEFAULTS: dict[str, Any] = {
     "env_ids": ["SDREPendulum-v0", "SDREVanDerPol-v0"],
     "agents": list(AGENTS),
     "variants": ["raw", "stack-4", "sdre-kf", "ekf", "pf", "ukf", "oracle"],
-    "budget": 15_000,  # agent steps (75 000 env steps at action repeat 5)
+    "budget": 8_000,  # agent steps (40 000 env steps at action repeat 5)
     "seeds": [0, 1, 2, 3, 4],
     "episodes": 30,
     "curve_points": 5,
@@ -399,7 +399,8 @@ def _markdown(env_id: str, rows: list[dict[str, Any]], settings: dict[str, Any],
              f"Command: `{settings['command']}`", "",
              f"Run: {settings['wall_time_s']:.0f} s wall time on {settings['machine']['cpu_count']} cores "
              f"({settings['machine']['platform']}); training compute of this run's fresh models "
-             f"{settings['train_compute_s']:.0f} s.", "",
+             f"{settings['train_compute_s']:.0f} s, of all the models in the tables (cached ones included) "
+             f"{settings.get('models_train_compute_s', settings['train_compute_s']):.0f} s.", "",
              f"Settings: action bound ±{task['max_action']:g}, one action per "
              f"{task['action_repeat']} env steps ({task['dt_agent']:g} s) for every agent, "
              f"γ = exp(−{task['dt_agent']:g}/{task['tau']:g}) = {task['gamma']:.4f}, "
@@ -683,6 +684,8 @@ def _write_env_results(env_id: str, res: list[dict[str, Any]], rows: list[dict[s
         "hyperparams": {a: hyperparams_for(a, env_id, args.hyperparams) for a in args.agents if a in LEARNED},
         "quick": bool(args.quick), "wall_time_s": wall,
         "train_compute_s": float(sum(float(r.get("train_time") or 0) for r in res if not r.get("cached"))),
+        # what the table's models cost to train, cached ones included (their sidecars keep their training time)
+        "models_train_compute_s": float(sum(float(r.get("train_time") or 0) for r in res)),
         "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                     "python": platform.python_version()},
         "n_jobs": args.n_jobs, "backend": args.backend, "code": _code_state(),

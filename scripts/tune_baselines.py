@@ -10,8 +10,8 @@ comparison evaluates on (``scripts/compare_agents.py``: from 1000). The model is
 ``J`` is worse than the median of the earlier trials at the same point.
 
 **Budgets.** A trial trains ``--trial-budget`` agent steps (default 6 000, i.e. 30 000 env steps at
-action repeat 5), 0.4 of the comparison's final budget of 15 000 agent steps: the trial ranks
-settings by how fast they learn, the final run trains 2.5 times longer with the best ones.
+action repeat 5), 0.75 of the comparison's final budget of 8 000 agent steps: the trial ranks
+settings by how fast they learn, the final run trains 1.33 times longer with the best ones.
 
 **Storage and resumption.** Every study lives in one SQLite file (``--storage``, default
 ``docs/results/tuning/optuna.db``), one study per algorithm x env (``<algo>-<env>-oracle``); a stopped
@@ -301,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=list(ALGOS), help="algorithms")
     p.add_argument("--n-trials", type=int, default=30, help="finished trials per study (resumes count)")
     p.add_argument("--trial-budget", type=int, default=6000, help="agent steps per trial")
-    p.add_argument("--final-budget", type=int, default=15_000, help="the comparison's budget (YAML n_timesteps)")
+    p.add_argument("--final-budget", type=int, default=8_000, help="the comparison's budget (YAML n_timesteps)")
     p.add_argument("--n-evaluations", type=int, default=3, help="evaluations per trial (pruner reports)")
     p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     p.add_argument("--eval-seed", type=int, default=500, help="first tuning evaluation seed")

@@ -40,7 +40,7 @@ def test_help_states_each_default_once(capsys) -> None:
     with pytest.raises(SystemExit):
         compare.main(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    for fragment in ("(default 15000)", "(default 0 1 2 3 4)", "(default 30)", "(default 1000)", "(default 2)",
+    for fragment in ("(default 8000)", "(default 0 1 2 3 4)", "(default 30)", "(default 1000)", "(default 2)",
                      "(default same)", "(default 0.2)", "(default docs/results/compare;"):
         assert text.count(fragment) == 1, fragment
 

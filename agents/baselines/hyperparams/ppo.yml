@@ -12,7 +12,7 @@ SDREPendulum-v0:
   n_envs: 4
   n_epochs: 10
   n_steps: 128
-  n_timesteps: 15000
+  n_timesteps: 8000
   policy: MlpPolicy
   policy_kwargs:
     net_arch: [256, 256]
@@ -35,7 +35,7 @@ SDREVanDerPol-v0:
   n_envs: 4
   n_epochs: 20
   n_steps: 256
-  n_timesteps: 15000
+  n_timesteps: 8000
   policy: MlpPolicy
   policy_kwargs:
     net_arch: [64, 64]

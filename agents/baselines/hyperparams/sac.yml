@@ -4,14 +4,14 @@
 # SDREVanDerPol-v0: tuned, best of 8 finished trials of study sac-SDREVanDerPol-v0-oracle (trial 5, J = 2.2831 after 6000 agent steps)
 SDREPendulum-v0:
   batch_size: 256
-  buffer_size: 15000
+  buffer_size: 8000
   ent_coef: auto_0.1
   gamma: 0.9801986733067553
   gradient_steps: 16
   learning_rate: 0.0020168419471267404
   learning_starts: 500
   n_envs: 1
-  n_timesteps: 15000
+  n_timesteps: 8000
   policy: MlpPolicy
   policy_kwargs:
     net_arch: [400, 300]
@@ -25,14 +25,14 @@ SDREPendulum-v0:
   - gymnasium.wrappers.RescaleAction: {min_action: -1.0, max_action: 1.0}
 SDREVanDerPol-v0:
   batch_size: 128
-  buffer_size: 15000
+  buffer_size: 8000
   ent_coef: auto_0.1
   gamma: 0.9801986733067553
   gradient_steps: 4
   learning_rate: 0.0022063133570007472
   learning_starts: 1000
   n_envs: 1
-  n_timesteps: 15000
+  n_timesteps: 8000
   policy: MlpPolicy
   policy_kwargs:
     net_arch: [400, 300]

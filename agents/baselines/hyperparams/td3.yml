@@ -4,13 +4,13 @@
 # SDREVanDerPol-v0: tuned, best of 14 finished trials of study td3-SDREVanDerPol-v0-oracle (trial 2, J = 2.3899 after 6000 agent steps)
 SDREPendulum-v0:
   batch_size: 256
-  buffer_size: 15000
+  buffer_size: 8000
   gamma: 0.9801986733067553
   gradient_steps: 4
   learning_rate: 0.0015170629803389092
   learning_starts: 500
   n_envs: 1
-  n_timesteps: 15000
+  n_timesteps: 8000
   noise_std: 0.1775973656748059
   noise_type: normal
   policy: MlpPolicy
@@ -26,13 +26,13 @@ SDREPendulum-v0:
   - gymnasium.wrappers.RescaleAction: {min_action: -1.0, max_action: 1.0}
 SDREVanDerPol-v0:
   batch_size: 128
-  buffer_size: 15000
+  buffer_size: 8000
   gamma: 0.9801986733067553
   gradient_steps: 1
   learning_rate: 0.00010659941309425501
   learning_starts: 2000
   n_envs: 1
-  n_timesteps: 15000
+  n_timesteps: 8000
   noise_std: 0.30658854668804586
   noise_type: normal
   policy: MlpPolicy
