@@ -400,7 +400,7 @@ def _markdown(env_id: str, rows: list[dict[str, Any]], settings: dict[str, Any],
              f"Run: {settings['wall_time_s']:.0f} s wall time on {settings['machine']['cpu_count']} cores "
              f"({settings['machine']['platform']}); training compute of this run's fresh models "
              f"{settings['train_compute_s']:.0f} s, of all the models in the tables (cached ones included) "
-             f"{settings.get('models_train_compute_s', settings['train_compute_s']):.0f} s.", "",
+             f"{settings['models_train_compute_s']:.0f} s.", "",
              f"Settings: action bound ±{task['max_action']:g}, one action per "
              f"{task['action_repeat']} env steps ({task['dt_agent']:g} s) for every agent, "
              f"γ = exp(−{task['dt_agent']:g}/{task['tau']:g}) = {task['gamma']:.4f}, "
@@ -521,16 +521,12 @@ def verify_models(shipped: list[dict[str, Any]], fresh_seed: int = 5000) -> list
     """
     import warnings
 
-    import torch
-
-    from agents.baselines.training import load_agent
+    from agents.baselines.training import load_agent, torch_threads
     from agents.evaluation import evaluate
     from agents.variants import make_variant_env
 
     out = []
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         for s in shipped:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -543,8 +539,6 @@ def verify_models(shipped: list[dict[str, Any]], fresh_seed: int = 5000) -> list
             out.append({"model": Path(s["path"]).name, "seed": s["seed"], "J_reported": s["J"],
                         "J_same_seeds": same, "J_fresh": fresh,
                         "fresh_seeds": [fresh_seed, fresh_seed + s["episodes"] - 1]})
-    finally:
-        torch.set_num_threads(threads)
     return out
 
 

@@ -200,17 +200,13 @@ def test_a_committed_model_reproduces_its_reported_cost(env_id: str, name: str) 
     models = ROOT / "docs" / "results" / "compare" / env_id / "models"
     assert {p.stem for p in models.glob("*.json")} >= {f"{a}-{v}" for a in ("sac", "td3", "ppo")
                                                        for v in ("oracle", "sdre-kf")}
-    import torch
+    from agents.baselines import torch_threads
 
     meta = json.loads((models / f"{name}.json").read_text())
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the comparison's jobs evaluated (float32 sums in their order)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = load_agent(models / f"{name}.zip")
-    env = make_variant_env(meta["env_id"], meta["variant"], **meta["make_variant_env"])
-    try:
+    with torch_threads(1):  # as the comparison's jobs evaluated (float32 sums in their order)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = load_agent(models / f"{name}.zip")
+        env = make_variant_env(meta["env_id"], meta["variant"], **meta["make_variant_env"])
         J = np.mean([-m.episode_return for m in evaluate(model, env, meta["episodes"], meta["eval_seed"])])
-    finally:
-        torch.set_num_threads(threads)
     assert J == pytest.approx(meta["J"], rel=1e-9)

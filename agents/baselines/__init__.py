@@ -18,6 +18,7 @@ from agents.baselines.training import (
     load_metadata,
     make_model,
     save_agent,
+    torch_threads,
     train_agent,
 )
 
@@ -39,6 +40,7 @@ __all__ = [
     "run_job",
     "run_jobs",
     "save_agent",
+    "torch_threads",
     "train_agent",
 ]
 

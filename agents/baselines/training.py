@@ -18,12 +18,13 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import platform
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ __all__ = [
     "load_metadata",
     "make_model",
     "save_agent",
+    "torch_threads",
     "train_agent",
 ]
 
@@ -117,6 +119,24 @@ def algo_class(algo: str) -> type:
     import stable_baselines3 as sb3
 
     return {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO}[key]
+
+
+@contextlib.contextmanager
+def torch_threads(n_threads: int) -> Iterator[None]:
+    """Run the ``with`` block on ``n_threads`` torch threads and restore the earlier count after it.
+
+    A policy's float32 sums are taken in an order that depends on the thread count, so a model evaluated
+    again gives the same J to the last digit only on the thread count it was first evaluated on (the
+    comparison's jobs use 1).
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _set_threads(n_threads: int | None) -> None:
