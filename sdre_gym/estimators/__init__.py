@@ -1,13 +1,9 @@
 """State estimators behind one interface: SDRE-KF, EKF, PF, UKF (and a discrete EKF cross-check).
 
-Every estimator is an :class:`Estimator` (:mod:`sdre_gym.estimators.base`): ``reset(mean, cov,
-seed=None)``, then ``update(u, y) -> mean`` once per sample interval, for one env (a prior mean
-``(n,)``) or a batch (``(N, n)``; the native vector envs use the same classes through
-:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`). Build one by name with
-:func:`make_estimator`. How each filter reads ``process_cov`` and ``meas_cov`` (continuous
-filters: an intensity and ``R_c = R dt``; discrete ones: ``Sigma_w``, ``Sigma_w dt^2`` per step;
-both defaults the env's true noise) is in ``docs/design.md``, "The filters' time model";
-:func:`paper_tuning` is the paper's deliberately inflated tuning ("Reading the paper's numbers").
+Every estimator is an :class:`Estimator`: ``reset(mean, cov, seed=None)``, then ``update(u, y) ->
+mean`` once per sample interval, for one env (a prior mean ``(n,)``) or a batch (``(N, n)``). Build
+one by name with :func:`make_estimator`. How each filter reads ``process_cov`` and ``meas_cov``:
+``docs/estimators.md``, "The noise reading"; :func:`paper_tuning` is the paper's tuning.
 """
 
 from __future__ import annotations
@@ -100,18 +96,13 @@ def paper_tuning(
 ) -> dict[str, Any]:
     """The filter tuning that reproduces the paper (``docs/design.md``, "Reading the paper's numbers").
 
-    ``process_cov = 0.1 I`` and ``meas_cov = 0.1`` for every filter, each read as the
-    filter reads its noise (continuous filters: intensity ``0.1 I``
-    and ``R_c = 0.1 dt``; discrete filters: per-step ``0.1 dt^2 I``), plus 500
-    particles for the PF. The prior that goes with it is ``P0 = I`` around the
-    env's ``prior_mean`` (pendulum: the initial state; Van der Pol: the target
-    ``(0, 0)``), which the envs expose as ``prior_mean``/``prior_cov``.
+    ``process_cov = 0.1 I`` and ``meas_cov = 0.1`` for every filter, each read as the filter reads
+    its noise (``docs/estimators.md``, "The noise reading"), plus 500 particles for the PF; the prior
+    that goes with it is ``P0 = I`` around the env's ``prior_mean``/``prior_cov``.
 
-    :param system: ``"pendulum"`` or ``"vanderpol"`` (an env id such as
-        ``"SDREPendulum-v0"`` works too). Both paper systems use the same numbers.
+    :param system: ``"pendulum"`` or ``"vanderpol"`` (or an env id such as ``"SDREPendulum-v0"``).
     :param estimator: a registry name; ``"pf"`` adds ``n_particles``.
-    :param n_particles: the PF's particle count (default the paper's 500);
-        ignored for the other filters.
+    :param n_particles: the PF's particle count (default the paper's 500).
     :returns: keyword arguments for the estimator's constructor (fresh arrays).
     :raises ValueError: for an unknown system or estimator.
     """

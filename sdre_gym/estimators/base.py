@@ -1,30 +1,13 @@
 """The one interface every state estimator implements, for one env and for a batch.
 
-Time line (the env's convention, ``dt = model.dt``)::
-
-    t_k --------- u_k held (zero-order hold) ---------> t_{k+1}
-    x_k                                                 x_{k+1} = Phi_dt(x_k, u_k) + dt w_k
-                                                        y_{k+1} = h(x_{k+1}) + v_{k+1}
-
-After ``reset(mean, cov)`` the estimate describes ``x_0`` *before* any
-measurement. Each ``update(u_k, y_{k+1})`` carries the estimate from ``t_k`` to
-``t_{k+1}`` with the action ``u_k`` applied over the interval and conditions it
-on the measurement ``y_{k+1}`` taken at its end, so after the call ``mean``
-estimates ``x_{k+1}`` given ``y_1 .. y_{k+1}``.
-
-**One env or a batch.** Every filter takes either one state or a leading batch
-axis, decided by the prior given to :meth:`Estimator.reset`: a mean ``(n,)``
-gives one filter (``update(u (m,), y (p,))``, ``mean (n,)``, ``cov (n, n)``); a
-mean ``(N, n)`` gives ``N`` independent copies (``update(u (N, m), y (N, p))``,
-``mean (N, n)``, ``cov (N, n, n)``), as the native vector envs need. Internally
-both are a batch: one env is a batch of one, and each filter's equations exist
-once, in a kernel that loops over the batch (:mod:`sdre_gym.kernels`).
-
-**Missing measurements.** A ``y`` (or a row of a batch) containing NaN means
-"no measurement this step" when ``nan_policy="skip"`` (the default): the filter
-only predicts and the ``missing_measurements`` counter counts the step. With
-``nan_policy="raise"`` such a ``y`` raises :class:`ValueError`. An infinite
-``y`` always raises.
+``reset(mean, cov)`` sets the prior of ``x_0``; each ``update(u_k, y_{k+1})`` carries the estimate
+from ``t_k`` to ``t_{k+1}`` under the held action ``u_k`` and conditions it on the measurement
+``y_{k+1}`` taken at the end, so ``mean`` then estimates ``x_{k+1}`` given ``y_1 .. y_{k+1}``. A
+prior mean ``(n,)`` gives one filter, ``(N, n)`` a batch of ``N`` independent copies (inputs and
+outputs gain the leading axis); internally one env is a batch of one, and each filter's equations
+exist once, in a kernel that loops over the batch (:mod:`sdre_gym.kernels`). A ``y`` (row) holding
+NaN is a missing measurement under ``nan_policy="skip"`` (predict only, counted) and a
+:class:`ValueError` under ``"raise"``; an infinite ``y`` always raises.
 """
 
 from __future__ import annotations
@@ -92,14 +75,11 @@ def check_real(value: Any, name: str, bound: str, ok: Callable[[float], bool], *
 
 
 def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Validated noise settings of a continuous-time filter (SDRE-KF, EKF) on ``model``.
+    """Validated noise settings ``(W, R, R_c = R dt)`` of a continuous-time filter (SDRE-KF, EKF) on ``model``.
 
-    :param process_cov: intensity ``W`` ``(n, n)`` in (state units)^2 / s, symmetric PSD (a
-        scalar or a vector means a diagonal); default ``model.process_cov * dt`` (matched to
-        the env's per-step noise ``dt w``, increment covariance ``Sigma_w dt^2``).
-    :param meas_cov: sampled-measurement covariance ``R`` ``(p, p)``, symmetric PD; default
-        ``model.meas_cov``.
-    :returns: ``(W, R, R_c)`` with ``R_c = R dt`` the measurement-noise intensity.
+    :param process_cov: intensity ``W (n, n)`` in (state units)^2 / s, symmetric PSD (a scalar or a
+        vector: a diagonal); default ``model.process_cov * dt``, matched to the env's per-step ``dt w``.
+    :param meas_cov: sampled-measurement covariance ``R (p, p)``, symmetric PD; default ``model.meas_cov``.
     :raises ValueError: naming the bad parameter (wrong shape, NaN/inf, not PSD/PD).
     """
     W = check_covariance(model.process_cov * model.dt if process_cov is None else process_cov,
@@ -113,13 +93,11 @@ def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[
 
 def discrete_noise(model: SDCModel, process_cov: Any, meas_cov: Any, inflation: float = 1.0
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Validated noise settings of a discrete-time filter (PF, UKF, discrete EKF) on ``model``.
+    """Validated noise settings ``(Sigma_w, R)`` of a discrete-time filter (PF, UKF, discrete EKF) on ``model``.
 
-    :param process_cov: ``Sigma_w`` ``(n, n)``, the covariance of the noise on the derivative
-        ((state units / s)^2; per-step covariance ``Sigma_w dt^2``), symmetric PSD; default
-        ``inflation * model.process_cov`` (matched where ``inflation`` is 1).
-    :param meas_cov: measurement covariance ``R`` ``(p, p)``, symmetric PD; default ``model.meas_cov``.
-    :returns: ``(Sigma_w, R)``.
+    :param process_cov: ``Sigma_w (n, n)``, the covariance of the noise on the derivative ((state
+        units / s)^2; per step ``Sigma_w dt^2``), symmetric PSD; default ``inflation * model.process_cov``.
+    :param meas_cov: measurement covariance ``R (p, p)``, symmetric PD; default ``model.meas_cov``.
     :raises ValueError: naming the bad parameter (wrong shape, NaN/inf, not PSD/PD).
     """
     W = check_covariance(inflation * model.process_cov if process_cov is None else process_cov, "process_cov",

@@ -1,35 +1,11 @@
 """Extended Kalman filters: the paper's continuous-time EKF (Sec. III-A, eqs. 7-11) and a discrete cross-check.
 
-**Continuous-time EKF** (:class:`ExtendedKalmanFilter`), paper eq. (10) with additive noise
-(``L = M = I`` in eqs. 8-9, so ``Q~ = W``, ``R~ = R_c``), from ``x_hat(0) = E[x(0)]``,
-``P(0) = cov(x(0))`` (eq. 11)::
-
-    x_hat' = f(x_hat, u) + K (y - h(x_hat))                      eq. (10), line 1
-    K      = P C' R_c^{-1}                                        eq. (10), line 2
-    P'     = A P + P A' - K R_c K' + W                            eq. (10), line 3
-    A = df/dx (x_hat, u),   C = dh/dx (x_hat)                     eq. (8)
-
-The discretisation is the SDRE-KF's Lie splitting (:mod:`sdre_gym.estimators.sdre_kf`),
-each part exact for the frozen linearisation: per sub-step of ``h = dt / substeps``,
-
-1. *predict*: ``x^- = Phi_h(x_hat, u)`` with the model's RK4 flow and ``P^- = F P F' + W h``,
-   ``F = dPhi_h / dx`` the exact Jacobian of that flow (:func:`sdre_gym.kernels.flow_kernel`);
-2. *correct*: with ``C`` at ``x^-``, ``P' = -P C' R_c^{-1} C P`` and the mean's correction
-   over ``h`` are the information-form update ``P(h)^{-1} = P^{-1} + h C' R_c^{-1} C``, a
-   Kalman update with measurement covariance ``R_c / h`` (:func:`joseph_update`).
-
-Neither part has a step-size limit (a large prior covariance or a tiny ``R_c`` stays
-stable), and with one sub-step and the default noise (``W h = Sigma_w dt^2``, ``R_c / h =
-R``) the update is the exact discrete Kalman filter of a linear model, up to RK4's error.
-
-**Discrete-time EKF** (:class:`DiscreteExtendedKalmanFilter`): the same kernel with one step
-of ``dt``, ``Q_d = process_cov dt^2`` and ``meas_cov``; a paper-independent cross-check. On a
-discrete-time model (:class:`~sdre_gym.models.DiscreteModel`) it is the EKF of the map:
-predict with ``F(x, u)`` and its Jacobian ``dF/dx`` (the model's ``jac`` row).
-
-Every innovation ``y - h(x^-)`` is the model's measurement residual
-(:func:`sdre_gym.kernels.residual_rows`: angle outputs wrapped). The continuous EKF refuses
-a discrete-time model.
+Both run one kernel (:func:`ekf_kernel`): per sub-step, predict with the model's RK4 flow and
+``P^- = F P F' + Q`` (``F`` the flow's exact Jacobian), then a Joseph-form Kalman update. The
+continuous EKF uses ``Q = W h`` and measurement covariance ``R_c / h`` over sub-steps of ``h``
+(the exact solution of each part of its splitting, stable for any prior or ``R_c``); the discrete
+EKF one step of ``dt`` with ``Q_d = process_cov dt^2`` and ``meas_cov``. The equations:
+``docs/estimators.md``, "The equations". The continuous EKF refuses a discrete-time model.
 """
 
 from __future__ import annotations
@@ -214,7 +190,7 @@ class _JosephKalmanFilter(Estimator):
 
 class ExtendedKalmanFilter(_JosephKalmanFilter):
     """The paper's continuous-time EKF (eqs. 7-11) for one env or a batch; the update is the
-    module docstring's splitting and ``cov`` the propagated ``P``.
+    splitting of ``docs/estimators.md``, "The equations", and ``cov`` the propagated ``P``.
 
     **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``.
 
@@ -247,17 +223,14 @@ class ExtendedKalmanFilter(_JosephKalmanFilter):
 class DiscreteExtendedKalmanFilter(_JosephKalmanFilter):
     """Discrete-time EKF on the RK4 flow: a paper-independent cross-check of the continuous EKF.
 
-    On a discrete-time model the prediction is the map ``F(x, u)`` and ``F = dF/dx``; with the
-    default noise ``Q_d`` is the model's ``step_cov``.
-
-    Predict ``x^- = Phi_dt(x_hat, u)``, ``P^- = F P F' + Q_d`` (``F`` the flow's exact
-    Jacobian, ``Q_d = process_cov dt^2``), then the Joseph update with ``C = dh/dx(x^-)`` and
-    ``meas_cov``: on a linear model, the discrete Kalman filter of the RK4 transition matrix.
+    Predict ``x^- = Phi_dt(x_hat, u)`` (a discrete-time model: its map ``F(x, u)``), ``P^- = F P F' +
+    Q_d`` (``F`` the exact Jacobian, ``Q_d = process_cov dt^2``), then the Joseph update with ``C =
+    dh/dx(x^-)`` and ``meas_cov``: on a linear model, the discrete Kalman filter of the RK4 transition.
 
     :param model: the SDC model.
-    :param process_cov: ``Sigma_w`` ``(n, n)``, the covariance of the noise on the derivative
-        (the env's ``x_{k+1} = Phi + dt w``); default ``model.process_cov`` (matched).
-    :param meas_cov: measurement covariance ``R`` ``(p, p)``, default ``model.meas_cov``.
+    :param process_cov: ``Sigma_w (n, n)``, the covariance of the noise on the derivative (the env's
+        ``x_{k+1} = Phi + dt w``); default ``model.process_cov`` (matched: ``Q_d`` is the model's ``step_cov``).
+    :param meas_cov: measurement covariance ``R (p, p)``, default ``model.meas_cov``.
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     """
 

@@ -1,20 +1,10 @@
 """Particle filter: the paper's bootstrap filter (Sec. III-B, eqs. 12-13), with a regulariser that
 keeps the posterior's first two moments.
 
-One step per copy, in one kernel (:func:`pf_kernel`), with the weights in log space (the model,
-eq. 12, in the env's form ``x' = Phi_dt(x, u) + dt w``, ``y = h(x) + v``)::
-
-    prediction      x_j^- = Phi_dt(x_j^+, u) + dt w_j,   w_j ~ N(0, Sigma_w)                  eq. (13)
-    dead particles  x_j^- non-finite or outside the escape box: weight 0, counted
-    update          log q_j = -1/2 |res_y(y, h(x_j^-))|^2_{R^{-1}}
-    normalisation   log w_j <- log w_j + log q_j - max_i(...),  w_j = exp(log w_j) / sum_i exp(log w_i)
-    estimation      mean = mean_x(x^-, w),   cov = sum_j w_j d_j d_j',  d_j = res_x(x_j^-, mean)
-    ESS             1 / sum_j w_j^2
-    resampling      systematic, one pass over the cumulative weights (when ESS < threshold * P)
-    regularisation  x_j <- a x_j + (1 - a) mean + h' G z_j,  G G' = cov,  a = sqrt(1 - h^2)   (Liu-West)
-
-Residuals and the mean are the model's (:func:`sdre_gym.kernels.residual_rows`). The estimate is
-the weighted moments *before* resampling: the resampled particles' distribution, without the noise.
+One step per copy in one kernel (:func:`pf_kernel`), weights in log space: predict each particle
+with the model's flow plus ``dt w``, weight by the measurement likelihood, estimate by the weighted
+moments (before resampling), resample systematically and apply the Liu-West kernel. The step list:
+``docs/estimators.md``, "The equations"; the rules: :class:`ParticleFilter`.
 """
 
 from __future__ import annotations
@@ -248,18 +238,16 @@ def moments_kernel(rows: ModelRows) -> Callable[..., float]:
 
 @kernel_factory
 def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
-    """The particle filter's step for a batch of copies (the module docstring's list; the rules are
-    :class:`ParticleFilter`'s), on ``rows``, with ``integrator`` one of :data:`INTEGRATORS`.
+    """The particle filter's step for a batch of copies (the rules are :class:`ParticleFilter`'s).
 
-    ``step(X (N, P, n), LW (N, P), W (N, P), U (N, m), Y (N, p), miss (N,), active (N,),
-    P (Np, k), gens, cfg, Lq (n, n), Qd (n, n), G (p, p), R (p, p), box (2, n), counts (N, C),
-    streak (N,), M (N, n), C (N, n, n), ESS (N,), buf (P, n)) -> int``: particles ``X``,
-    log-weights ``LW`` (maximum 0) and weights ``W`` updated in place; ``Y`` rows with ``miss``
-    unread; copy ``i`` uses parameter row ``min(i, Np - 1)`` and generator ``gens[i]``;
+    ``step(X (N, P, n), LW (N, P), W (N, P), U (N, m), Y (N, p), miss (N,), active (N,), P (Np, k),
+    gens, cfg, Lq (n, n), Qd (n, n), G (p, p), R (p, p), box (2, n), counts (N, C), streak (N,),
+    M (N, n), C (N, n, n), ESS (N,), buf (P, n)) -> int``: particles, log-weights (maximum 0) and
+    weights in place; copy ``i`` uses parameter row ``min(i, Np - 1)`` and generator ``gens[i]``;
     ``cfg = (h_sub (s), substeps, resample_threshold, min_log_likelihood, a, h, recover_after)``;
-    ``Lq Lq' = Qd = dt^2 Sigma_w``; ``G' G = R^{-1}``; ``box`` the escape box; ``streak`` the
-    consecutive degenerate corrections; ``M``, ``C``, ``ESS`` the estimate; ``buf`` scratch.
-    Returns ``-1``, or the first copy whose particles all died (its state is then undefined).
+    ``Lq Lq' = Qd = dt^2 Sigma_w``; ``G' G = R^{-1}``; ``streak`` the consecutive degenerate
+    corrections; ``M``, ``C``, ``ESS`` the estimate. Returns ``-1``, or the first copy whose
+    particles all died (its state is then undefined).
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
@@ -426,37 +414,34 @@ def pf_kernel(rows: ModelRows, integrator: str) -> Callable[..., int]:
 class ParticleFilter(Estimator):
     """Bootstrap particle filter (paper Sec. III-B) with moment-preserving regularisation.
 
-    One filter or a batch of ``N`` copies (:class:`~sdre_gym.estimators.base.Estimator`), each with
-    ``P = n_particles`` particles; the step is :func:`pf_kernel` (compiled for compiled rows, else
-    run as Python, with the same arithmetic).
+    One filter or a batch of ``N`` copies, ``P = n_particles`` particles each; the step is
+    :func:`pf_kernel` (compiled for compiled rows, else the same code run as Python).
 
     **Propagation**: the ``integrator`` over the interval plus ``dt w``, ``w ~ N(0, process_cov)``
-    (per-step covariance ``process_cov * dt**2``; a :class:`~sdre_gym.models.DiscreteModel`'s
-    ``step_cov``). ``"heun"`` (:func:`heun_kernel` on the model's ``substeps``, two ``f`` calls per
-    step, error far below the paper systems' process noise) or ``"rk4"`` (the env's
-    :func:`sdre_gym.kernels.flow_kernel`); a discrete model's map is applied as it is.
-    **Resampling**: systematic, one uniform, when ``ESS < resample_threshold * P`` (``1.0``: every
-    corrected step, as in the paper) or a particle died. **Regularisation**: after each resampling
-    the Liu-West kernel (Liu and West, 2001) of the module docstring, with the moments before
-    resampling, ``h = regularization *`` :func:`kernel_bandwidth` and the jitter scale
-    ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P) ESS / (ESS - 1)`` (it undoes a weighted
-    covariance's small-sample shrinkage); ``a^2 + h^2 = 1`` keeps mean and covariance. For an angle
-    the mean is taken on each particle's branch. ``regularization=0``: the plain bootstrap filter.
+    (a :class:`~sdre_gym.models.DiscreteModel`'s map as it is): ``"heun"`` (:func:`heun_kernel`
+    on the model's ``substeps``; its error is far below the paper systems' process noise) or
+    ``"rk4"`` (the env's flow). **Resampling**: systematic, when ``ESS < resample_threshold * P``
+    (``1.0``: every corrected step, as in the paper) or a particle died. **Regularisation**: after
+    each resampling the Liu-West kernel (Liu and West, 2001) with the moments before resampling,
+    ``h = regularization *`` :func:`kernel_bandwidth`, ``a^2 + h^2 = 1`` (mean and covariance
+    kept) and jitter scale ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P) ESS / (ESS - 1)`` (it
+    undoes a weighted covariance's small-sample shrinkage); an angle's mean is taken on each
+    particle's branch. ``regularization=0`` is the plain bootstrap filter.
 
-    **Dead particles**: non-finite, or outside the escape box
-    ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)`` (``c = escape_factor``): weight 0,
-    counted, replaced at the resampling this forces. All dead: :class:`FloatingPointError`.
+    **Dead particles**: non-finite, or outside the escape box ``x* - c (x* - state_low) <= x <=
+    x* + c (state_high - x*)`` (``c = escape_factor``): weight 0, counted, replaced at the
+    resampling this forces. All dead: :class:`FloatingPointError`.
 
     **Lost track.** A correction is degenerate when no live particle's log-likelihood is finite
     and ``>= min_log_likelihood``. An isolated one is skipped; the ``recover_after``-th in a row
-    re-seeds: with the predicted moments ``m``, ``S`` (plus ``Qd``), ``H = dh/dx(m)``,
-    ``r = res_y(y, h(m))`` and the smallest ``lam >= 1`` (at most :data:`MAX_INFLATION`) with
-    ``r' (lam H S H' + R)^{-1} r = p``, fresh particles with uniform weights from
-    ``N(m + K r, (I - K H) lam S)``, ``K = lam S H' (lam H S H' + R)^{-1}`` (not finite: skipped).
+    re-seeds with uniform weights from ``N(m + K r, (I - K H) lam S)``: ``m``, ``S`` the predicted
+    moments (plus ``Qd``), ``H = dh/dx(m)``, ``r = res_y(y, h(m))``, ``K = lam S H' (lam H S H' +
+    R)^{-1}`` and ``lam`` the smallest in ``[1, MAX_INFLATION]`` with ``r' (lam H S H' + R)^{-1} r
+    = p`` (a re-seed that is not finite is skipped).
 
-    **Random numbers**: each copy owns a :class:`numpy.random.Generator` (the global RNG is never
-    used), so a seed, a pickle or a copy reproduces the run bit for bit. Seeds (the constructor's,
-    used at the first reset, or :meth:`reset`'s, which wins): an int, a
+    **Random numbers**: each copy owns a :class:`numpy.random.Generator` (never the global RNG),
+    so a seed, a pickle or a copy reproduces the run bit for bit. A seed (the constructor's, used
+    at the first reset, or :meth:`reset`'s, which wins) is an int, a
     :class:`numpy.random.SeedSequence` or a Generator (one filter only); for a batch an int ``s``
     seeds copy ``i`` with ``s + i`` (Gymnasium's convention), a SeedSequence with its ``i``-th
     child, a sequence with one seed per copy (or per reset copy); ``None`` keeps the generators.
@@ -472,8 +457,7 @@ class ParticleFilter(Estimator):
     :param seed: the generators' seed (see "Random numbers").
     :param process_inflation: factor on ``model.process_cov``, in ``[1, inf)``.
     :param regularization: Liu-West bandwidth factor, in ``[0, 1 / kernel_bandwidth)`` (``h < 1``).
-    :param min_log_likelihood: degeneracy threshold (``-1/2`` the squared Mahalanobis distance),
-        in ``[-inf, 0)``.
+    :param min_log_likelihood: degeneracy threshold (``-1/2`` the squared Mahalanobis distance), in ``[-inf, 0)``.
     :param recover_after: degenerate corrections in a row that re-seed, an integer ``>= 1``.
     :param escape_factor: scale of the escape box, in ``[1, inf]``.
     :param integrator: ``"heun"`` or ``"rk4"``.

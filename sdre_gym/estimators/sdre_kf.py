@@ -1,36 +1,10 @@
 """The SDRE Kalman filter: paper Sec. III-C, eqs. (14)-(16).
 
-The steady-state Kalman-Bucy filter of the frozen SDC model, its gain re-solved at the
-estimate (the paper evaluates ``A``, ``C``, ``K_f`` at the true state, which a filter does not
-know; with the target ``x*``, ``A(x_hat)(x_hat - x*) + B(x_hat) u = f(x_hat, u)`` and
-``h(x*) + C(x_hat)(x_hat - x*) = h(x_hat)``, eq. 14)::
-
-    x_hat' = A(x_hat)(x_hat - x*) + B(x_hat) u + L(x_hat) (y - h(x_hat))      eq. (15), line 1
-    L      = S C(x_hat)' R_c^{-1}                                            eq. (15), line 2
-    0      = A S + S A' - S C' R_c^{-1} C S + W      (A, C at x_hat)          eq. (15), line 3
-
-**Discretisation** (``docs/design.md``, "The filters' time model"). The measurement ``y_{k+1}``
-is held over the sample interval, split into ``substeps`` sub-steps of ``h = dt / substeps`` s;
-each sub-step solves the model part and the correction part of line 1 in turn (a Lie
-splitting), each *exactly*:
-
-1. *predict*: ``x^- = Phi_h(x_hat, u)``, the model's RK4 flow with ``u`` held
-   (:func:`sdre_gym.kernels.flow_kernel`), the flow the simulator integrates;
-2. *gain*: ``S`` from the filter ARE (line 3) at ``x^-``, ``L = S C' R_c^{-1}``;
-3. *correct*: the frozen correction ODE ``x' = L (y - h(x^-) - C (x - x^-))`` has the
-   solution ``x^+ = x^- + L h phi(C L h) (y - h(x^-))``, ``phi(Z) = Z^{-1} (I - e^{-Z})``
-   (:func:`phi_correction`). ``C L`` has real eigenvalues ``>= 0``, so ``h phi(C L h)`` is
-   bounded by ``h`` and by ``(C L)^{-1}``: the step is stable however large the gain (an Euler
-   step of line 1 is not, and its truncation error biases a driven mean).
-
-The innovation ``y - h(x^-)`` is the model's measurement residual
-(:func:`sdre_gym.kernels.residual_rows`: angle outputs wrapped).
-
-**Discrete-time models** (:class:`~sdre_gym.models.DiscreteModel`, ``x_{k+1} = F(x_k, u_k) + w_k``):
-the discrete SDRE-KF, one step per sample: *predict* ``x^- = F(x_hat, u)``; *gain* ``P`` the
-stabilising solution of the filter DARE ``P = A P A' - A P C' (C P C' + R)^{-1} C P A' + Q_d`` at
-the map's SDC matrices ``A(x^-)``, ``C(x^-)`` (:func:`sdre_gym.riccati.discrete_kalman_gain`),
-``K = P C' (C P C' + R)^{-1}``; *correct* ``x^+ = x^- + K (y - h(x^-))``.
+The steady-state Kalman-Bucy filter of the frozen SDC model, its gain ``L = S C' R_c^{-1}``
+re-solved from the filter ARE at the estimate. Each of ``substeps`` sub-steps predicts with the
+model's RK4 flow, solves the ARE at the prediction and applies the exact solution of the frozen
+correction ODE, ``x^+ = x^- + L h phi(C L h) (y - h(x^-))``; a discrete-time model gets the
+discrete SDRE-KF (the filter DARE). The equations: ``docs/estimators.md``, "The equations".
 """
 
 from __future__ import annotations
@@ -67,8 +41,8 @@ _ARE_ERRORS = (np.linalg.LinAlgError, ValueError, ZeroDivisionError, FloatingPoi
 @njit(inline="always")
 def filter_gain(S: np.ndarray, C: np.ndarray, Rc_inv: np.ndarray, L: np.ndarray,
                 SCt: np.ndarray) -> None:  # pragma: no cover
-    """Filter gain, paper eq. (15), line 2: ``L (n, p) = S C' R_c^{-1}`` from the ARE solution
-    ``S (n, n)``, ``C (p, n)`` and ``R_c^{-1} (p, p)`` (s / measurement unit^2); ``SCt (n, p)`` is scratch."""
+    """Eq. (15), line 2: ``L (n, p) = S C' R_c^{-1}`` from ``S (n, n)``, ``C (p, n)``, ``R_c^{-1} (p, p)``
+    (``SCt`` scratch)."""
     matmul(S, C, SCt, True)
     matmul(SCt, Rc_inv, L)
 
@@ -76,9 +50,8 @@ def filter_gain(S: np.ndarray, C: np.ndarray, Rc_inv: np.ndarray, L: np.ndarray,
 @njit(inline="always")
 def companion_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.ndarray,
                          S: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """Filter ARE, paper eq. (15), line 3, in closed form for ``A = [[0, 1], [a, c]]``, ``C = [g, 0]``
-    (:func:`sdre_gym.riccati.observer_companion_care_row`), ``W (2, 2)``, ``R_c (1, 1)``: the
-    solution into ``S (2, 2)`` and ``True`` where it exists (``(A, C)`` detectable) and is finite."""
+    """Eq. (15), line 3, in closed form (:func:`sdre_gym.riccati.observer_companion_care_row`) for a companion
+    ``A (2, 2)``, ``C = [g, 0]``: the solution into ``S (2, 2)``; ``False`` where none is finite."""
     ok, s11, s12, s22 = observer_companion_care_row(A[1, 0], A[1, 1], C[0, 0], W[0, 0], W[0, 1], W[1, 1], Rc[0, 0])
     if not (ok and math.isfinite(s11) and math.isfinite(s12) and math.isfinite(s22)):
         return False
@@ -89,11 +62,9 @@ def companion_filter_are(A: np.ndarray, C: np.ndarray, W: np.ndarray, Rc: np.nda
 def solved_are(solve: Any, A: np.ndarray, C: np.ndarray, W: np.ndarray, R: np.ndarray, S: np.ndarray) -> bool:
     """The filter ARE for any ``A (n, n)``, ``C (p, n)``: ``S[...] = solve(A, C, W, R)[1]`` and ``True``.
 
-    ``solve`` is :func:`sdre_gym.riccati.kalman_gain` (eq. 15, line 3, with ``W``, ``R_c``) or, for a
-    discrete model, :func:`sdre_gym.riccati.discrete_kalman_gain` (the DARE of the module docstring
-    with ``Q_d``, ``R``: the steady-state predicted covariance). ``False``, never an exception and
-    ``S`` untouched, where the inputs or the solution are not finite or there is no stabilising
-    solution (detectability is enough).
+    ``solve`` is :func:`sdre_gym.riccati.kalman_gain` (eq. 15, line 3) or, for a discrete model,
+    :func:`sdre_gym.riccati.discrete_kalman_gain`. ``False`` (never an exception, ``S`` untouched)
+    where the inputs or the solution are not finite or there is no stabilising solution.
     """
     if not (np.isfinite(A).all() and np.isfinite(C).all()):
         return False
@@ -123,8 +94,7 @@ def discrete_correction(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarr
 @njit(inline="always")
 def phi_correction_scalar(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarray, G: np.ndarray,
                           Gi: np.ndarray, e: np.ndarray, h: float) -> None:  # pragma: no cover
-    """:func:`phi_correction` for one measurement (``p = 1``): ``x += L (1 - e^{-h C L}) / (C L) e``
-    (``x += L h e`` where ``C L = 0``); ``S``, ``G``, ``Gi`` are unused."""
+    """:func:`phi_correction` for ``p = 1``: ``x += L (1 - e^{-h C L}) / (C L) e`` (``L h e`` where ``C L = 0``)."""
     n = x.shape[0]
     cl = 0.0
     for a in range(n):
@@ -138,13 +108,12 @@ def phi_correction_scalar(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.nda
 
 def phi_correction(x: np.ndarray, S: np.ndarray, C: np.ndarray, L: np.ndarray, G: np.ndarray,
                    Gi: np.ndarray, e: np.ndarray, h: float) -> None:
-    """Exact solution over ``h`` s of the frozen correction ODE ``x' = L (e - C (x - x^-))``.
+    """Exact solution over ``h`` s of the frozen correction ODE ``x' = L (e - C (x - x^-))``, in place.
 
-    ``x^+ = x^- + L h phi(C L h) e`` for the prediction ``x (n,)`` (updated in place), the ARE
-    solution ``S (n, n)``, ``C (p, n)`` at ``x^-``, the gain ``L (n, p)``, the innovation
-    ``e = y - h(x^-) (p,)``, ``G (p, p)`` with ``G G' = R_c`` (lower) and ``Gi = G^{-1}``:
-    ``C L = G M G^{-1}`` with the symmetric PSD ``M = G^{-1} C S C' G^{-T} = V diag(mu) V'``, so
-    ``h phi(C L h) = G V diag((1 - e^{-h mu}) / mu) V' G^{-1}`` (``h`` where ``mu = 0``).
+    ``x^+ = x^- + L h phi(C L h) e`` for the prediction ``x (n,)``, the ARE solution ``S (n, n)``
+    and ``C (p, n)`` at ``x^-``, the gain ``L (n, p)``, the innovation ``e (p,)``, ``G G' = R_c``
+    (lower) and ``Gi = G^{-1}``, through the eigenvalues of ``M = G^{-1} C S C' G^{-T}``
+    (``docs/estimators.md``, "SDRE-KF").
     """
     if C.shape[0] == 1:
         phi_correction_scalar(x, S, C, L, G, Gi, e, h)
@@ -182,19 +151,15 @@ def pack_constants(W: np.ndarray, Rc: np.ndarray) -> np.ndarray:
 
 @kernel_factory
 def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
-    """The SDRE-KF's update and gain kernels: compiled for compiled rows in companion form
-    (:func:`companion_filter_are`), else Python (:func:`solved_are` with
-    :func:`~sdre_gym.riccati.kalman_gain`); for a discrete-time model (``rows.discrete``) the
-    discrete SDRE-KF in Python (:func:`solved_are` with :func:`~sdre_gym.riccati.discrete_kalman_gain`,
-    :func:`discrete_filter_gain`, :func:`discrete_correction`: ``consts`` then hold ``Q_d`` and
-    ``R``, and ``h``, ``ms`` are not used).
+    """The SDRE-KF's update and gain kernels: compiled for compiled rows in companion form, else Python
+    (:func:`solved_are`); a discrete-time model's in Python (the DARE, :func:`discrete_filter_gain`,
+    :func:`discrete_correction`; ``consts`` hold ``Q_d`` and ``R``, ``h`` and ``ms`` are unused).
 
-    ``update(X (N, n), S (N, n, n), L (N, n, p), U (N, m), Y (N, p), miss (N,), active (N,),
-    P (Np, k), consts, h, k, ms, counts (N, C))``: ``k`` sub-steps of ``h`` s, each predicting
-    every copy with ``ms`` RK4 steps, then running ``gain``; ``consts`` from :func:`pack_constants`.
-    ``gain(X, S, L, Y, miss, active, P, consts, h, held (N,), m)``: at each active ``X[i]`` the
-    ARE into ``S[i]`` (``held[i] += 1`` where it fails; ``S[i]`` keeps the last valid solution),
-    the gain into ``L[i]`` and, unless ``miss[i]``, the exact correction.
+    ``update(X (N, n), S (N, n, n), L (N, n, p), U (N, m), Y (N, p), miss (N,), active (N,), P (Np, k),
+    consts, h, k, ms, counts (N, C))``: ``k`` sub-steps of ``h`` s, each predicting every copy with
+    ``ms`` RK4 steps, then running ``gain(X, S, L, Y, miss, active, P, consts, h, held (N,), m)``: at
+    each active ``X[i]`` the ARE into ``S[i]`` (``held[i] += 1`` where it fails: ``S[i]`` keeps the
+    last valid solution), the gain into ``L[i]`` and, unless ``miss[i]``, the exact correction.
     """
     sdc, hrow = rows.sdc, rows.h
     flow = flow_kernel(rows)
@@ -280,38 +245,32 @@ def sdre_kf_kernels(rows: ModelRows) -> tuple[Any, Any]:
 
 # ----------------------------------------------------------------------------------- filter
 class SDREKalmanFilter(Estimator):
-    """SDRE Kalman filter (paper eqs. 14-16) for one env or a batch (the module docstring's splitting).
+    """SDRE Kalman filter (paper eqs. 14-16) for one env or a batch (``docs/estimators.md``, "The equations").
 
     ``cov`` is the ARE solution ``S`` at the estimate (the last sub-step's prediction), *not* a
-    propagated covariance: without covariance memory the filter recovers slowest from a large
-    initial error; the ``cov`` given to :meth:`reset` is only validated. Any ``(A(x_hat),
-    C(x_hat))`` whose ARE has a stabilising solution is accepted: the paper's observability
-    condition (eq. 16) is sufficient, not needed.
+    propagated covariance (without that memory the filter recovers slowest from a large initial
+    error); the ``cov`` given to :meth:`reset` is only validated. Detectability of ``(A(x_hat),
+    C(x_hat))`` is enough: the paper's observability condition (eq. 16) is sufficient, not needed.
+    On a :class:`~sdre_gym.models.DiscreteModel` it is the discrete SDRE-KF, and ``cov`` the DARE's
+    steady-state predicted covariance.
 
-    **Fallback.** Where the ARE fails during an update, the filter *holds* the last valid ``S``
-    and keeps evaluating the model, ``C`` and ``L = S C' R_c^{-1}`` at the estimate
-    (``riccati_failures`` counts such sub-steps, ``held_gain_steps`` the updates with one). At
-    :meth:`reset` the ARE is solved at the prior mean, else at the target ``x*``
-    (``reset_gain_at_target`` = 1), else :class:`~sdre_gym.riccati.RiccatiError` is raised.
+    **Fallback.** Where the ARE fails during an update, the filter *holds* the last valid ``S`` and
+    keeps evaluating the model, ``C`` and ``L`` at the estimate (``riccati_failures`` counts such
+    sub-steps, ``held_gain_steps`` the updates with one). At :meth:`reset` the ARE is solved at the
+    prior mean, else at the target ``x*`` (``reset_gain_at_target`` = 1), else
+    :class:`~sdre_gym.riccati.RiccatiError` is raised.
 
     **diagnostics**: ``steps``, ``missing_measurements``, ``substeps``, ``held_gain_steps``,
     ``riccati_failures``, ``reset_gain_at_target``.
 
-    **Discrete-time models** (a :class:`~sdre_gym.models.DiscreteModel`): the discrete SDRE-KF
-    of the module docstring; ``cov`` is then the DARE's steady-state predicted covariance at
-    the prediction, and the same fallback rules apply.
-
     :param model: the SDC model.
-    :param process_cov: process-noise intensity ``W (n, n)``; default ``model.process_cov * dt``
-        (matched to the env); paper tuning ``0.1 I`` (:func:`~sdre_gym.estimators.paper_tuning`).
-        For a discrete model: ``Sigma_w``, as for the discrete filters (per-step covariance
-        ``Q_d = process_cov * dt**2``; default ``model.process_cov``, so ``Q_d`` is the
-        model's ``step_cov``).
-    :param meas_cov: sampled-measurement covariance ``R (p, p)``, used as ``R_c = R * dt``;
-        default ``model.meas_cov``; paper tuning ``0.1``. For a discrete model: ``R`` as is.
-    :param substeps: sub-steps per interval, an integer in ``[1, MAX_SUBSTEPS]`` (default 1:
-        each part of the splitting is exact, more only refine their coupling); must be 1 for
-        a discrete model (a map has one step).
+    :param process_cov: intensity ``W (n, n)``, default ``model.process_cov * dt`` (matched); paper
+        tuning ``0.1 I`` (:func:`~sdre_gym.estimators.paper_tuning`). A discrete model: ``Sigma_w``, as
+        for the discrete filters (``Q_d = process_cov * dt**2``, default ``model.process_cov``).
+    :param meas_cov: sampled-measurement covariance ``R (p, p)``, used as ``R_c = R * dt`` (a discrete
+        model: as is); default ``model.meas_cov``; paper tuning ``0.1``.
+    :param substeps: sub-steps per interval, an integer in ``[1, MAX_SUBSTEPS]`` (default 1: each part
+        of the splitting is exact; more refine their coupling); 1 for a discrete model.
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     :raises ValueError: on a bad option (naming it and its range).
     """

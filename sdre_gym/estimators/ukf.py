@@ -1,33 +1,11 @@
 """Unscented Kalman filter with Merwe scaled sigma points on the model's RK4 flow (an extra baseline).
 
-Not in the paper: a second discrete-time reference beside the particle filter, on the model of
-eq. 12 in the env's form ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k``, ``y_{k+1} = h(x_{k+1}) + v_{k+1}``.
-The equations of Wan and van der Merwe (2000), as filterpy's ``UnscentedKalmanFilter`` with
-``MerweScaledSigmaPoints`` runs them (the tests' reference); one interval, for each copy::
-
-    lambda = alpha^2 (n + kappa) - n
-    Wm_0 = lambda / (n + lambda),  Wc_0 = Wm_0 + 1 - alpha^2 + beta,  Wm_j = Wc_j = 1 / (2 (n + lambda))
-    sigma points of N(x, P):   X_0 = x,  X_j = x + L_j,  X_{n+j} = x - L_j,  L L' = (n + lambda) P
-    predict   X_s <- Phi_dt(X_s, u)                                     (the model's RK4 flow)
-              x- = sum_s Wm_s X_s,   P- = sum_s Wc_s (X_s - x-)(X_s - x-)' + Sigma_w dt^2
-    correct   sigma points X_s of N(x-, P-) (regenerated), Z_s = h(X_s)
-              z = sum_s Wm_s Z_s,    S = sum_s Wc_s (Z_s - z)(Z_s - z)' + R
-              P_xz = sum_s Wc_s (X_s - x-)(Z_s - z)',   K = P_xz S^{-1}
-              x+ = x- + K (y - z),   P+ = P- - K P_xz'    (= P- - K S K')
-
-A missing measurement (a NaN row of ``y``) skips the correction. Every covariance is exactly
-symmetric (upper triangle computed and mirrored).
-
-**Factorisations** (:func:`chol_jitter`): plain Cholesky when every pivot is clearly positive; a
-covariance that lost definiteness by rounding is refactored with a diagonal jitter
-``r trace / n``, ``r`` from :data:`JITTERS`, and the copy's ``cov_repairs`` counts the repair.
-
-**Failure.** :meth:`UnscentedKalmanFilter.update` raises :class:`FloatingPointError` (naming the
-copy, step, quantity and cause) when a covariance to factor or the updated estimate is not finite,
-cannot be factored even with the largest jitter, or has *lost its covariance to rounding*
-(``x_a + sqrt((n + lambda) P_aa) == x_a``: the unscented transform would return rounding noise,
-e.g. after a finite but absurd ``y = 1e300``). The failed copy keeps its estimate from before the
-step; the other copies are updated. An infinite ``y`` is a :class:`ValueError` before the step.
+Not in the paper: a second discrete-time reference beside the particle filter. The equations of
+Wan and van der Merwe (2000), as filterpy's ``UnscentedKalmanFilter`` with
+``MerweScaledSigmaPoints`` runs them (``docs/estimators.md``, "The equations"); a NaN measurement
+skips the correction. A covariance that lost definiteness by rounding is refactored with a
+diagonal jitter (:func:`chol_jitter`, counted as ``cov_repairs``); what cannot be repaired raises
+:class:`FloatingPointError` (see :class:`UnscentedKalmanFilter`).
 """
 
 from __future__ import annotations
@@ -75,15 +53,9 @@ def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[f
 
 
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Mean and covariance weights of the ``2 n + 1`` Merwe scaled sigma points, with the same
-    floating-point operations as filterpy's ``MerweScaledSigmaPoints``.
-
-    :param n: state dimension.
-    :param alpha: from :func:`sigma_point_parameters`.
-    :param beta: from :func:`sigma_point_parameters`.
-    :param kappa: from :func:`sigma_point_parameters`.
-    :returns: ``(Wm (2n+1,), Wc (2n+1,), n + lambda)``.
-    """
+    """Mean and covariance weights of the ``2 n + 1`` Merwe scaled sigma points for ``n`` states and
+    ``alpha, beta, kappa`` from :func:`sigma_point_parameters`, with the floating-point operations of
+    filterpy's ``MerweScaledSigmaPoints``; returns ``(Wm (2n+1,), Wc (2n+1,), n + lambda)``."""
     lam = alpha**2 * (n + kappa) - n
     c = 0.5 / (n + lam)
     Wm = np.full(2 * n + 1, c)
@@ -238,7 +210,7 @@ def _store(xs: np.ndarray, Ps: np.ndarray, x: np.ndarray, P: np.ndarray) -> None
 # ------------------------------------------------------------------------------ the kernel
 @kernel_factory
 def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
-    """The UKF's one interval for a batch (the module docstring's equations).
+    """The UKF's one interval for a batch (``docs/estimators.md``, "The equations").
 
     ``ukf(X (N, n), P (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), params (Np, k),
     counts (N, C), W (2, 2n+1), spread, Qd (n, n), R (p, p), h, k, status (N,)) -> int``:
@@ -347,23 +319,20 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
 class UnscentedKalmanFilter(Estimator):
     """Unscented Kalman filter (Merwe scaled sigma points) on the model's RK4 flow and measurement.
 
-    One filter or a batch of copies (:class:`~sdre_gym.estimators.base.Estimator`); the module
-    docstring's equations in one kernel, compiled for compiled rows, else run as Python. Matches
-    filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(n, alpha, beta, kappa)``,
-    ``fx = model.flow``, ``hx = model.h``, ``Q = process_cov * dt**2``, ``R = meas_cov`` up to
-    rounding. No random numbers are drawn. **diagnostics**: ``steps``, ``missing_measurements``,
+    One filter or a batch of copies; one kernel, compiled for compiled rows, else run as Python.
+    Matches filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(n, alpha, beta,
+    kappa)``, ``fx = model.flow``, ``hx = model.h``, ``Q = process_cov * dt**2``, ``R = meas_cov`` up
+    to rounding; draws no random numbers. **diagnostics**: ``steps``, ``missing_measurements``,
     ``cov_repairs`` (jittered factorisations, up to three per step).
 
     :param model: the SDC model.
-    :param process_cov: ``Sigma_w ((state units / s)^2, (n, n))``, symmetric PSD, the noise on the
-        derivative; per-step covariance ``process_cov * dt**2``. Default ``model.process_cov``
-        (paper tuning ``0.1 I``).
+    :param process_cov: ``Sigma_w (n, n)`` in (state units / s)^2, symmetric PSD, the noise on the
+        derivative (per step ``process_cov * dt**2``); default ``model.process_cov`` (paper: ``0.1 I``).
     :param meas_cov: measurement covariance ``R (p, p)``, symmetric PD, default ``model.meas_cov``.
     :param alpha: sigma-point spread, in ``(0, 1]`` (default 1: with ``kappa = 3 - n``, points
         ``sqrt(3)`` standard deviations out).
     :param beta: prior-knowledge weight, in ``[0, inf)``.
-    :param kappa: secondary scaling, in
-        ``(-n, inf)``, default ``max(3 - n, 0)``.
+    :param kappa: secondary scaling, in ``(-n, inf)``, default ``max(3 - n, 0)``.
     :param nan_policy: see :class:`~sdre_gym.estimators.base.Estimator`.
     :raises ValueError: naming the parameter and its range.
     """
