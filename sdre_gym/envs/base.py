@@ -45,8 +45,8 @@ from sdre_gym.models.base import MAX_SUBSTEPS, SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance, check_int
 
 __all__ = ["SDREEnv", "SimConfig", "sim_config", "simulator_kernel", "observation_bounds", "psd_factor",
-           "check_int", "check_state", "check_actions", "initial_states", "TERMINATION_REASONS", "MAX_SUBSTEPS",
-           "STEP", "RESET", "RESET_EXACT", "SKIP"]
+           "check_int", "check_state", "check_actions", "initial_states", "state_property", "TERMINATION_REASONS",
+           "MAX_SUBSTEPS", "STEP", "RESET", "RESET_EXACT", "SKIP"]
 
 #: modes of :func:`simulator_kernel`, per copy
 SKIP, STEP, RESET, RESET_EXACT = -1, 0, 1, 2
@@ -186,12 +186,12 @@ def _frozen(a: Any) -> np.ndarray:
 @dataclass(frozen=True, eq=False)
 class SimConfig:
     """Everything the simulator needs, validated once by :func:`sim_config` (whose arguments the
-    fields are); arrays are read-only float64.
+    other fields are); arrays are read-only float64.
 
     :param prior_follows_initial: ``prior_mean`` was not given: a single env moves it to the
         state set by ``reset(options={"initial_state": ...})``.
-    :param obs_low: observation bounds ``(p,)`` (:func:`observation_bounds`).
-    :param obs_high: observation bounds ``(p,)`` (:func:`observation_bounds`).
+    :param obs_low: lower observation bound ``(p,)`` (:func:`observation_bounds`).
+    :param obs_high: upper observation bound ``(p,)``.
     :param custom_region: the model overrides :meth:`SDCModel.in_safe_region` (the envs then
         check that too, after the box ``[state_low, state_high]``).
     :param constants: the kernel's constants ``(14, q, q)``, ``q = max(n, m, p, 4)``, one slice
@@ -199,14 +199,6 @@ class SimConfig:
         flag)``, action box, ``x*``, ``Q``, ``R``, state-noise factor (``dt Lw`` or ``sqrt(dt) G``),
         ``Lv``, state box, observation box, initial mean, ``L0`` (``L0 L0' = initial_state_cov``).
     :param params: the model's parameter rows ``(1, k)``.
-    :param nominal_model: the model the estimators and controllers are given (the truth ``model``
-        unless ``nominal`` was given).
-    :param param_space: the truth's physical parameters and their per-episode distribution.
-    :param faults: the measurement and input faults (:class:`~sdre_gym.envs.faults.Faults`).
-    :param process_noise_scale: factors on the truth's noise standard
-        deviations (the nominal covariances are what the filters assume).
-    :param meas_noise_scale: factors on the truth's noise standard
-        deviations (the nominal covariances are what the filters assume).
     """
 
     model: SDCModel
@@ -276,10 +268,12 @@ def sim_config(
     :param process_intensity: white-noise intensity ``(n, n)`` of ``"euler-maruyama"`` ((state
         units)^2 / s), default ``model.process_cov * dt``; not accepted with ``"rk4"``.
     :param nominal_model: the model given to estimators and controllers (default: ``model``).
-    :param param_space: the truth's parameters and their distribution (default: none drawn).
-    :param faults: the faults (default: none).
-    :param process_noise_scale: factor ``>= 0`` on the truth's process-noise standard deviation.
-    :param meas_noise_scale: factor ``>= 0`` on the truth's measurement-noise standard deviation.
+    :param param_space: the truth's physical parameters and their per-episode distribution
+        (default: none drawn).
+    :param faults: the measurement and input faults (:class:`~sdre_gym.envs.faults.Faults`; default: none).
+    :param process_noise_scale: factor ``>= 0`` on the truth's process-noise standard deviation
+        (the nominal covariances stay what the filters assume).
+    :param meas_noise_scale: the same on the measurement noise.
     :raises TypeError: when ``model`` is not an :class:`SDCModel`.
     :raises ValueError: naming the offending argument.
     """
@@ -435,6 +429,24 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
 
 
 # ------------------------------------------------------------------------------ the env
+def state_property(buffer: str, doc: str) -> property:
+    """The ``state`` of an env whose true states are the array attribute ``buffer``: reading gives a
+    copy, assigning an array of the same shape sets it.
+
+    :raises ValueError: on assigning another shape."""
+
+    def get(self: Any) -> np.ndarray:
+        return getattr(self, buffer).copy()
+
+    def put(self: Any, value: Any) -> None:
+        x, buf = np.asarray(value, dtype=np.float64), getattr(self, buffer)
+        if x.shape != buf.shape:
+            raise ValueError(f"state must have shape {buf.shape}, got {x.shape}")
+        buf[:] = x
+
+    return property(get, put, doc=doc)
+
+
 class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
     """Gymnasium env simulating an SDC model with process and measurement noise: the observation
     is the measurement ``y = h(x) + v`` ``(p,)``, the step :func:`simulator_kernel` on a batch of one.
@@ -444,15 +456,10 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
     :param render_mode: ``None``, ``"human"`` or ``"rgb_array"``.
     :param kwargs: the keywords of :func:`sim_config` and, with :attr:`model_cls`, the model's.
 
-    Attributes: ``model``, ``config`` (the :class:`SimConfig`), ``state`` (true state ``(n,)``;
-    reading gives a copy, assigning sets it), ``t`` (time of ``state`` in s), ``dt`` (s), and
-    the configuration's ``initial_state``, ``initial_state_cov``, ``prior_mean``, ``prior_cov``,
-    ``integrator``, ``process_intensity``.
-
-    ``info`` (on reset and step): ``"state"`` (true state ``(n,)``), ``"action"`` (the applied,
-    clipped action ``(m,)``; zeros on reset), ``"measurement"`` (``(p,)``, equal to the
-    observation, a separate array), ``"t"`` (s), ``"termination_reason"`` (``None``,
-    ``"left_safe_region"`` or ``"non_finite_state"``). Subclasses may override :meth:`_draw`.
+    Attributes: ``model``, ``nominal_model``, ``config`` (the :class:`SimConfig`), ``state``,
+    ``t``, ``dt`` (s), and the configuration's ``initial_state``, ``initial_state_cov``,
+    ``prior_mean``, ``prior_cov``, ``integrator``, ``process_intensity``. The ``info`` keys are
+    in docs/envs.md ("What both share"). Subclasses may override :meth:`_draw`.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
@@ -480,25 +487,22 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         """The :class:`SimConfig` of this env class from its keywords (the single and the vector env's):
         a ready ``model`` or the model keywords for :attr:`model_cls`, and :func:`sim_config`'s, with
         ``initial_state`` defaulting to :attr:`default_initial_state` and ``prior_mean`` to the
-        target where :attr:`prior_at_target`.
-
-        Model mismatch and faults (``docs/robustness.md``; each off by default):
+        target where :attr:`prior_at_target`. The keywords of model mismatch and faults, each off
+        by default, are documented in docs/robustness.md:
 
         :param nominal: the model the estimators and controllers use: a dict of model keywords that
             replace the truth's (``{"m": 0.5}``), or an :class:`SDCModel` (default: the truth).
         :param param_dist: ``{name: (kind, a, b)}``, the truth's parameters drawn at every reset
             (:class:`~sdre_gym.envs.faults.ParamSpace`; names from :attr:`parameter_names`).
-        :param input_disturbance: added to the applied action
-            (:class:`~sdre_gym.envs.faults.Disturbance`).
+        :param input_disturbance: added to the applied action (:class:`~sdre_gym.envs.faults.Disturbance`).
         :param dropout: probability in ``[0, 1]`` that a measurement is missing.
         :param delay: steps ``>= 0`` by which every measurement arrives late.
         :param outliers: ``(rate, scale)``: with probability ``rate`` a measurement's noise standard
             deviation is ``scale`` (``>= 1``) times larger.
         :param missing_fill: ``"nan"`` or ``"hold"``: what the observation holds while missing.
-        :param process_noise_scale: factors ``>= 0`` on the truth's noise
-            standard deviations; the nominal covariances stay what the filters assume.
-        :param meas_noise_scale: factors ``>= 0`` on the truth's noise
-            standard deviations; the nominal covariances stay what the filters assume.
+        :param process_noise_scale: as :func:`sim_config`.
+        :param meas_noise_scale: as :func:`sim_config`.
+        :raises TypeError: when ``model`` is not an :class:`SDCModel` or is needed and missing.
         :raises ValueError: naming the offending argument."""
         names = ("initial_state_cov", "prior_cov", "integrator", "process_intensity")
         options = {k: kwargs.pop(k) for k in names if k in kwargs}
@@ -573,17 +577,7 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         """Time of ``self.state`` in seconds since the last reset."""
         return self._k * self.dt
 
-    @property
-    def state(self) -> np.ndarray:
-        """The true state ``(n,)`` (a copy); assigning an ``(n,)`` array sets it."""
-        return self._xrow.copy()
-
-    @state.setter
-    def state(self, value: Any) -> None:
-        x = np.asarray(value, dtype=np.float64)
-        if x.shape != self._xrow.shape:
-            raise ValueError(f"state must have shape {self._xrow.shape}, got {x.shape}")
-        self._xrow[:] = x
+    state = state_property("_xrow", "The true state ``(n,)`` (a copy); assigning an ``(n,)`` array sets it.")
 
     def _info(self, reason: str | None, y: np.ndarray) -> dict[str, Any]:
         extra = self._pert.info(True)
@@ -698,11 +692,6 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
             pygame.display.flip()
             return None
         return np.transpose(np.array(pygame.surfarray.pixels3d(self._screen)), axes=(1, 0, 2))
-
-    @property
-    def _last_u(self) -> np.ndarray:
-        """The last applied action ``(m,)`` (zeros after a reset), for the pictures."""
-        return self._urow
 
     def _phase_view(self) -> tuple[tuple[float, float], tuple[float, float]]:
         if self.phase_extent is not None:

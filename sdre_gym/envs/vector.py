@@ -35,6 +35,7 @@ from sdre_gym.envs.base import (
     check_actions,
     check_int,
     initial_states,
+    state_property,
 )
 from sdre_gym.envs.faults import Perturbations
 from sdre_gym.envs.pendulum import SDREPendulumEnv
@@ -110,17 +111,7 @@ class SDREVectorEnv(VectorEnv):
         self.__dict__.update(state)
         self._kernel = self.config.kernel()
 
-    @property
-    def state(self) -> np.ndarray:
-        """True states ``(N, n)`` (a copy); assigning an ``(N, n)`` array sets them."""
-        return self._X.copy()
-
-    @state.setter
-    def state(self, value: Any) -> None:
-        x = np.asarray(value, dtype=np.float64)
-        if x.shape != self._X.shape:
-            raise ValueError(f"state must have shape {self._X.shape}, got {x.shape}")
-        self._X[:] = x
+    state = state_property("_X", "True states ``(N, n)`` (a copy); assigning an ``(N, n)`` array sets them.")
 
     # ---------------------------------------------------------------- helpers
     def _run(self, mode: np.ndarray, U: np.ndarray, resetting: np.ndarray | None,
