@@ -1,23 +1,17 @@
 """The model interface: a controlled stochastic system in state-dependent-coefficient form.
 
 A model is the single source of truth that the simulator integrates, that every
-estimator filters with and that the SDRE agent controls with::
+estimator filters with and that the SDRE agent controls with (docs/design.md,
+'Model convention', carries the noise convention)::
 
     x_{k+1} = Phi_dt(x_k, u_k) + dt * w_k,    w_k ~ N(0, Sigma_w)   (RK4 flow, zero-order hold)
     y_k     = h(x_k) + v_k,                   v_k ~ N(0, Sigma_v)
     f(x, u) = A(x) (x - x*) + B(x) u                                 (SDC form around x*)
     h(x)    = h(x*) + C(x) (x - x*)
 
-``Sigma_w`` is the covariance of the noise *on the derivative*, drawn once per
-sample interval; it is the same as continuous-time white noise of intensity
-``Sigma_w * dt`` (increment covariance ``Sigma_w * dt**2``).
-
-Shapes: every function accepts one state ``(n,)`` or a batch ``(N, n)`` (any
-leading axes, in fact) and returns arrays with the same leading axes:
-``f -> (..., n)``, ``h -> (..., p)``, ``A -> (..., n, n)``, ``B -> (..., n, m)``,
-``C -> (..., p, n)``, ``jac_x -> (..., n, n)``, ``jac_u -> (..., n, m)``,
-``jac_h -> (..., p, n)``. Actions ``u`` have shape ``(..., m)`` and broadcast
-against the state's leading axes.
+Every method accepts one state ``(n,)`` or a batch with any leading axes ``(..., n)``
+and returns arrays with the same leading axes (the shapes are in each method's
+docstring); actions ``u (..., m)`` broadcast against the state's leading axes.
 """
 
 from __future__ import annotations
@@ -26,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.kernels import ModelRows, model_params, rows_kernels
+from sdre_gym.kernels import ModelRows, model_params, njit, rows_kernels
 from sdre_gym.validation import as_finite_array, check_covariance, check_int, check_positive
 
 __all__ = ["MAX_SUBSTEPS", "SDCModel", "wrap_angles"]
@@ -41,18 +35,15 @@ class SDCModel:
     """Abstract base of every sdre-gym model.
 
     :param dt: sample time in seconds, in ``(0, inf)``.
-    :param process_cov: ``Sigma_w``, covariance of the per-step noise on the
-        derivative, ``(n, n)`` symmetric positive semi-definite (a scalar or a
-        vector means a diagonal matrix). Units: (state units / s)^2.
-    :param meas_cov: ``Sigma_v``, measurement-noise covariance ``(p, p)``,
-        symmetric positive definite.
+    :param process_cov: ``Sigma_w``, covariance of the per-step noise on the derivative, ``(n, n)``
+        symmetric positive semi-definite, in (state units / s)^2. Here and for the next three a
+        scalar or a vector means a diagonal matrix.
+    :param meas_cov: ``Sigma_v``, measurement-noise covariance ``(p, p)``, symmetric positive definite.
     :param Q: state cost weight ``(n, n)``, symmetric PSD.
     :param R: action cost weight ``(m, m)``, symmetric PD.
     :param x_target: target (equilibrium) state ``(n,)``.
-    :param state_low: lower corner ``(n,)`` of the safe region (may be ``-inf``).
-    :param state_high: upper corner ``(n,)`` of the safe region (may be ``inf``).
-    :param action_low: lower action bound ``(m,)``.
-    :param action_high: upper action bound ``(m,)``.
+    :param state_low, state_high: corners ``(n,)`` of the safe region (may be infinite).
+    :param action_low, action_high: corners ``(m,)`` of the action box (finite).
     :param substeps: RK4 sub-steps per sample interval, an integer in ``[1, MAX_SUBSTEPS]``.
     :raises ValueError: naming the parameter that is out of its range.
     """
@@ -88,28 +79,11 @@ class SDCModel:
         self.x_target = as_finite_array(x_target, "x_target", (n,))
         self.state_low = self._bound(state_low, "state_low", n)
         self.state_high = self._bound(state_high, "state_high", n)
-        if np.any(self.state_low >= self.state_high):
-            raise ValueError("state_low must be below state_high in every component")
-        both = np.isfinite(self.state_low) & np.isfinite(self.state_high)
-        with np.errstate(over="ignore"):
-            state_width = self.state_high - self.state_low
-        if not np.all(np.isfinite(state_width)[both]):
-            raise ValueError(
-                "state_high - state_low must be finite where both are finite (a wider box cannot be sampled), "
-                f"got state_low={self.state_low.tolist()}, state_high={self.state_high.tolist()}"
-            )
+        _check_box("state", self.state_low, self.state_high, "where both are finite (a wider box")
         self.action_low = as_finite_array(np.broadcast_to(action_low, (m,)), "action_low", (m,))
         self.action_high = as_finite_array(np.broadcast_to(action_high, (m,)), "action_high", (m,))
-        if np.any(self.action_low >= self.action_high):
-            raise ValueError("action_low must be below action_high in every component")
-        with np.errstate(over="ignore"):
-            action_width = self.action_high - self.action_low
-        if not np.all(np.isfinite(action_width)):
-            raise ValueError(
-                "action_high - action_low must be finite in every component (an action box wider than "
-                f"{_DBL_MAX:.3g} cannot be sampled), got action_low={self.action_low.tolist()}, "
-                f"action_high={self.action_high.tolist()}"
-            )
+        _check_box("action", self.action_low, self.action_high,
+                   f"in every component (an action box wider than {_DBL_MAX:.3g}")
         if np.any((self.x_target < self.state_low) | (self.x_target > self.state_high)):
             raise ValueError("x_target must lie inside [state_low, state_high]")
         self.u_target = np.zeros(m)
@@ -122,10 +96,9 @@ class SDCModel:
         return arr
 
     # ------------------------------------------------------------------ dynamics
-    #: the model's row functions ``(f, h, sdc, jac)`` as numba-compiled functions (see
-    #: :mod:`sdre_gym.kernels`), with :meth:`_row_params` their parameter vector. A model
-    #: that sets them gets every numpy method below from them, and compiled kernels in
-    #: every algorithm; a model that does not overrides the numpy methods instead.
+    #: the row functions ``(f, h, sdc, jac)``, numba-compiled (:mod:`sdre_gym.kernels`), with
+    #: :meth:`_row_params` their parameter vector: a model that sets them gets every numpy method
+    #: below from them and compiled kernels in every algorithm; any other model overrides the numpy methods.
     _jit_rows: tuple[Any, Any, Any, Any] | None = None
     #: with :attr:`_jit_rows`: ``A = [[0, 1], [a, c]]``, ``B = [0, b]'``, ``C = [g, 0]`` everywhere
     _companion: bool = False
@@ -135,11 +108,9 @@ class SDCModel:
         return ()
 
     def rows(self) -> ModelRows:
-        """The model's row functions (:class:`~sdre_gym.kernels.ModelRows`), built once per model.
-
-        Models with compiled rows return them with their parameters; any other model gets
-        plain Python rows that call its numpy methods one state at a time.
-        """
+        """The model's row functions (:class:`~sdre_gym.kernels.ModelRows`), built once per model:
+        its compiled rows with their parameters, or else plain Python rows that call its numpy
+        methods one state at a time."""
         cached = self.__dict__.get("_rows")
         if cached is not None:
             return cached
@@ -176,71 +147,54 @@ class SDCModel:
         U = np.ascontiguousarray(np.broadcast_to(u, lead + (self.n_action,)).reshape(-1, self.n_action))
         return lead, X, U
 
-    def _compiled(self) -> tuple[Any, ...]:
+    def _run(self, j: int, x: Any, u: Any | None, *shapes: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+        """Batch evaluator ``j`` of :func:`~sdre_gym.kernels.rows_kernels` on the compiled rows, into
+        zeroed outputs of the row ``shapes``, returned with the inputs' leading axes."""
+        lead, X, U = self._batch(x, u)
+        outs = [np.zeros((X.shape[0],) + shape) for shape in shapes]
         if self._jit_rows is None:
             raise NotImplementedError(f"{type(self).__name__} must implement f, h, A, B, C and the Jacobians")
-        return rows_kernels(self._compiled_rows())
+        rows = self._compiled_rows()
+        inputs = (X,) if U is None else (X, U)
+        rows_kernels(rows)[j](*inputs, rows.params.reshape(1, -1), *outs)
+        return tuple(out.reshape(lead + out.shape[1:]) for out in outs)
 
-    def _params2(self) -> np.ndarray:
-        return self._compiled_rows().params.reshape(1, -1)
+    def _matrices(self, j: int, x: Any, u: Any | None = None) -> tuple[np.ndarray, ...]:
+        """``(A, B, C)`` (``j = 2``) or ``(jac_x, jac_u, jac_h)`` (``j = 3``) at ``x`` (and ``u``)."""
+        n, m, p = self.n_state, self.n_action, self.n_obs
+        return self._run(j, x, u, (n, n), (n, m), (p, n))
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Drift ``dx/dt = f(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``."""
-        lead, X, U = self._batch(x, u)
-        out = np.empty_like(X)
-        self._compiled()[0](X, U, self._params2(), out)
-        return out.reshape(lead + (self.n_state,))
+        return self._run(0, x, u, (self.n_state,))[0]
 
     def h(self, x: np.ndarray) -> np.ndarray:
         """Noise-free measurement ``y = h(x)``; ``(..., n)`` -> ``(..., p)``."""
-        lead, X, _ = self._batch(x)
-        out = np.empty((X.shape[0], self.n_obs))
-        self._compiled()[1](X, self._params2(), out)
-        return out.reshape(lead + (self.n_obs,))
-
-    def _sdc(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
-        lead, X, _ = self._batch(x)
-        n, m, p = self.n_state, self.n_action, self.n_obs
-        A, B, C = np.zeros((X.shape[0], n, n)), np.zeros((X.shape[0], n, m)), np.zeros((X.shape[0], p, n))
-        self._compiled()[2](X, self._params2(), A, B, C)
-        return lead, A, B, C
-
-    def _jac(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
-        lead, X, U = self._batch(x, u)
-        n, m, p = self.n_state, self.n_action, self.n_obs
-        Fx, Fu, H = np.zeros((X.shape[0], n, n)), np.zeros((X.shape[0], n, m)), np.zeros((X.shape[0], p, n))
-        self._compiled()[3](X, U, self._params2(), Fx, Fu, H)
-        return lead, Fx, Fu, H
+        return self._run(1, x, None, (self.n_obs,))[0]
 
     def A(self, x: np.ndarray) -> np.ndarray:
         """SDC state matrix at ``x``: ``f(x, u) = A(x)(x - x*) + B(x) u``; ``(..., n, n)``."""
-        lead, A, _, _ = self._sdc(x)
-        return A.reshape(lead + A.shape[1:])
+        return self._matrices(2, x)[0]
 
     def B(self, x: np.ndarray) -> np.ndarray:
         """SDC input matrix at ``x``; ``(..., n, m)``."""
-        lead, _, B, _ = self._sdc(x)
-        return B.reshape(lead + B.shape[1:])
+        return self._matrices(2, x)[1]
 
     def C(self, x: np.ndarray) -> np.ndarray:
         """SDC output matrix: ``h(x) = h(x*) + C(x)(x - x*)``; ``(..., p, n)``."""
-        lead, _, _, C = self._sdc(x)
-        return C.reshape(lead + C.shape[1:])
+        return self._matrices(2, x)[2]
 
     def jac_x(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Jacobian ``df/dx`` at ``(x, u)``; ``(..., n, n)``."""
-        lead, Fx, _, _ = self._jac(x, u)
-        return Fx.reshape(lead + Fx.shape[1:])
+        return self._matrices(3, x, u)[0]
 
     def jac_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Jacobian ``df/du`` at ``(x, u)``; ``(..., n, m)``."""
-        lead, _, Fu, _ = self._jac(x, u)
-        return Fu.reshape(lead + Fu.shape[1:])
+        return self._matrices(3, x, u)[1]
 
     def jac_h(self, x: np.ndarray) -> np.ndarray:
         """Jacobian ``dh/dx`` at ``x``; ``(..., p, n)``."""
-        lead, _, _, H = self._jac(x, np.zeros(self.n_action))
-        return H.reshape(lead + H.shape[1:])
+        return self._matrices(3, x, np.zeros(self.n_action))[2]
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -295,17 +249,9 @@ class SDCModel:
         """State error ``x - x*`` (``(..., n)``), angle states wrapped (:meth:`residual_x`)."""
         return self.residual_x(x, self.x_target)
 
-    def flow(
-        self,
-        x: np.ndarray,
-        u: np.ndarray,
-        dt: float | None = None,
-        substeps: int | None = None,
-    ) -> np.ndarray:
-        """Noise-free RK4 flow ``Phi_dt(x, u)`` under zero-order hold.
-
-        The one RK4 of the library (:func:`sdre_gym.kernels.flow_kernel`), as the
-        simulator and the filters run it.
+    def flow(self, x: np.ndarray, u: np.ndarray, dt: float | None = None, substeps: int | None = None) -> np.ndarray:
+        """Noise-free RK4 flow ``Phi_dt(x, u)`` under zero-order hold: the one RK4 of the library
+        (:func:`sdre_gym.kernels.flow_kernel`), as the simulator and the filters run it.
 
         :param x: state ``(..., n)``.
         :param u: action ``(..., m)``, held constant over the interval.
@@ -346,6 +292,17 @@ class SDCModel:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dt={self.dt}, n_state={self.n_state})"
+
+
+def _check_box(kind: str, low: np.ndarray, high: np.ndarray, why: str) -> None:
+    """``low < high`` in every component, and a finite width where both are finite (to be sampled)."""
+    if np.any(low >= high):
+        raise ValueError(f"{kind}_low must be below {kind}_high in every component")
+    with np.errstate(over="ignore"):
+        width = high - low
+    if not np.all(np.isfinite(width)[np.isfinite(low) & np.isfinite(high)]):
+        raise ValueError(f"{kind}_high - {kind}_low must be finite {why} cannot be sampled), "
+                         f"got {kind}_low={low.tolist()}, {kind}_high={high.tolist()}")
 
 
 _NUMPY_METHODS = ("f", "h", "A", "B", "C", "jac_x", "jac_u", "jac_h")
@@ -394,10 +351,9 @@ def _python_rows(model: SDCModel) -> ModelRows:
 
     extra: dict[str, Any] = {}
     if model.time_model == "discrete":
+        # jac gives dF/dx and dF/du: a discrete model's f is F - x*, with the same Jacobians
         def step(x: np.ndarray, u: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
             out[:] = model.flow(x, u)
-
-        # jac gives dF/dx and dF/du: a discrete model's f is F - x*, with the same Jacobians
 
         extra["step"] = step
     if model.angle_outputs:
@@ -415,3 +371,33 @@ def _python_rows(model: SDCModel) -> ModelRows:
         extra.update(res_x=res_x, mean_x=mean_x)
     return ModelRows(f, h, sdc, jac, np.zeros(0), jit=False, companion=False,
                      dims=(model.n_state, model.n_action, model.n_obs), **extra)
+
+
+# ------------------------------------------------------------ the paper's two-state models
+@njit
+def measure_first(x, p, out):  # pragma: no cover - compiled
+    """The measurement row ``y = x[0]`` of both paper models."""
+    out[0] = x[0]
+
+
+@njit
+def set_companion(A, B, C, a, c, b):  # pragma: no cover - compiled
+    """``A = [[0, 1], [a, c]]``, ``B = [0, b]'``, ``C = [1, 0]``: a paper model's SDC matrices or Jacobians."""
+    A[0, 0] = 0.0
+    A[0, 1] = 1.0
+    A[1, 0] = a
+    A[1, 1] = c
+    B[0, 0] = 0.0
+    B[1, 0] = b
+    C[0, 0] = 1.0
+    C[0, 1] = 0.0
+
+
+class CompanionModel(SDCModel):
+    """Base of the paper's models: states ``(q, q')``, one action, ``q`` measured (:func:`measure_first`),
+    compiled rows whose SDC matrices and Jacobians are in companion form (:func:`set_companion`)."""
+
+    n_state = 2
+    n_action = 1
+    n_obs = 1
+    _companion = True

@@ -8,10 +8,9 @@ In error coordinates ``e = theta - pi`` (``sin(theta) = -sin(e)``)::
 
     A(x) = [[0, 1], [(g/l) sin(e)/e, -k/m]],   B = [0, 1/(m l^2)]',   C = [1, 0]
 
-``sin(e)/e`` is evaluated as written, and as exactly 1 at ``e = 0``. With this
-factorisation ``(A(x), B)`` is controllable everywhere. The paper prints the
-factorisation around ``theta = 0`` (``-(g/l) sin(theta)/theta``), which regulates
-to the hanging position; error coordinates are needed to hold it upright.
+``sin(e)/e`` is evaluated as written, and as exactly 1 at ``e = 0``; ``(A(x), B)`` is
+controllable everywhere. The paper prints the factorisation around ``theta = 0``
+(``-(g/l) sin(theta)/theta``), which regulates to the hanging position.
 """
 
 from __future__ import annotations
@@ -22,11 +21,10 @@ from typing import Any
 import numpy as np
 
 from sdre_gym.kernels import njit
-from sdre_gym.models.base import SDCModel
+from sdre_gym.models.base import CompanionModel, measure_first, set_companion
 from sdre_gym.validation import HALF_MAX, check_positive
 
 __all__ = ["PendulumModel"]
-
 
 
 @njit
@@ -37,36 +35,17 @@ def _f(x, u, p, out):  # pragma: no cover - compiled
 
 
 @njit
-def _h(x, p, out):  # pragma: no cover
-    out[0] = x[0]
-
-
-@njit
 def _sdc(x, p, A, B, C):  # pragma: no cover
     e = x[0] - p[3]
-    A[0, 0] = 0.0
-    A[0, 1] = 1.0
-    A[1, 0] = p[0] * (math.sin(e) / e) if e != 0.0 else p[0]
-    A[1, 1] = -p[1]
-    B[0, 0] = 0.0
-    B[1, 0] = p[2]
-    C[0, 0] = 1.0
-    C[0, 1] = 0.0
+    set_companion(A, B, C, p[0] * (math.sin(e) / e) if e != 0.0 else p[0], -p[1], p[2])
 
 
 @njit
 def _jac(x, u, p, Fx, Fu, H):  # pragma: no cover
-    Fx[0, 0] = 0.0
-    Fx[0, 1] = 1.0
-    Fx[1, 0] = -p[0] * math.cos(x[0])
-    Fx[1, 1] = -p[1]
-    Fu[0, 0] = 0.0
-    Fu[1, 0] = p[2]
-    H[0, 0] = 1.0
-    H[0, 1] = 0.0
+    set_companion(Fx, Fu, H, -p[0] * math.cos(x[0]), -p[1], p[2])
 
 
-class PendulumModel(SDCModel):
+class PendulumModel(CompanionModel):
     """Simple pendulum with viscous friction, regulated to the upright.
 
     :param m: bob mass in kg, in ``(0, inf)`` (paper: 0.5).
@@ -79,17 +58,14 @@ class PendulumModel(SDCModel):
     :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``).
     :param Q: state weight (paper: ``diag(10, 10)``).
     :param R: action weight (paper: ``0.1``).
-    :param max_torque: symmetric action bound in N m, in ``(0, HALF_MAX]`` (default 50: the SDRE
-        controller peaks at 9.7 N m, on the first step, in the paper's scenario).
-    :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad, in ``(0, HALF_MAX]``.
-    :param max_speed: safe region ``|omega| <= max_speed`` rad/s, in ``(0, HALF_MAX]``
+    :param max_torque: symmetric action bound in N m (default 50: the SDRE controller peaks at
+        9.7 N m, on the first step, in the paper's scenario).
+    :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad.
+    :param max_speed: safe region ``|omega| <= max_speed`` rad/s. The three bounds lie in ``(0, HALF_MAX]``
         (:data:`sdre_gym.validation.HALF_MAX`: every box keeps a finite width).
     :param substeps: RK4 sub-steps per sample interval.
     """
 
-    n_state = 2
-    n_action = 1
-    n_obs = 1
     state_names = ("theta", "theta_dot")
     action_names = ("torque",)
 
@@ -114,7 +90,6 @@ class PendulumModel(SDCModel):
         self.l = check_positive(l, "l")
         self.k = check_positive(k, "k", allow_zero=True)
         self.g = check_positive(g, "g", allow_zero=True)
-        # half-widths of the action box and the safe region: their boxes must have a finite width (to be sampled)
         max_torque = check_positive(max_torque, "max_torque", high=HALF_MAX)
         max_angle_error = check_positive(max_angle_error, "max_angle_error", high=HALF_MAX)
         max_speed = check_positive(max_speed, "max_speed", high=HALF_MAX)
@@ -134,22 +109,12 @@ class PendulumModel(SDCModel):
                 f"max_angle_error must be large enough that pi -/+ max_angle_error differ from pi "
                 f"(at least {float(np.spacing(np.pi)):.3g} rad), got {max_angle_error!r}"
             )
-        super().__init__(
-            dt=dt,
-            process_cov=process_cov,
-            meas_cov=meas_cov,
-            Q=Q,
-            R=R,
-            x_target=(np.pi, 0.0),
-            state_low=(np.pi - max_angle_error, -max_speed),
-            state_high=(np.pi + max_angle_error, max_speed),
-            action_low=-max_torque,
-            action_high=max_torque,
-            substeps=substeps,
-        )
+        super().__init__(dt=dt, process_cov=process_cov, meas_cov=meas_cov, Q=Q, R=R, x_target=(np.pi, 0.0),
+                         state_low=(np.pi - max_angle_error, -max_speed),
+                         state_high=(np.pi + max_angle_error, max_speed),
+                         action_low=-max_torque, action_high=max_torque, substeps=substeps)
 
-    _jit_rows = (_f, _h, _sdc, _jac)
-    _companion = True
+    _jit_rows = (_f, measure_first, _sdc, _jac)
 
     def _row_params(self) -> tuple[float, ...]:
         return (self.g / self.l, self.k / self.m, 1.0 / (self.m * self.l**2), math.pi)

@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 from sdre_gym.kernels import njit
-from sdre_gym.models.base import SDCModel
+from sdre_gym.models.base import CompanionModel, measure_first, set_companion
 from sdre_gym.validation import HALF_MAX, check_positive
 
 __all__ = ["VanDerPolModel"]
@@ -29,35 +29,16 @@ def _f(x, u, p, out):  # pragma: no cover - compiled
 
 
 @njit
-def _h(x, p, out):  # pragma: no cover
-    out[0] = x[0]
-
-
-@njit
 def _sdc(x, p, A, B, C):  # pragma: no cover
-    A[0, 0] = 0.0
-    A[0, 1] = 1.0
-    A[1, 0] = -1.0
-    A[1, 1] = -p[0] * (1.0 - x[0] * x[0])
-    B[0, 0] = 0.0
-    B[1, 0] = x[0]
-    C[0, 0] = 1.0
-    C[0, 1] = 0.0
+    set_companion(A, B, C, -1.0, -p[0] * (1.0 - x[0] * x[0]), x[0])
 
 
 @njit
 def _jac(x, u, p, Fx, Fu, H):  # pragma: no cover
-    Fx[0, 0] = 0.0
-    Fx[0, 1] = 1.0
-    Fx[1, 0] = -1.0 + 2.0 * p[0] * x[0] * x[1] + u[0]
-    Fx[1, 1] = -p[0] * (1.0 - x[0] * x[0])
-    Fu[0, 0] = 0.0
-    Fu[1, 0] = x[0]
-    H[0, 0] = 1.0
-    H[0, 1] = 0.0
+    set_companion(Fx, Fu, H, -1.0 + 2.0 * p[0] * x[0] * x[1] + u[0], -p[0] * (1.0 - x[0] * x[0]), x[0])
 
 
-class VanDerPolModel(SDCModel):
+class VanDerPolModel(CompanionModel):
     """Van der Pol oscillator ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``.
 
     :param mu: nonlinearity coefficient, in ``[0, inf)`` (paper: 0.7).
@@ -73,9 +54,6 @@ class VanDerPolModel(SDCModel):
     :param substeps: RK4 sub-steps per sample interval.
     """
 
-    n_state = 2
-    n_action = 1
-    n_obs = 1
     state_names = ("x1", "x2")
     action_names = ("u",)
 
@@ -93,25 +71,13 @@ class VanDerPolModel(SDCModel):
         substeps: int = 1,
     ) -> None:
         self.mu = check_positive(mu, "mu", allow_zero=True)
-        # half-widths of the action box and the safe region: their boxes must have a finite width (to be sampled)
         max_action = check_positive(max_action, "max_action", high=HALF_MAX)
         max_state = check_positive(max_state, "max_state", high=HALF_MAX)
-        super().__init__(
-            dt=dt,
-            process_cov=process_cov,
-            meas_cov=meas_cov,
-            Q=Q,
-            R=R,
-            x_target=(0.0, 0.0),
-            state_low=-max_state,
-            state_high=max_state,
-            action_low=-max_action,
-            action_high=max_action,
-            substeps=substeps,
-        )
+        super().__init__(dt=dt, process_cov=process_cov, meas_cov=meas_cov, Q=Q, R=R, x_target=(0.0, 0.0),
+                         state_low=-max_state, state_high=max_state, action_low=-max_action,
+                         action_high=max_action, substeps=substeps)
 
-    _jit_rows = (_f, _h, _sdc, _jac)
-    _companion = True
+    _jit_rows = (_f, measure_first, _sdc, _jac)
 
     def _row_params(self) -> tuple[float, ...]:
         return (self.mu,)
