@@ -11,18 +11,14 @@ Simulation (``docs/design.md``, "Model convention"), one sample interval ``dt`` 
 ``Sigma_w = model.process_cov`` the covariance of the noise on the derivative (white noise of
 intensity ``Sigma_w dt``), ``Sigma_v = model.meas_cov``, ``z, z'`` standard normals. The reward
 is the integrand of the paper's cost (eq. 2, without its factor 1/2) over one interval, the cost
-the SDRE controller (eqs. 3-4) minimises; the dynamics are eq. 17 (pendulum) and eq. 19 (Van der Pol).
+the SDRE controller (eqs. 3-4) minimises. A non-finite state ends the episode, never raises
+(docs/envs.md, "How an episode ends").
 
 :func:`simulator_kernel` steps and resets a batch of copies ``(N, n)``; :class:`SDREEnv` runs it
 on a batch of one, :class:`~sdre_gym.envs.vector.SDREVectorEnv` on ``N`` copies, both from one
 :class:`SimConfig`. Every reset and step of a copy draws exactly ``n + p`` standard normals as
 one ``standard_normal(n + p)`` (the state's first, then the measurement's), whatever the actions,
 options or covariances: one seed gives one noise realisation (common random numbers).
-
-**Numerical trouble.** A state that overflows or becomes NaN ends the episode with
-``termination_reason="non_finite_state"``, never an exception; the observation is then the
-measurement of the last finite state. Every observation is finite (a NaN entry of ``h`` reads as
-0; values are clipped to the observation space, or to the largest float) and so is the cost.
 """
 
 from __future__ import annotations
@@ -241,21 +237,10 @@ class SimConfig:
         return simulator_kernel(self.model.rows())
 
 
-def sim_config(
-    model: SDCModel,
-    *,
-    initial_state: Any = None,
-    initial_state_cov: Any = 0.0,
-    prior_mean: Any = None,
-    prior_cov: Any = None,
-    integrator: str = "rk4",
-    process_intensity: Any = None,
-    nominal_model: SDCModel | None = None,
-    param_space: ParamSpace | None = None,
-    faults: Faults | None = None,
-    process_noise_scale: Any = 1.0,
-    meas_noise_scale: Any = 1.0,
-) -> SimConfig:
+def sim_config(model: SDCModel, *, initial_state: Any = None, initial_state_cov: Any = 0.0, prior_mean: Any = None,
+               prior_cov: Any = None, integrator: str = "rk4", process_intensity: Any = None,
+               nominal_model: SDCModel | None = None, param_space: ParamSpace | None = None,
+               faults: Faults | None = None, process_noise_scale: Any = 1.0, meas_noise_scale: Any = 1.0) -> SimConfig:
     """Validate an env's arguments and build its :class:`SimConfig` (the single env's and the vector env's).
 
     :param model: the :class:`SDCModel` to simulate. Its parameters are read once, here.
@@ -268,8 +253,7 @@ def sim_config(
     :param process_intensity: white-noise intensity ``(n, n)`` of ``"euler-maruyama"`` ((state
         units)^2 / s), default ``model.process_cov * dt``; not accepted with ``"rk4"``.
     :param nominal_model: the model given to estimators and controllers (default: ``model``).
-    :param param_space: the truth's physical parameters and their per-episode distribution
-        (default: none drawn).
+    :param param_space: the truth's parameters and their per-episode distribution (default: none drawn).
     :param faults: the measurement and input faults (:class:`~sdre_gym.envs.faults.Faults`; default: none).
     :param process_noise_scale: factor ``>= 0`` on the truth's process-noise standard deviation
         (the nominal covariances stay what the filters assume).
@@ -330,10 +314,10 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
     copy ``i`` with parameters ``P[min(i, Np - 1)]`` and input disturbance ``D[min(i, Nd - 1)]``,
     ``C`` the constants of :class:`SimConfig`. ``mode[i] == STEP``: ``Ua[i]`` = ``U[i]`` clipped,
     ``reward[i]`` at the state before the step and ``Ua[i]``, ``X[i]`` <- ``Phi(X[i], Ua[i] + D[i]) +
-    W Z[i, :n]``, ``code[i]`` 0 (inside the safe region), 1
-    (left it) or 2 (non-finite state). ``RESET``: ``X[i] = x0 + L0 Z[i, :n]``, ``RESET_EXACT``:
-    ``X[i]`` kept; both zero ``Ua[i]``, ``reward[i]``, ``code[i]``. Either way ``Y[i] = h(X[i]) +
-    Lv Z[i, n:]`` (module docstring). ``SKIP``: nothing.
+    W Z[i, :n]``, ``code[i]`` 0 (inside the safe region), 1 (left it) or 2 (non-finite state).
+    ``RESET``: ``X[i] = x0 + L0 Z[i, :n]``, ``RESET_EXACT``: ``X[i]`` kept; both zero ``Ua[i]``,
+    ``reward[i]``, ``code[i]``. Either way ``Y[i] = h(X[i]) + Lv Z[i, n:]`` (module docstring).
+    ``SKIP``: nothing.
     """
     frow, hrow = rows.f, rows.h
     flow = flow_kernel(rows)
@@ -350,8 +334,7 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
         x, xn, u, y = np.empty(n), np.empty(n), np.empty(m), np.empty(p)  # xn: the state after the step
         ud = np.empty(m)  # the action the dynamics see: applied plus disturbance
         per_copy, per_copy_d = P.shape[0] > 1, D.shape[0] > 1
-        prm = P[0]
-        d = D[0]
+        prm, d = P[0], D[0]
         ended = 0
         for i in range(N):
             mi = mode[i]
@@ -585,9 +568,8 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
                 "t": self._k * self.dt, "termination_reason": reason, **extra}
 
     # --------------------------------------------------------------- gym API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode.
 
         :param seed: seeds ``self.np_random`` (and with it every noise draw); a Python or numpy integer.

@@ -86,18 +86,21 @@ class Disturbance:
             return None
         if callable(spec):
             return cls("callable", np.zeros(m), fn=spec)
+
+        def vec(v: Any, label: str = name) -> np.ndarray:
+            return as_finite_array(np.broadcast_to(v, (m,)), label, (m,))
+
         if isinstance(spec, tuple | list) and spec and isinstance(spec[0], str):
             kind, args = spec[0], tuple(spec[1:])
             if kind not in _KINDS:
                 raise ValueError(f"{name} kind must be one of {_KINDS}, got {kind!r}")
             if kind == "constant" and len(args) == 1:
-                return cls("constant", as_finite_array(np.broadcast_to(args[0], (m,)), name, (m,)))
+                return cls("constant", vec(args[0]))
             if kind in ("step", "impulse") and len(args) == 2:
                 t0 = _number(args[0], f"{name} time", 0.0)
-                return cls(kind, as_finite_array(np.broadcast_to(args[1], (m,)), name, (m,)), t0=t0)
+                return cls(kind, vec(args[1]), t0=t0)
             if kind == "sine" and len(args) in (2, 3):
-                amp = as_finite_array(np.broadcast_to(args[0], (m,)), f"{name} amplitude", (m,))
-                freq = _number(args[1], f"{name} frequency", 0.0)
+                amp, freq = vec(args[0], f"{name} amplitude"), _number(args[1], f"{name} frequency", 0.0)
                 phase = _number(args[2], f"{name} phase") if len(args) == 3 else 0.0
                 return cls("sine", amp, frequency=freq, phase=phase)
             raise ValueError(f"{name}=({kind!r}, ...) takes the arguments documented in Disturbance, got {spec!r}")
@@ -131,12 +134,6 @@ class Disturbance:
 
 
 # ------------------------------------------------------------------------------ parameters
-def _constructor_keywords(model_cls: type) -> tuple[str, ...]:
-    sig = inspect.signature(model_cls.__init__)
-    return tuple(p.name for p in sig.parameters.values()
-                 if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name != "self")
-
-
 def build_nominal(nominal: Any, truth: SDCModel, model_cls: type | None, model_kwargs: dict[str, Any]) -> SDCModel:
     """The nominal model: the truth (``nominal=None``), a ready :class:`SDCModel`, or the truth's
     model keywords updated by a dict (envs built from model keywords only).
@@ -149,7 +146,8 @@ def build_nominal(nominal: Any, truth: SDCModel, model_cls: type | None, model_k
     if isinstance(nominal, dict):
         if model_cls is None:
             raise ValueError("nominal as a dict needs an env built from model keywords; pass an SDCModel instead")
-        allowed = _constructor_keywords(model_cls)
+        allowed = tuple(p.name for p in inspect.signature(model_cls.__init__).parameters.values()
+                        if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name != "self")
         unknown = sorted(set(nominal) - set(allowed))
         if unknown:
             raise ValueError(f"nominal: {unknown} are not keywords of {model_cls.__name__} (allowed: {list(allowed)})")
@@ -270,9 +268,8 @@ class Faults:
     :param delay: steps ``k >= 0``: the measurement of step t is observed at step t + k.
     :param outlier_rate: probability in ``[0, 1]`` that a measurement's noise is ``outlier_scale`` x larger.
     :param outlier_scale: the factor on the noise standard deviation, ``>= 1``.
-    :param missing_fill: ``"nan"`` (a missing measurement is observed as NaN) or ``"hold"`` (the
-        last measurement received is repeated; before any, the noise-free measurement of the mean
-        initial state). ``info["measurement_missing"]`` says which either way.
+    :param missing_fill: ``"nan"`` or ``"hold"``: a missing measurement is observed as NaN, or as the
+        last one received (docs/robustness.md); ``info["measurement_missing"]`` flags it either way.
     """
 
     disturbance: Disturbance | None = None
@@ -307,8 +304,20 @@ class Faults:
     @property
     def on(self) -> bool:
         """Whether any fault is switched on."""
-        return (self.disturbance is not None or self.dropout > 0.0 or self.delay > 0
-                or self.outlier_rate > 0.0)
+        return self.disturbance is not None or self.dropout > 0.0 or self.delay > 0 or self.outlier_rate > 0.0
+
+
+def _fill(rng: np.random.Generator | list[np.random.Generator], method: Callable[..., Any], out: np.ndarray,
+          idx: np.ndarray, every: bool) -> None:
+    """Fill the rows ``idx`` of ``out`` by ``method`` (a :class:`numpy.random.Generator` method) of one
+    generator per row (a list), or of one generator as one block (the whole of ``out`` when ``every``)."""
+    if isinstance(rng, list):
+        for i in idx:
+            method(rng[i], out=out[i])
+    elif every:
+        method(rng, out=out)
+    else:
+        out[idx] = method(rng, (idx.size, out.shape[1]))
 
 
 class Perturbations:
@@ -359,11 +368,10 @@ class Perturbations:
             if self._fault_rng is None:
                 self._fault_rng = np.random.default_rng(rng.integers(2**63))
             return
-        if isinstance(seeds, list):
-            self._fault_rng = [np.random.default_rng(np.random.SeedSequence(int(s), spawn_key=(FAULT_SPAWN_KEY,)))
-                               for s in seeds]
-        else:
-            self._fault_rng = np.random.default_rng(np.random.SeedSequence(int(seeds), spawn_key=(FAULT_SPAWN_KEY,)))
+        def spawn(s: int) -> np.random.Generator:
+            return np.random.default_rng(np.random.SeedSequence(int(s), spawn_key=(FAULT_SPAWN_KEY,)))
+
+        self._fault_rng = [spawn(s) for s in seeds] if isinstance(seeds, list) else spawn(seeds)
 
     def draw(self, rng: np.random.Generator | list[np.random.Generator], Z: np.ndarray,
              resetting: np.ndarray | None, fixed: dict[str, Any] | None = None,
@@ -382,30 +390,14 @@ class Perturbations:
         idx = np.arange(Z.shape[0]) if active is None else np.flatnonzero(active)
         draw = space.random and resetting is not None
         draws: dict[int, dict[str, float]] = {}
-        if isinstance(rng, list):
-            for i in idx:
-                g = rng[i]
-                if draw and resetting[i]:  # type: ignore[index]
-                    draws[i] = space.draw(g)
-                g.standard_normal(out=Z[i])
-        else:
-            if draw:
-                draws = {int(i): space.draw(rng) for i in idx if resetting[i]}  # type: ignore[index]
-            if active is None:
-                rng.standard_normal(out=Z)
-            else:
-                Z[idx] = rng.standard_normal((idx.size, Z.shape[1]))
+        if draw:  # (per-copy generators: each draws its parameters before its noise, as a single env)
+            draws = {int(i): space.draw(rng[i] if isinstance(rng, list) else rng)
+                     for i in idx if resetting[i]}  # type: ignore[index]
+        _fill(rng, np.random.Generator.standard_normal, Z, idx, active is None)
         if F is not None:
             if self._fault_rng is None:
                 self.seed(None, rng[int(idx[0])] if isinstance(rng, list) else rng)
-            frng = self._fault_rng
-            if isinstance(frng, list):
-                for i in idx:
-                    frng[i].random(out=F[i])
-            elif active is None:
-                frng.random(out=F)  # type: ignore[union-attr]
-            else:
-                F[idx] = frng.random((idx.size, F.shape[1]))  # type: ignore[union-attr]
+            _fill(self._fault_rng, np.random.Generator.random, F, idx, active is None)  # type: ignore[arg-type]
         if resetting is not None and (draw or fixed or self.changed):
             self._set_params(np.flatnonzero(resetting), draws, fixed or {})
         f = self.faults

@@ -1,19 +1,8 @@
-"""Native vector envs: all copies of an sdre-gym env stepped by the single env's kernel.
-
-``gymnasium.make_vec("SDREPendulum-v0", num_envs=N)`` (these ids' default ``vectorization_mode``
-is ``"vector_entry_point"``) builds an :class:`SDREVectorEnv`: the ``N`` states in one ``(N, n)``
+"""Native vector envs (``gymnasium.make_vec(id, num_envs=N)``): the ``N`` states in one ``(N, n)``
 array, stepped by :func:`~sdre_gym.envs.base.simulator_kernel`, the single env's step, from the
-single env class's :meth:`~sdre_gym.envs.base.SDREEnv.build_config`. Per copy the simulation,
-reward, termination, observation and ``info`` (batched) are the single env's, with truncation
-at ``max_episode_steps`` and Gymnasium's ``AutoresetMode.NEXT_STEP``: a copy that ended at step
-``t`` is reset by the *next* ``step``, which ignores its action and returns its reset
-observation with reward 0 and ``terminated = truncated = False``.
-
-**Random numbers**, by ``rng``: ``"per-env"`` (exact): copy ``i`` owns a generator seeded as a
-single env reset with ``seed + i`` (Gymnasium's ``SyncVectorEnv`` convention) and draws the
-single env's ``n + p`` normals per reset and step, so it follows the single env's trajectory bit
-for bit, at the cost of ``N`` small draws per step. ``"shared"`` (default, fast): one draw fills
-the whole ``(N, n + p)`` noise block; each copy's noise has the single env's distribution.
+single env class's :meth:`~sdre_gym.envs.base.SDREEnv.build_config`. Per copy everything is the
+single env's, with Gymnasium's ``AutoresetMode.NEXT_STEP``; the autoreset and the random-number
+layouts (``rng``) are in docs/envs.md, "Vector envs".
 """
 
 from __future__ import annotations
@@ -56,19 +45,15 @@ class SDREVectorEnv(VectorEnv):
 
     :param num_envs: number of copies ``N``, an integer in ``[1, 2**24]``.
     :param max_episode_steps: truncation horizon in steps, an integer >= 1 (1000 = 10 s at dt = 0.01).
-    :param rng: ``"shared"`` or ``"per-env"`` (module docstring).
+    :param rng: ``"shared"`` (one draw for every copy) or ``"per-env"`` (copy ``i`` equals the
+        single env at ``seed + i``, bit for bit).
     :param render_mode: only ``None`` (render a single env instead).
     :param kwargs: the keywords of the single env class :attr:`single_env_cls`.
 
-    Observations ``(N, p)``, actions ``(N, m)`` (``(N,)`` when ``m == 1``), rewards ``(N,)``.
-    ``info`` holds the single env's keys batched (``"state" (N, n)`` after the step or reset,
-    ``"action" (N, m)``, ``"measurement" (N, p)``, ``"t" (N,)``, ``"termination_reason" (N,)``
-    objects) and the flags ``"left_safe_region" (N,)``, ``"non_finite_state" (N,)``, each key
-    ``k`` with Gymnasium's mask ``"_k" (N,)`` (all true).
-
-    Attributes: ``model``, ``config``, ``state (N, n)`` (reading gives a copy, assigning sets
-    it), ``dt``, ``num_envs``, ``max_episode_steps``, ``prior_mean``, ``prior_cov``,
-    ``initial_state``, ``rng_layout``.
+    Observations ``(N, p)``, actions ``(N, m)`` (``(N,)`` when ``m == 1``), rewards ``(N,)``;
+    ``info`` as in docs/envs.md, "Vector envs". Attributes: ``model``, ``nominal_model``,
+    ``config``, ``state``, ``dt``, ``num_envs``, ``max_episode_steps``, ``prior_mean``,
+    ``prior_cov``, ``initial_state``, ``rng_layout``.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
