@@ -1,42 +1,21 @@
-"""Continuous-time algebraic Riccati equations, LQR and Kalman gains, rank tests.
+"""Continuous- and discrete-time algebraic Riccati equations, LQR and Kalman gains, rank tests.
 
-SDRE control (paper eqs. 3-4) solves, at every state,
+SDRE control (paper eqs. 3-4) solves ``A'P + PA - P B R^{-1} B' P + Q = 0``, ``K = R^{-1} B' P``,
+``u = -K (x - x*)``, and the SDRE Kalman filter (paper eq. 15) the dual equation with ``(A', C')``,
+``A S + S A' - S C' R^{-1} C S + Q = 0``, ``L = S C' R^{-1}``. Both go through :func:`solve_care`
+(:func:`lqr_gain`, :func:`kalman_gain`), which picks the fastest exact method: the closed form of the
+companion form ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` (:func:`companion_care`; its observer dual for
+``C = [g, 0]``, :func:`observer_companion_care`; the compiled row forms :func:`companion_care_row` and
+:func:`observer_companion_care_row` are what the kernels call), else for ``n <= 6`` the Hamiltonian
+eigenvectors refined by Newton-Kleinman steps and verified, else ``scipy.linalg.solve_continuous_are``.
+The methods and the closed forms' derivation: docs/design.md, "One Riccati solver, two uses".
 
-    A'P + PA - P B R^{-1} B' P + Q = 0,      K = R^{-1} B' P,      u = -K (x - x*)
+Discrete-time maps ``x_{k+1} = A x_k + B u_k`` (discrete SDRE control and the discrete SDRE-KF of a
+:class:`~sdre_gym.models.DiscreteModel`) solve ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q``,
+``K = (R + B'PB)^{-1} B'PA`` through :func:`solve_dare` (:func:`dlqr_gain`, :func:`discrete_kalman_gain`).
 
-and the SDRE Kalman filter (paper eq. 15) solves the dual equation with ``(A', C')``:
-
-    A S + S A' - S C' R^{-1} C S + Q = 0,     L = S C' R^{-1}.
-
-Both go through :func:`solve_care` (:func:`lqr_gain`, :func:`kalman_gain`), which
-picks the fastest method that is exact:
-
-closed form
-    for the single-input companion form ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` that
-    both paper systems have (:func:`companion_care`), and its observer dual for
-    ``C = [g, 0]`` (:func:`observer_companion_care`). The formulas take the limit
-    ``b -> 0`` explicitly: it is the Lyapunov equation, finite when ``A`` is Hurwitz
-    (Van der Pol at ``x1 = 0``) and without a stabilising solution when it is not.
-    Their compiled row forms :func:`companion_care_row` and
-    :func:`observer_companion_care_row` are what the compiled kernels call.
-``"hamiltonian"``
-    for other small systems (``n <= 6``): eigenvectors of the (balanced) Hamiltonian
-    matrix, refined by Newton-Kleinman steps.
-    The result is accepted only when it is stabilising and the last Newton step
-    (an estimate of its error) is at rounding level; otherwise the solve falls back
-    on scipy.
-``"scipy"``
-    ``scipy.linalg.solve_continuous_are``, the general path.
-
-Discrete-time maps ``x_{k+1} = A x_k + B u_k`` (discrete SDRE control and the discrete
-SDRE-KF of a :class:`~sdre_gym.models.DiscreteModel`) solve the discrete algebraic Riccati
-equation instead, through :func:`solve_dare` (:func:`dlqr_gain`, :func:`discrete_kalman_gain`):
-
-    P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q,     K = (R + B'PB)^{-1} B'PA.
-
-Every solution is checked: an equation with no stabilising solution raises
-:class:`RiccatiError` (a subclass of ``numpy.linalg.LinAlgError``); no other
-``LinAlgError`` escapes, and no NaN is returned.
+Every solution is checked: an equation with no stabilising solution raises :class:`RiccatiError`
+(a subclass of ``numpy.linalg.LinAlgError``); no other ``LinAlgError`` escapes, and no NaN is returned.
 """
 
 from __future__ import annotations
@@ -49,25 +28,10 @@ import numpy as np
 from sdre_gym.kernels import njit
 from sdre_gym.validation import as_finite_array, check_covariance
 
-__all__ = [
-    "RiccatiError",
-    "solve_care",
-    "lqr_gain",
-    "kalman_gain",
-    "solve_dare",
-    "dlqr_gain",
-    "discrete_kalman_gain",
-    "companion_care",
-    "observer_companion_care",
-    "companion_care_row",
-    "observer_companion_care_row",
-    "care_residual",
-    "scaled_care_residual",
-    "controllability_matrix",
-    "observability_matrix",
-    "is_controllable",
-    "is_observable",
-]
+__all__ = ["RiccatiError", "solve_care", "lqr_gain", "kalman_gain", "solve_dare", "dlqr_gain",
+           "discrete_kalman_gain", "companion_care", "observer_companion_care", "companion_care_row",
+           "observer_companion_care_row", "care_residual", "scaled_care_residual", "controllability_matrix",
+           "observability_matrix", "is_controllable", "is_observable"]
 
 _METHODS = ("auto", "companion", "hamiltonian", "scipy")
 
@@ -78,14 +42,10 @@ _COMPANION_TOL = 1e-14
 #: Newton-Kleinman steps after the Hamiltonian eigenvectors (quadratic convergence).
 _NEWTON_STEPS = 3
 
-#: The Hamiltonian path's answer is accepted when its last Newton step changed it by less
-#: than this, relatively (its error is then at about that level or below); otherwise the
-#: solve falls back on scipy. (The residual is no test of accuracy: on a badly scaled
-#: problem an answer wrong in the third digit has a residual as small as the exact one's.)
+#: A Hamiltonian answer whose last relative Newton step is below this is accepted; else scipy is asked.
 _CONVERGED = 1e-10
 
-#: Where scipy finds no solution, the Hamiltonian path's stabilising answer is still
-#: returned when its last step is below this (a few correct digits beat a false "no solution").
+#: Where scipy finds no solution, a stabilising Hamiltonian answer with a last step below this is returned.
 _USABLE = 1e-6
 
 #: The Hamiltonian path is tried up to this state dimension (beyond it scipy is as fast).
@@ -115,12 +75,9 @@ def observability_matrix(A: np.ndarray, C: np.ndarray) -> np.ndarray:
 
 
 def _scaled_rank(A: np.ndarray, B: np.ndarray, rtol: float) -> int:
-    # Scale A and B by one common factor so that the test asks "is B small relative
-    # to A?", not "is B small in absolute terms?". Vanishing singular values are
-    # judged against rtol on the scaled controllability matrix.
+    # one common scale for A and B: the test asks "is B small relative to A?", not in absolute terms
     scale = max(np.linalg.norm(A, 2), np.linalg.norm(B, 2), np.finfo(float).tiny)
-    W = controllability_matrix(A / scale, B / scale)
-    sv = np.linalg.svd(W, compute_uv=False)
+    sv = np.linalg.svd(controllability_matrix(A / scale, B / scale), compute_uv=False)
     return int(np.sum(sv > rtol))
 
 
@@ -136,87 +93,62 @@ def is_controllable(A: np.ndarray, B: np.ndarray, rtol: float = 1e-9) -> bool:
     :param rtol: relative tolerance.
     """
     A = as_finite_array(A, "A")
-    B = as_finite_array(B, "B")
-    return _scaled_rank(A, B, rtol) == A.shape[0]
+    return _scaled_rank(A, as_finite_array(B, "B"), rtol) == A.shape[0]
 
 
 def is_observable(A: np.ndarray, C: np.ndarray, rtol: float = 1e-9) -> bool:
     """Rank test of the observability matrix (the dual of :func:`is_controllable`)."""
     A = as_finite_array(A, "A")
-    C = as_finite_array(C, "C")
-    return _scaled_rank(A.T, C.T, rtol) == A.shape[0]
+    return _scaled_rank(A.T, as_finite_array(C, "C").T, rtol) == A.shape[0]
 
 
 # ---------------------------------------------------------------------------------------------
 # closed forms over arrays (the compiled row forms are at the bottom of the module)
 @njit
-def _companion_loop(a, c, s, q11, q12, q22, out):  # pragma: no cover - compiled
-    """:func:`companion_care_row` over flat arrays; ``out (3, N)``; returns the first failing index or -1."""
+def _closed_form_loop(observer, a, c, s, q11, q12, q22, r, out):  # pragma: no cover - compiled
+    """The row closed form (``observer``: its dual, else ``r`` unused) over flat arrays into
+    ``out (3, N)``; returns the first failing index or -1."""
     for i in range(a.shape[0]):
-        ok, _, p1, p2, p3 = companion_care_row(a[i], c[i], s[i], q11[i], q12[i], q22[i])
+        if observer:
+            ok, v1, v2, v3 = observer_companion_care_row(a[i], c[i], s[i], q11[i], q12[i], q22[i], r[i])
+        else:
+            ok, _, v1, v2, v3 = companion_care_row(a[i], c[i], s[i], q11[i], q12[i], q22[i])
         if not ok:
             return i
-        out[0, i] = p1
-        out[1, i] = p2
-        out[2, i] = p3
+        out[0, i] = v1
+        out[1, i] = v2
+        out[2, i] = v3
     return -1
 
 
-@njit
-def _observer_loop(a, c, g, w11, w12, w22, r, out):  # pragma: no cover - compiled
-    """:func:`observer_companion_care_row` over flat arrays; ``out (3, N)``; first failing index or -1."""
-    for i in range(a.shape[0]):
-        ok, s11, s12, s22 = observer_companion_care_row(a[i], c[i], g[i], w11[i], w12[i], w22[i], r[i])
-        if not ok:
-            return i
-        out[0, i] = s11
-        out[1, i] = s12
-        out[2, i] = s22
-    return -1
-
-
-def _closed_form(loop: Any, names: tuple[str, ...], args: tuple[Any, ...], what: str) -> tuple[Any, Any, Any]:
-    """Broadcast ``args``, run ``loop`` over them and reshape; floats for all-scalar input."""
+def _closed_form(observer: bool, names: str, args: tuple[Any, ...], what: str) -> tuple[Any, Any, Any]:
+    """Broadcast ``args``, run the loop over them and reshape; floats for all-scalar input."""
     arrays = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in args))
     shape = arrays[0].shape
     flat = [np.ascontiguousarray(v).reshape(-1) for v in arrays]
     out = np.empty((3, flat[0].shape[0]))
-    bad = loop(*flat, out)
+    bad = _closed_form_loop(observer, *flat, *(() if observer else (flat[0],)), out)
     if bad >= 0:
-        vals = ", ".join(f"{k}={v[bad]:.6g}" for k, v in zip(names, flat, strict=True))
+        vals = ", ".join(f"{k}={v[bad]:.6g}" for k, v in zip(names.split(), flat, strict=True))
         raise RiccatiError(f"no stabilising solution: {what} ({vals})")
-    if not shape:
-        return float(out[0, 0]), float(out[1, 0]), float(out[2, 0])
-    return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
+    return tuple(v.reshape(shape) if shape else float(v[0]) for v in out)
 
 
 def companion_care(a: Any, c: Any, s: Any, q11: Any, q12: Any, q22: Any) -> tuple[Any, Any, Any]:
-    """Closed-form stabilising solution for ``A = [[0, 1], [a, c]]``, ``B R^{-1} B' = diag(0, s)``.
+    """Closed-form stabilising solution ``P = [[p1, p2], [p2, p3]]`` for ``A = [[0, 1], [a, c]]``,
+    ``B R^{-1} B' = diag(0, s)``, free of cancellation and exact down to the Lyapunov limit ``s -> 0``
+    (the formulas: docs/design.md, "One Riccati solver, two uses"). Each entry is one call of the
+    compiled :func:`companion_care_row`. All arguments are scalars or arrays that broadcast together;
+    ``q11``, ``q12``, ``q22`` are the entries of the symmetric weight ``Q``.
 
-    With ``P = [[p1, p2], [p2, p3]]`` the equation splits into three scalar ones::
-
-        s p2^2 - 2 a p2 - q11 = 0                      ->  p2 = (a + d) / s,   d = sqrt(a^2 + s q11)
-        s p3^2 - 2 c p3 - (q22 + 2 p2) = 0             ->  p3 = (c + e) / s,   e = sqrt(c^2 + s (q22 + 2 p2))
-        p1 = s p2 p3 - a p3 - c p2 - q12 = d p3 - c p2 - q12    (s p2 - a = d on either root form)
-
-    and the closed loop is ``[[0, 1], [-d, -e]]``: stabilising exactly when ``d > 0`` and
-    ``e > 0`` (judged against ``1e-13 (1 + |a| + |c|)``). For ``a <= 0`` (``c <= 0``) the
-    roots are evaluated as ``q11 / (d - a)`` (``(q22 + 2 p2) / (e - c)``), free of
-    cancellation and exact as ``s -> 0``: the Lyapunov limit. Each entry is one call of
-    the compiled :func:`companion_care_row`.
-
-    :param a: entries of the companion matrix; scalars or arrays that broadcast together.
-    :param c: entries of the companion matrix; scalars or arrays that broadcast together.
+    :param a: entry (2, 1) of ``A``.
+    :param c: entry (2, 2) of ``A``.
     :param s: ``b^2 / r >= 0`` for ``B = [0, b]'``, ``R = r``.
-    :param q11: entry (1, 1) of the symmetric weight ``Q``.
-    :param q12: entry (1, 2) of ``Q``.
-    :param q22: entry (2, 2) of ``Q``.
     :returns: ``(p1, p2, p3)``: floats for scalar input, else arrays of the broadcast shape.
     :raises RiccatiError: naming the first entry with no stabilising solution (or one whose
         solution overflows).
     """
-    return _closed_form(_companion_loop, ("a", "c", "s", "q11", "q12", "q22"), (a, c, s, q11, q12, q22),
-                        "the pair (A, B) is not stabilisable")
+    return _closed_form(False, "a c s q11 q12 q22", (a, c, s, q11, q12, q22), "the pair (A, B) is not stabilisable")
 
 
 def observer_companion_care(
@@ -225,45 +157,38 @@ def observer_companion_care(
     """Closed-form stabilising ``S`` of ``A S + S A' - S C' r^{-1} C S + W = 0`` (the filter ARE,
     paper eq. 15) for ``A = [[0, 1], [a, c]]`` and ``C = [g, 0]``.
 
-    The observer dual of :func:`companion_care`: the constant similarity
-    ``T = [[0, 1], [1, c]]`` maps it onto the companion control equation (see
-    :func:`observer_companion_care_row`). ``(A, C)`` is observable for every ``g != 0``.
+    The observer dual of :func:`companion_care` (see :func:`observer_companion_care_row`); ``(A, C)``
+    is observable for every ``g != 0``. Arguments broadcast as there; ``w11``, ``w12``, ``w22`` are
+    the entries of the symmetric ``W``.
 
-    :param a: entries of the companion matrix; scalars or arrays that broadcast together.
-    :param c: entries of the companion matrix; scalars or arrays that broadcast together.
     :param g: the measurement coefficient.
-    :param w11: entries of the symmetric ``W``.
-    :param w12: entries of the symmetric ``W``.
-    :param w22: entries of the symmetric ``W``.
     :param r: the measurement-noise intensity, ``> 0``.
     :returns: ``(s11, s12, s22)``: floats for scalar input, else arrays of the broadcast shape.
     :raises RiccatiError: naming the first entry where ``(A, C)`` is not detectable.
     """
-    return _closed_form(_observer_loop, ("a", "c", "g", "w11", "w12", "w22", "r"), (a, c, g, w11, w12, w22, r),
-                        "the pair (A, C) is not detectable")
+    return _closed_form(True, "a c g w11 w12 w22 r", (a, c, g, w11, w12, w22, r), "the pair (A, C) is not detectable")
 
 
-def _is_companion(A: np.ndarray, B: np.ndarray) -> bool:
+def _is_companion(A: np.ndarray, B: np.ndarray, observer: bool = False) -> bool:
+    """``A = [[0, 1], [a, c]]`` and ``B = [0, b]'`` (``observer``: ``B`` is ``C = [g, 0]``), to rounding."""
     tol = _COMPANION_TOL
-    return (A.shape == (2, 2) and B.shape == (2, 1) and abs(A[0, 0]) <= tol and abs(A[0, 1] - 1.0) <= tol
-            and abs(B[0, 0]) <= tol * max(1.0, abs(B[1, 0])))
+    shape, zero, other = ((1, 2), (0, 1), (0, 0)) if observer else ((2, 1), (0, 0), (1, 0))
+    return (A.shape == (2, 2) and B.shape == shape and abs(A[0, 0]) <= tol and abs(A[0, 1] - 1.0) <= tol
+            and abs(B[zero]) <= tol * max(1.0, abs(B[other])))
 
 
-def _is_observer_companion(A: np.ndarray, C: np.ndarray) -> bool:
-    # the filter equation A S + S A' - S C' R^-1 C S + Q = 0 is the CARE of (A', C')
-    tol = _COMPANION_TOL
-    return (A.shape == (2, 2) and C.shape == (1, 2) and abs(A[0, 0]) <= tol and abs(A[0, 1] - 1.0) <= tol
-            and abs(C[0, 1]) <= tol * max(1.0, abs(C[0, 0])))
-
-
-def _companion_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
-    a, c, b, r = float(A[1, 0]), float(A[1, 1]), float(B[1, 0]), float(R[0, 0])
-    ok, _, p1, p2, p3 = companion_care_row(a, c, b * b / r, float(Q[0, 0]), float(Q[0, 1]), float(Q[1, 1]))
+def _companion_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, observer: bool = False) -> np.ndarray:
+    """The row closed form for one companion ``(A, B, Q, R)`` (``observer``: the filter's ``(A, C, W, V)``)."""
+    a, c, b, r = float(A[1, 0]), float(A[1, 1]), float(B[0, 0] if observer else B[1, 0]), float(R[0, 0])
+    q11, q12, q22 = float(Q[0, 0]), float(Q[0, 1]), float(Q[1, 1])
+    if observer:
+        ok, p1, p2, p3 = observer_companion_care_row(a, c, b, q11, q12, q22, r)
+        what = f"the pair (A, C) is not detectable (companion a={a:.6g}, c={c:.6g}, g={b:.6g})"
+    else:
+        ok, _, p1, p2, p3 = companion_care_row(a, c, b * b / r, q11, q12, q22)
+        what = f"the pair (A, B) is not stabilisable (companion a={a:.6g}, c={c:.6g}, b^2/r={b * b / r:.6g})"
     if not ok:
-        raise RiccatiError(
-            f"no stabilising solution: the pair (A, B) is not stabilisable (companion a={a:.6g}, c={c:.6g}, "
-            f"b^2/r={b * b / r:.6g})"
-        )
+        raise RiccatiError(f"no stabilising solution: {what}")
     return np.array([[p1, p2], [p2, p3]])
 
 
@@ -277,17 +202,13 @@ def care_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P:
 
 
 def scaled_care_residual(A: Any, B: Any, Q: Any, R: Any, P: Any) -> float:
-    """Normwise backward error of a CARE solution, independent of the problem's scaling.
+    """Normwise backward error of a CARE solution ``P`` (shapes as :func:`solve_care`), independent of
+    the problem's scaling.
 
     ``||A'P + PA - P S P + Q||_F / (2 ||A||_F ||P||_F + ||S||_F ||P||_F^2 + ||Q||_F)`` with
     ``S = B R^{-1} B'``: of the order of the unit roundoff for a solution that is exact to
     rounding. (A small residual does not imply a small error on an ill-conditioned problem.)
 
-    :param A: ``(n, n)``.
-    :param B: ``(n, m)``.
-    :param Q: ``(n, n)``.
-    :param R: ``(m, m)``.
-    :param P: ``(n, n)`` candidate solution.
     :returns: the scaled residual (``inf`` when it is not finite).
     """
     A, B, Q, R, P = (np.asarray(v, dtype=np.float64) for v in (A, B, Q, R, P))
@@ -318,26 +239,16 @@ def _lyapunov(Acl: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     return 0.5 * (X + X.T)
 
 
-def _hamiltonian_solve(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray
-) -> tuple[np.ndarray, float] | None:
-    """The stable invariant subspace of the Hamiltonian, refined by Newton-Kleinman steps.
-
-    The eigenvectors of ``H = [[A, -S], [-Q, -A']]`` (``S = B R^{-1} B'``; LAPACK balances
-    ``H`` before the eigen-decomposition and returns ``H``'s own eigenvectors) give a first
-    ``P = V2 V1^{-1}``. Each Newton-Kleinman step solves the Lyapunov equation of the
-    closed loop ``A - B K``, ``K = R^{-1} B' P``, with the gain formed from ``B`` and ``R``
-    (not from ``S``, which loses accuracy when ``R`` is small); Newton converges
-    quadratically, so the relative size of the last step bounds the error of the
-    iterate before it.
+def _hamiltonian_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """``P = V2 V1^{-1}`` from the stable eigenvectors of ``H = [[A, -S], [-Q, -A']]`` (LAPACK balances
+    ``H`` first), refined by Newton-Kleinman steps (docs/design.md, "One Riccati solver, two uses").
 
     :returns: ``(P, last relative step)``, or ``None`` where the subspace is not
         ``n``-dimensional or a step fails (the caller asks scipy).
     """
     n = A.shape[0]
     S = B @ np.linalg.solve(R, B.T)
-    H = np.block([[A, -S], [-Q, -A.T]])
-    w, V = np.linalg.eig(H)
+    w, V = np.linalg.eig(np.block([[A, -S], [-Q, -A.T]]))
     scale = max(float(np.abs(w).max()), np.finfo(float).tiny)
     stable = w.real < 0.0
     if int(stable.sum()) != n or float(np.abs(w.real).min()) <= 1e-13 * scale:
@@ -346,7 +257,7 @@ def _hamiltonian_solve(
     P = 0.5 * (P + P.T)
     step = math.inf
     for _ in range(_NEWTON_STEPS):
-        K = np.linalg.solve(R, B.T @ P)
+        K = np.linalg.solve(R, B.T @ P)  # from B and R, not S (which loses accuracy when R is small)
         Pn = _lyapunov(A - B @ K, Q + K.T @ R @ K)
         norm = float(np.linalg.norm(Pn))
         step = float(np.linalg.norm(Pn - P)) / norm if norm > 0.0 else float(np.linalg.norm(Pn - P))
@@ -374,13 +285,9 @@ def _scipy_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> 
 
 
 def _dense_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, method: str) -> np.ndarray:
-    """The general path: the Hamiltonian (verified) for small ``n`` or on request, else scipy.
-
-    The Hamiltonian answer is returned when it is stabilising and its last Newton step is
-    at rounding level (:data:`_CONVERGED`); otherwise scipy's stabilising answer; where
-    scipy has none, the Hamiltonian answer if stabilising with a last step below
-    :data:`_USABLE`. Otherwise :class:`RiccatiError`.
-    """
+    """The Hamiltonian answer when stabilising and its last Newton step is below :data:`_CONVERGED`;
+    else scipy's stabilising answer; else the Hamiltonian answer if stabilising with a last step
+    below :data:`_USABLE`; else :class:`RiccatiError`."""
     P_h, step = None, math.inf
     if method == "hamiltonian" or (method == "auto" and A.shape[0] <= _HAMILTONIAN_MAX_N):
         try:
@@ -406,18 +313,21 @@ def _dense_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, met
 
 # ---------------------------------------------------------------------------------------------
 # public solvers
-def _validate(A: Any, B: Any, Q: Any, R: Any) -> tuple[np.ndarray, ...]:
+def _validate(A: Any, B: Any, Q: Any, R: Any, dual: bool = False) -> tuple[np.ndarray, ...]:
+    """Checked ``A (n, n)``, ``B (n, m)``, ``Q`` PSD, ``R`` PD; ``dual``: the filter's ``A``, ``C (p, n)``,
+    ``W``, ``V`` (a vector ``B``/``C`` of length ``n`` is one column/row)."""
     A = as_finite_array(A, "A")
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"A must be a square (n, n) matrix, got shape {A.shape}")
     n = A.shape[0]
-    B = as_finite_array(B, "B")
-    if B.ndim == 1:
-        B = B.reshape(n, 1) if B.shape[0] == n else B
-    if B.ndim != 2 or B.shape[0] != n:
-        raise ValueError(f"B must have shape ({n}, m), got {B.shape}")
-    Q = check_covariance(Q, "Q", n)
-    R = check_covariance(R, "R", B.shape[1], definite=True)
+    B = as_finite_array(B, "C" if dual else "B")
+    if B.ndim == 1 and B.shape[0] == n:
+        B = B.reshape(1, n) if dual else B.reshape(n, 1)
+    if B.ndim != 2 or B.shape[1 if dual else 0] != n:
+        raise ValueError(f"C must have shape (p, {n}), got {B.shape}" if dual else
+                         f"B must have shape ({n}, m), got {B.shape}")
+    Q = check_covariance(Q, "W" if dual else "Q", n)
+    R = check_covariance(R, "V" if dual else "R", B.shape[0 if dual else 1], definite=True)
     return A, B, Q, R
 
 
@@ -454,12 +364,8 @@ def lqr_gain(
 ) -> tuple[np.ndarray, np.ndarray]:
     """LQR gain ``K = R^{-1} B' P`` and ``P`` (paper eq. 3); the control law is ``u = -K (x - x*)``.
 
-    :param A: as :func:`solve_care`.
-    :param B: as :func:`solve_care`.
-    :param Q: as :func:`solve_care`.
-    :param R: as :func:`solve_care`.
-    :param method: as :func:`solve_care`.
-    :param validate: check the inputs (skip only in hot loops with known-good inputs).
+    ``A``, ``B``, ``Q``, ``R``, ``method``, ``validate``: as :func:`solve_care`.
+
     :returns: ``(K (m, n), P (n, n))``.
     :raises RiccatiError: when ``(A, B)`` is not stabilisable.
     """
@@ -469,21 +375,6 @@ def lqr_gain(
     return np.linalg.solve(R, B.T @ P), P
 
 
-def _validate_filter(A: Any, C: Any, W: Any, V: Any) -> tuple[np.ndarray, ...]:
-    A = as_finite_array(A, "A")
-    if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"A must be a square (n, n) matrix, got shape {A.shape}")
-    n = A.shape[0]
-    C = as_finite_array(C, "C")
-    if C.ndim == 1 and C.shape[0] == n:
-        C = C.reshape(1, n)
-    if C.ndim != 2 or C.shape[1] != n:
-        raise ValueError(f"C must have shape (p, {n}), got {C.shape}")
-    W = check_covariance(W, "W", n)
-    V = check_covariance(V, "V", C.shape[0], definite=True)
-    return A, C, W, V
-
-
 def kalman_gain(
     A: Any, C: Any, W: Any, V: Any, *, method: str = "auto", validate: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -491,7 +382,7 @@ def kalman_gain(
 
     ``S`` solves ``A S + S A' - S C' V^{-1} C S + W = 0`` (paper eq. 15); the filter is
     ``x_hat' = f(x_hat, u) + L (y - h(x_hat))``. ``(A, C)`` need only be detectable
-    (an unobservable mode must be stable), not observable.
+    (an unobservable mode must be stable), not observable. ``validate``: as :func:`solve_care`.
 
     :param A: ``(n, n)``.
     :param C: ``(p, n)``.
@@ -499,19 +390,13 @@ def kalman_gain(
     :param V: ``(p, p)`` measurement-noise intensity (PD).
     :param method: as :func:`solve_care` (``"auto"`` takes the observer closed form for a
         companion ``A`` with ``C = [g, 0]``).
-    :param validate: check the inputs (skip only in hot loops with known-good inputs).
     :returns: ``(L (n, p), S (n, n))``.
     :raises RiccatiError: when ``(A, C)`` is not detectable.
     """
     if validate:
-        A, C, W, V = _validate_filter(A, C, W, V)
-    if method == "auto" and _is_observer_companion(A, C):
-        a, c, g, r = float(A[1, 0]), float(A[1, 1]), float(C[0, 0]), float(V[0, 0])
-        ok, s11, s12, s22 = observer_companion_care_row(a, c, g, float(W[0, 0]), float(W[0, 1]), float(W[1, 1]), r)
-        if not ok:
-            raise RiccatiError(f"no stabilising solution: the pair (A, C) is not detectable "
-                               f"(companion a={a:.6g}, c={c:.6g}, g={g:.6g})")
-        S = np.array([[s11, s12], [s12, s22]])
+        A, C, W, V = _validate(A, C, W, V, dual=True)
+    if method == "auto" and _is_companion(A, C, observer=True):
+        S = _companion_solve(A, C, W, V, observer=True)
     else:
         S = solve_care(A.T, C.T, W, V, method=method, validate=False)
     return np.linalg.solve(V, C @ S).T, S
@@ -528,13 +413,10 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> np.n
     """Stabilising solution ``P`` of ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q`` (discrete time).
 
     Solved by ``scipy.linalg.solve_discrete_are`` and checked: the closed loop ``A - B K``,
-    ``K = (R + B'PB)^{-1} B'PA``, must have spectral radius below 1.
+    ``K = (R + B'PB)^{-1} B'PA``, must have spectral radius below 1. ``B``, ``Q``, ``R``,
+    ``validate``: as :func:`solve_care`.
 
     :param A: ``(n, n)`` state-transition matrix of the map.
-    :param B: ``(n, m)`` input matrix.
-    :param Q: ``(n, n)`` symmetric PSD weight (scalar/vector: diagonal).
-    :param R: ``(m, m)`` symmetric PD weight (scalar/vector: diagonal).
-    :param validate: check shapes, finiteness and definiteness (skip only in hot loops).
     :returns: ``P``, ``(n, n)`` symmetric PSD.
     :raises RiccatiError: when no stabilising solution exists (``(A, B)`` not stabilisable,
         or an eigenvalue of the closed loop would sit on the unit circle).
@@ -569,11 +451,8 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> np.n
 def dlqr_gain(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Discrete LQR gain ``K = (R + B'PB)^{-1} B'PA`` and ``P`` (:func:`solve_dare`); ``u = -K (x - x*)``.
 
-    :param A: as :func:`solve_dare`.
-    :param B: as :func:`solve_dare`.
-    :param Q: as :func:`solve_dare`.
-    :param R: as :func:`solve_dare`.
-    :param validate: as :func:`solve_dare`.
+    ``A``, ``B``, ``Q``, ``R``, ``validate``: as :func:`solve_dare`.
+
     :returns: ``(K (m, n), P (n, n))``.
     :raises RiccatiError: when ``(A, B)`` is not stabilisable.
     """
@@ -589,17 +468,17 @@ def discrete_kalman_gain(A: Any, C: Any, Q: Any, R: Any, *, validate: bool = Tru
     ``P`` solves the filter's discrete Riccati equation, :func:`solve_dare` with ``(A', C')``:
     the steady state of ``P^- = A (P^- - K C P^-) A' + Q``. The correction of a prediction
     ``x^-`` is ``x^+ = x^- + K (y - h(x^-))``. ``(A, C)`` need only be detectable.
+    ``validate``: as :func:`solve_care`.
 
     :param A: ``(n, n)`` state-transition matrix.
     :param C: ``(p, n)``.
     :param Q: ``(n, n)`` per-step process covariance (PSD).
     :param R: ``(p, p)`` measurement covariance (PD).
-    :param validate: check the inputs (skip only in hot loops with known-good inputs).
     :returns: ``(K (n, p), P (n, n))``.
     :raises RiccatiError: when ``(A, C)`` is not detectable.
     """
     if validate:
-        A, C, Q, R = _validate_filter(A, C, Q, R)
+        A, C, Q, R = _validate(A, C, Q, R, dual=True)
     P = solve_dare(A.T, C.T, Q, R, validate=False)
     return np.linalg.solve(C @ P @ C.T + R, C @ P).T, P
 
@@ -609,12 +488,9 @@ def discrete_kalman_gain(A: Any, C: Any, Q: Any, R: Any, *, validate: bool = Tru
 def companion_care_row(  # pragma: no cover - compiled
     a: float, c: float, s: float, q11: float, q12: float, q22: float
 ):
-    """Closed-form stabilising CARE solution for ``A = [[0, 1], [a, c]]``, ``B R^{-1} B' = diag(0, s)``.
-
-    The compiled row form of :func:`companion_care` (same equations, see there), for kernels:
-    returns ``(ok, d, p1, p2, p3)`` with ``ok`` false where no stabilising solution exists
-    (then the values are unspecified) instead of raising. ``d = sqrt(a^2 + s q11)``.
-    """
+    """The compiled row form of :func:`companion_care` (the same equations), for kernels: returns
+    ``(ok, d, p1, p2, p3)``, ``d = sqrt(a^2 + s q11)``, with ``ok`` false where no stabilising
+    solution exists (then the values are unspecified) instead of raising."""
     d = math.sqrt(a * a + s * q11)
     tol = 1e-13 * (1.0 + abs(a) + abs(c))
     if not d > tol:
@@ -638,17 +514,11 @@ def observer_companion_care_row(  # pragma: no cover - compiled
     a: float, c: float, g: float, w11: float, w12: float, w22: float, r: float
 ):
     """Closed-form filter ARE ``A S + S A' - S C' r^{-1} C S + W = 0`` for ``A = [[0, 1], [a, c]]``,
-    ``C = [g, 0]``, scalar ``r > 0``: the observer dual of :func:`companion_care_row`.
-
-    The constant similarity ``T = [[0, 1], [1, c]]`` maps the filter equation onto the
-    companion control ARE with ``s = g^2 / r`` and weights ``h11 = c^2 w11 - 2 c w12 + w22``,
-    ``h12 = w12 - c w11``, ``h22 = w11``; then ``S = T' P T``. Returns
+    ``C = [g, 0]``, scalar ``r > 0``: :func:`companion_care_row` after the similarity
+    ``T = [[0, 1], [1, c]]`` (docs/design.md, "One Riccati solver, two uses"). Returns
     ``(ok, s11, s12, s22)``; ``ok`` is false where ``(A, C)`` is not detectable.
     """
     h11 = c * c * w11 - 2.0 * c * w12 + w22
     h12 = w12 - c * w11
     ok, d, p1, p2, p3 = companion_care_row(a, c, g * g / r, h11, h12, w11)
-    s11 = p3
-    s12 = p2 + c * p3
-    s22 = (d + c * c) * p3 + c * p2 - h12
-    return ok, s11, s12, s22
+    return ok, p3, p2 + c * p3, (d + c * c) * p3 + c * p2 - h12
