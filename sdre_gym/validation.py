@@ -12,23 +12,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "HALF_MAX",
-    "as_finite_array",
-    "check_int",
-    "check_positive",
-    "check_covariance",
-    "check_square",
-]
+__all__ = ["HALF_MAX", "as_finite_array", "check_int", "check_positive", "check_covariance", "check_square"]
 
 
 def as_finite_array(value: Any, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
-    """Return ``value`` as a float64 array, checking finiteness and (optionally) shape.
+    """Return ``value`` (anything ``np.asarray`` accepts) as a float64 array, checking finiteness and shape.
 
-    :param value: anything ``np.asarray`` accepts.
-    :param name: parameter name used in the error message.
+    :param name: the parameter's name, for the error message (here and in every check below).
     :param shape: required shape; ``None`` accepts any shape.
-    :raises ValueError: if the shape differs or an entry is NaN or infinite.
+    :raises ValueError: if it is not numeric, the shape differs or an entry is NaN or infinite.
     """
     try:
         arr = np.asarray(value, dtype=np.float64)
@@ -88,25 +80,15 @@ def check_square(value: Any, name: str, n: int | None = None) -> np.ndarray:
     return arr
 
 
-def check_covariance(
-    value: Any,
-    name: str,
-    n: int | None = None,
-    *,
-    definite: bool = False,
-    rtol: float = 1e-10,
-) -> np.ndarray:
-    """Validate a covariance or weight matrix.
+def check_covariance(value: Any, name: str, n: int | None = None, *, definite: bool = False,
+                     rtol: float = 1e-10) -> np.ndarray:
+    """Validate a covariance or weight matrix ``value`` (a scalar, a vector of variances or a matrix).
 
-    A scalar ``s`` becomes ``s * I`` (``n x n``, or ``1 x 1`` when ``n`` is
-    ``None``), a 1-D array of length ``n`` a diagonal matrix. The matrix must be
-    symmetric (to ``rtol`` relative) and positive semi-definite, or positive
-    definite when ``definite`` is true.
+    A scalar ``s`` becomes ``s * I`` (``n x n``, or ``1 x 1`` when ``n`` is ``None``), a 1-D
+    array of length ``n`` a diagonal matrix. The matrix must be ``(n, n)`` (any square size when
+    ``n`` is ``None``), symmetric (to ``rtol`` relative) and positive semi-definite, or positive
+    definite (strictly positive eigenvalues) when ``definite`` is true; it is returned symmetrised.
 
-    :param value: scalar, vector of variances or ``(n, n)`` matrix.
-    :param name: parameter name used in the error message.
-    :param n: required dimension, or ``None``.
-    :param definite: require strictly positive eigenvalues.
     :raises ValueError: naming ``name`` and the requirement that failed.
     """
     arr = as_finite_array(value, name)

@@ -16,6 +16,7 @@ docstring); actions ``u (..., m)`` broadcast against the state's leading axes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -54,21 +55,8 @@ class SDCModel:
     state_names: tuple[str, ...] = ()
     action_names: tuple[str, ...] = ()
 
-    def __init__(
-        self,
-        *,
-        dt: float,
-        process_cov: Any,
-        meas_cov: Any,
-        Q: Any,
-        R: Any,
-        x_target: Any,
-        state_low: Any,
-        state_high: Any,
-        action_low: Any,
-        action_high: Any,
-        substeps: int = 1,
-    ) -> None:
+    def __init__(self, *, dt: float, process_cov: Any, meas_cov: Any, Q: Any, R: Any, x_target: Any,
+                 state_low: Any, state_high: Any, action_low: Any, action_high: Any, substeps: int = 1) -> None:
         n, m, p = self.n_state, self.n_action, self.n_obs
         self.dt = check_positive(dt, "dt")
         self.substeps = check_int(substeps, "substeps", 1, MAX_SUBSTEPS)
@@ -111,34 +99,25 @@ class SDCModel:
         """The model's row functions (:class:`~sdre_gym.kernels.ModelRows`), built once per model:
         its compiled rows with their parameters, or else plain Python rows that call its numpy
         methods one state at a time."""
-        cached = self.__dict__.get("_rows")
-        if cached is not None:
-            return cached
-        if self._jit_rows is not None and not _overrides_numpy_methods(type(self)):
-            rows = self._compiled_rows()
-        else:
-            rows = _python_rows(self)
-        self.__dict__["_rows"] = rows
-        return rows
+        if self.__dict__.get("_rows") is None:
+            compiled = self._jit_rows is not None and not _overrides_numpy_methods(type(self))
+            self.__dict__["_rows"] = self._compiled_rows() if compiled else _python_rows(self)
+        return self.__dict__["_rows"]
 
     def _compiled_rows(self) -> ModelRows:
         """The compiled rows of :attr:`_jit_rows` with this model's parameters (what the numpy methods run)."""
-        cached = self.__dict__.get("_jit_rows_obj")
-        if cached is None:
-            f, h, sdc, jac = self._jit_rows
-            cached = ModelRows(f, h, sdc, jac, model_params(*self._row_params()), jit=True,
-                               companion=self._companion, key=type(self),
-                               dims=(self.n_state, self.n_action, self.n_obs))
-            self.__dict__["_jit_rows_obj"] = cached
-        return cached
+        if self.__dict__.get("_jit_rows_obj") is None:
+            self.__dict__["_jit_rows_obj"] = ModelRows(
+                *self._jit_rows, model_params(*self._row_params()), jit=True, companion=self._companion,
+                key=type(self), dims=(self.n_state, self.n_action, self.n_obs))
+        return self.__dict__["_jit_rows_obj"]
 
     def _batch(self, x: Any, u: Any | None = None) -> tuple[tuple[int, ...], np.ndarray, np.ndarray | None]:
         x = np.asarray(x, dtype=np.float64)
         if x.shape[-1:] != (self.n_state,):
             raise ValueError(f"x must have shape (..., {self.n_state}), got {x.shape}")
         if u is None:
-            lead = x.shape[:-1]
-            return lead, np.ascontiguousarray(x.reshape(-1, self.n_state)), None
+            return x.shape[:-1], np.ascontiguousarray(x.reshape(-1, self.n_state)), None
         u = np.asarray(u, dtype=np.float64)
         if u.shape[-1:] != (self.n_action,):
             raise ValueError(f"u must have shape (..., {self.n_action}), got {u.shape}")
@@ -283,12 +262,8 @@ class SDCModel:
 
     def params(self) -> dict[str, Any]:
         """The model's parameters as plain Python values (for logs and JSON)."""
-        out: dict[str, Any] = {}
-        for key, val in vars(self).items():
-            if key.startswith("_"):
-                continue
-            out[key] = val.tolist() if isinstance(val, np.ndarray) else val
-        return out
+        return {key: val.tolist() if isinstance(val, np.ndarray) else val
+                for key, val in vars(self).items() if not key.startswith("_")}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dt={self.dt}, n_state={self.n_state})"
@@ -333,43 +308,31 @@ def wrap_angles(r: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
 def _python_rows(model: SDCModel) -> ModelRows:
     """Row functions that call ``model``'s numpy methods one state at a time (no compilation)."""
 
-    def f(x: np.ndarray, u: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-        out[:] = model.f(x, u)
+    def calls(name: str) -> Callable[..., None]:
+        """The row ``(a, b, p, out)`` that writes ``model.<name>(a, b)`` into ``out``."""
+
+        def row(a: np.ndarray, b: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
+            out[:] = getattr(model, name)(a, b)
+
+        return row
 
     def h(x: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
         out[:] = model.h(x)
 
     def sdc(x: np.ndarray, p: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
-        A[:] = model.A(x)
-        B[:] = model.B(x)
-        C[:] = model.C(x)
+        A[:], B[:], C[:] = model.A(x), model.B(x), model.C(x)
 
     def jac(x: np.ndarray, u: np.ndarray, p: np.ndarray, Fx: np.ndarray, Fu: np.ndarray, H: np.ndarray) -> None:
-        Fx[:] = model.jac_x(x, u)
-        Fu[:] = model.jac_u(x, u)
-        H[:] = model.jac_h(x)
+        Fx[:], Fu[:], H[:] = model.jac_x(x, u), model.jac_u(x, u), model.jac_h(x)
 
     extra: dict[str, Any] = {}
-    if model.time_model == "discrete":
-        # jac gives dF/dx and dF/du: a discrete model's f is F - x*, with the same Jacobians
-        def step(x: np.ndarray, u: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-            out[:] = model.flow(x, u)
-
-        extra["step"] = step
+    if model.time_model == "discrete":  # jac gives dF/dx and dF/du: a discrete model's f is F - x*, same Jacobians
+        extra["step"] = calls("flow")
     if model.angle_outputs:
-        def res_y(y: np.ndarray, y_hat: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-            out[:] = model.residual_y(y, y_hat)
-
-        extra["res_y"] = res_y
+        extra["res_y"] = calls("residual_y")
     if model.angle_states:
-        def res_x(x: np.ndarray, x_ref: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-            out[:] = model.residual_x(x, x_ref)
-
-        def mean_x(points: np.ndarray, w: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-            out[:] = model.mean_x(points, w)
-
-        extra.update(res_x=res_x, mean_x=mean_x)
-    return ModelRows(f, h, sdc, jac, np.zeros(0), jit=False, companion=False,
+        extra.update(res_x=calls("residual_x"), mean_x=calls("mean_x"))
+    return ModelRows(calls("f"), h, sdc, jac, np.zeros(0), jit=False, companion=False,
                      dims=(model.n_state, model.n_action, model.n_obs), **extra)
 
 

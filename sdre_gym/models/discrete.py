@@ -1,29 +1,18 @@
 """Discrete-time models: a user's map ``x_{k+1} = F(x_k, u_k) + w_k`` in SDC form.
 
 Many environments are maps, not ODEs (Gymnasium's ``Pendulum-v1`` is a semi-implicit
-Euler step with its speed clipped). :class:`DiscreteModel` describes one:
+Euler step with its speed clipped). :class:`DiscreteModel` describes one::
 
     x_{k+1} = F(x_k, u_k) + w_k,    w_k ~ N(0, step_cov)      (per step)
     y_k     = h(x_k) + v_k,         v_k ~ N(0, meas_cov)
 
-**Relation to the ODE convention.** An ODE model adds ``dt w`` with ``w ~ N(0, Sigma_w)``
-per step (increment covariance ``Sigma_w dt^2``). A discrete model's ``process_cov``
-keyword is the per-step covariance itself; the model stores the equivalent
-``Sigma_w = step_cov / dt^2`` as :attr:`process_cov`, so that every part of the library
-that adds ``dt^2 Sigma_w`` per step (the simulator, the discrete filters) adds exactly
-``step_cov``. :attr:`step_cov` gives it back.
-
-**SDC form of a map.** With ``F(x*, 0) = x*`` (the target is a fixed point),
-``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with ``A(x) = int_0^1 dF/dx(x* + s (x - x*), 0) ds``
-(Gauss-Legendre quadrature, as :class:`~sdre_gym.models.ODEModel` builds it) and
-``B(x) = dF/du(x, 0)`` for a map affine in ``u``. The discrete SDRE-KF and SDRE control
-solve the discrete algebraic Riccati equation with these matrices.
-
-The model's :meth:`flow` is ``F`` itself (one step of ``dt``), as an ODE model's ``flow``
-is its integrated step, so everything that steps a model steps this one the same way.
-Its :meth:`f` is ``F(x, u) - x*``, the map's increment about the target, which the
-factorisation uses; it is not a time derivative, and the continuous-time filters refuse
-discrete models.
+How it fits the library's one convention is in docs/design.md, 'Model convention': the
+``process_cov`` keyword is the per-step covariance, stored as ``Sigma_w = step_cov / dt^2``
+in :attr:`process_cov` (:attr:`step_cov` gives it back); :meth:`flow` is ``F`` itself;
+``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with the integral factorisation of ``dF/dx``
+(as :class:`~sdre_gym.models.ODEModel` builds it) and ``B(x) = dF/du(x, 0)`` for a map
+affine in ``u``. :meth:`f` is that increment ``F(x, u) - x*``, not a time derivative: the
+continuous-time filters refuse discrete models.
 """
 
 from __future__ import annotations
@@ -33,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.models.generic import MAX_DIM, ODEModel
-from sdre_gym.validation import as_finite_array, check_covariance, check_int, check_positive
+from sdre_gym.models.generic import ODEModel, check_dims
+from sdre_gym.validation import as_finite_array, check_covariance, check_positive
 
 __all__ = ["DiscreteModel"]
 
@@ -47,16 +36,12 @@ class DiscreteModel(ODEModel):
     :param F: ``F(x (n,), u (m,)) -> (n,)``, the next state; ``F(x_target, 0)`` must equal
         ``x_target``.
     :param h: ``h(x (n,)) -> (p,)``.
-    :param n_state: state dimension ``n``, an integer in ``[1, MAX_DIM]``.
-    :param n_action: action dimension ``m``, an integer in ``[1, MAX_DIM]``.
-    :param n_obs: measurement dimension ``p``, an integer in ``[1, MAX_DIM]``.
+    :param n_state, n_action, n_obs: the dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
     :param x_target: the fixed point ``x* (n,)`` (default 0).
     :param dt: the step in seconds (default 1: a map without a physical step).
     :param process_cov: per-step covariance of ``w_k``, ``(n, n)`` PSD (default ``1e-4 I``).
     :param meas_cov: ``(p, p)`` PD (default ``1e-2 I``).
-    :param jac_x: optional Jacobian ``dF/dx`` of one state.
-    :param jac_u: optional Jacobian ``dF/du`` of one state.
-    :param jac_h: optional Jacobian ``dh/dx`` of one state.
+    :param jac_x, jac_u, jac_h: optional Jacobians ``dF/dx``, ``dF/du``, ``dh/dx`` of one state.
     :param kwargs: the other :class:`~sdre_gym.models.ODEModel` keywords (``Q``, ``R``,
         ``state_low``/``state_high``, ``action_low``/``action_high``, ``n_quad``, ``diff``,
         ``state_names``, ``angle_states``, ``angle_outputs``).
@@ -67,27 +52,15 @@ class DiscreteModel(ODEModel):
     time_model = "discrete"
 
     def __init__(
-        self,
-        F: Callable[[Array, Array], Array],
-        h: Callable[[Array], Array],
-        *,
-        n_state: int,
-        n_action: int,
-        n_obs: int,
-        x_target: Any = None,
-        dt: float = 1.0,
-        process_cov: Any = None,
-        meas_cov: Any = None,
-        jac_x: Callable[[Array, Array], Array] | None = None,
-        jac_u: Callable[[Array, Array], Array] | None = None,
-        jac_h: Callable[[Array], Array] | None = None,
-        **kwargs: Any,
+        self, F: Callable[[Array, Array], Array], h: Callable[[Array], Array], *, n_state: int, n_action: int,
+        n_obs: int, x_target: Any = None, dt: float = 1.0, process_cov: Any = None, meas_cov: Any = None,
+        jac_x: Callable[[Array, Array], Array] | None = None, jac_u: Callable[[Array, Array], Array] | None = None,
+        jac_h: Callable[[Array], Array] | None = None, **kwargs: Any,
     ) -> None:
         if not callable(F):
             raise ValueError(f"F must be a callable F(x, u) -> (n,), got {F!r}")
         dt = check_positive(dt, "dt")
-        n_state, n_action, n_obs = (check_int(v, k, 1, MAX_DIM) for v, k in
-                                    ((n_state, "n_state"), (n_action, "n_action"), (n_obs, "n_obs")))
+        n_state, n_action, n_obs = check_dims(n_state, n_action, n_obs)
         n = n_state
         target = np.zeros(n) if x_target is None else as_finite_array(x_target, "x_target")
         if target.shape != (n,):
@@ -106,19 +79,9 @@ class DiscreteModel(ODEModel):
         self._F = F
         self._target_copy = target.copy()
         super().__init__(
-            lambda x, u: F(x, u) - self._target_copy,
-            h,
-            n_state=n_state,
-            n_action=n_action,
-            n_obs=n_obs,
-            x_target=target,
-            jac_x=jac_x,
-            jac_u=jac_u,
-            jac_h=jac_h,
-            dt=dt,
-            process_cov=step_cov / dt**2,
-            meas_cov=meas_cov,
-            **kwargs,
+            lambda x, u: F(x, u) - self._target_copy, h, n_state=n_state, n_action=n_action, n_obs=n_obs,
+            x_target=target, jac_x=jac_x, jac_u=jac_u, jac_h=jac_h, dt=dt, process_cov=step_cov / dt**2,
+            meas_cov=meas_cov, **kwargs,
         )
 
     @property

@@ -3,15 +3,13 @@
 :class:`ODEModel` turns any control-affine ``f(x, u)`` and ``h(x)`` into an
 :class:`~sdre_gym.models.base.SDCModel` with nothing else given:
 
-* ``A(x) = int_0^1 df/dx(x* + s (x - x*), 0) ds`` by Gauss-Legendre quadrature
-  over ``s``; since ``f(x*, 0) = 0`` this satisfies ``f(x, 0) = A(x)(x - x*)``
-  exactly up to quadrature error (exact for polynomial ``f`` of degree below
-  ``2 * n_quad``);
-* ``B(x) = df/du(x, 0)``, so ``f(x, u) = A(x)(x - x*) + B(x) u`` for
-  control-affine ``f``;
+* ``A(x) = int_0^1 df/dx(x* + s (x - x*), 0) ds`` by Gauss-Legendre quadrature over ``s``
+  (docs/design.md, 'Model convention'): ``f(x, 0) = A(x)(x - x*)`` up to quadrature error,
+  exactly for polynomial ``f`` of degree below ``2 * n_quad``;
+* ``B(x) = df/du(x, 0)``, so ``f(x, u) = A(x)(x - x*) + B(x) u`` for control-affine ``f``;
 * ``C(x) = int_0^1 dh/dx(x* + s (x - x*)) ds`` likewise;
-* Jacobians by complex-step differentiation (exact to rounding) when ``f``
-  accepts complex input, else by central differences, unless the user gives them.
+* Jacobians by complex-step differentiation (exact to rounding) when ``f`` accepts complex
+  input, else by central differences, unless the user gives them.
 
 :class:`ConvexCombinationModel` is the paper's eq. (6): ``A(x, alpha) =
 alpha A1(x) + (1 - alpha) A2(x)`` of two valid factorisations.
@@ -19,6 +17,7 @@ alpha A1(x) + (1 - alpha) A2(x)`` of two valid factorisations.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -79,8 +78,14 @@ def numerical_jacobian(
     return np.stack(cols, axis=-1)
 
 
-def _batched(single: Callable[..., Array]) -> Callable[..., Array]:
-    """Lift a function of one state ``(n,)`` to any leading axes by looping."""
+def check_dims(n_state: Any, n_action: Any, n_obs: Any) -> tuple[int, int, int]:
+    """The dimensions ``(n, m, p)`` of a user model, each an integer in ``[1, MAX_DIM]``."""
+    return tuple(check_int(v, k, 1, MAX_DIM) for v, k in ((n_state, "n_state"), (n_action, "n_action"),
+                                                          (n_obs, "n_obs")))
+
+
+def _batched(single: Callable[..., Array], name: str | None = None) -> Callable[..., Array]:
+    """Lift a method of one state ``(n,)`` to any leading axes by looping (named ``name``, default its own)."""
 
     def wrapper(self: ODEModel, x: Array, *args: Array) -> Array:
         x = np.asarray(x, dtype=np.float64)
@@ -95,7 +100,7 @@ def _batched(single: Callable[..., Array]) -> Callable[..., Array]:
         return out.reshape(lead + out.shape[1:])
 
     wrapper.__doc__ = single.__doc__
-    wrapper.__name__ = single.__name__
+    wrapper.__name__ = name or single.__name__
     return wrapper
 
 
@@ -106,81 +111,47 @@ class ODEModel(SDCModel):
         and satisfy ``f(x*, 0) = 0``. Vectorised ``f`` (any leading axes) is used
         directly when ``vectorized=True``.
     :param h: ``h(x (n,)) -> (p,)``, the noise-free measurement.
-    :param n_state: state dimension ``n``, an integer in ``[1, MAX_DIM]``.
-    :param n_action: action dimension ``m``, an integer in ``[1, MAX_DIM]``.
-    :param n_obs: measurement dimension ``p``, an integer in ``[1, MAX_DIM]``.
+    :param n_state, n_action, n_obs: the dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
     :param x_target: the equilibrium ``x* (n,)`` (default 0).
-    :param jac_x: optional analytic Jacobian ``df/dx`` of one state.
-    :param jac_u: optional analytic Jacobian ``df/du`` of one state.
-    :param jac_h: optional analytic Jacobian ``dh/dx`` of one state.
+    :param jac_x, jac_u, jac_h: optional analytic Jacobians ``df/dx``, ``df/du``, ``dh/dx`` of one state.
     :param n_quad: Gauss-Legendre nodes for the integral factorisation, in ``[1, MAX_QUAD]``.
-    :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see
-        :func:`numerical_jacobian`).
+    :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see :func:`numerical_jacobian`).
     :param vectorized: ``f`` and ``h`` accept batches ``(..., n)``.
     :param angle_states: indices of state components that are angles: every filter wraps their
         residuals to ``(-pi, pi]`` and averages them on the circle.
     :param angle_outputs: indices of measured components that are angles (innovations wrapped).
-    :param dt: the sample interval in s.
-    :param process_cov: ``Sigma_w`` ``(n, n)``, noise on the derivative (neutral default).
-    :param meas_cov: ``Sigma_v`` ``(p, p)`` (neutral default).
-    :param Q: state weight ``(n, n)`` (neutral default).
-    :param R: action weight ``(m, m)`` (neutral default).
-    :param state_low: lower state bound ``(n,)`` (default ``-inf``).
-    :param state_high: upper state bound ``(n,)`` (default ``inf``).
-    :param action_low: lower action bound ``(m,)`` (default ``-inf``).
-    :param action_high: upper action bound ``(m,)`` (default ``inf``).
-    :param substeps: RK4 sub-steps per interval.
+    :param dt, substeps: the sample interval in s and the RK4 sub-steps per interval.
+    :param process_cov, meas_cov, Q, R: ``Sigma_w (n, n)`` (noise on the derivative), ``Sigma_v (p, p)``
+        and the state and action weights (neutral defaults: ``0.01 I``, ``0.01 I``, ``I``, ``I``).
+    :param state_low, state_high, action_low, action_high: the state bounds ``(n,)`` and action
+        bounds ``(m,)`` (default ``-inf`` and ``inf``; an infinite bound is stored as ``+-1e300``).
     :param state_names: names of the state components (default ``x1, x2, ...``).
     :raises ValueError: when ``f(x*, 0)`` is not zero (no SDC form around x*).
     """
 
     def __init__(
-        self,
-        f: Callable[[Array, Array], Array],
-        h: Callable[[Array], Array],
-        *,
-        n_state: int,
-        n_action: int,
-        n_obs: int,
-        x_target: Any = None,
-        jac_x: Callable[[Array, Array], Array] | None = None,
-        jac_u: Callable[[Array, Array], Array] | None = None,
-        jac_h: Callable[[Array], Array] | None = None,
-        n_quad: int = 12,
-        diff: str = "auto",
-        vectorized: bool = False,
-        dt: float = 0.01,
-        process_cov: Any = None,
-        meas_cov: Any = None,
-        Q: Any = None,
-        R: Any = None,
-        state_low: Any = -np.inf,
-        state_high: Any = np.inf,
-        action_low: Any = -np.inf,
-        action_high: Any = np.inf,
-        substeps: int = 1,
-        state_names: tuple[str, ...] | None = None,
-        angle_states: Any = (),
-        angle_outputs: Any = (),
+        self, f: Callable[[Array, Array], Array], h: Callable[[Array], Array], *, n_state: int, n_action: int,
+        n_obs: int, x_target: Any = None, jac_x: Callable[[Array, Array], Array] | None = None,
+        jac_u: Callable[[Array, Array], Array] | None = None, jac_h: Callable[[Array], Array] | None = None,
+        n_quad: int = 12, diff: str = "auto", vectorized: bool = False, dt: float = 0.01, process_cov: Any = None,
+        meas_cov: Any = None, Q: Any = None, R: Any = None, state_low: Any = -np.inf, state_high: Any = np.inf,
+        action_low: Any = -np.inf, action_high: Any = np.inf, substeps: int = 1,
+        state_names: tuple[str, ...] | None = None, angle_states: Any = (), angle_outputs: Any = (),
     ) -> None:
-        n_state, n_action, n_obs = (check_int(v, k, 1, MAX_DIM) for v, k in
-                                    ((n_state, "n_state"), (n_action, "n_action"), (n_obs, "n_obs")))
+        self.n_state, self.n_action, self.n_obs = n, m, p = check_dims(n_state, n_action, n_obs)
         n_quad = check_int(n_quad, "n_quad", 1, MAX_QUAD)
         if diff not in ("auto", "complex-step", "central"):
             raise ValueError(f"diff must be 'auto', 'complex-step' or 'central', got {diff!r}")
-        self.n_state, self.n_action, self.n_obs = n_state, n_action, n_obs
         self.state_names = state_names or tuple(f"x{i + 1}" for i in range(self.n_state))
         self.action_names = tuple(f"u{i + 1}" for i in range(self.n_action))
         self._f, self._h = f, h
         self._jac_x, self._jac_u, self._jac_h = jac_x, jac_u, jac_h
         self.diff = diff
         self.vectorized = bool(vectorized)
-        self.n_quad = int(n_quad)
+        self.n_quad = n_quad
         nodes, weights = np.polynomial.legendre.leggauss(self.n_quad)
         self._s = 0.5 * (nodes + 1.0)  # nodes on [0, 1]
         self._w = 0.5 * weights
-        n, m, p = self.n_state, self.n_action, self.n_obs
-        x_target = np.zeros(n) if x_target is None else x_target
         bounds = {}
         for name, value, size, fill in (("state_low", state_low, n, -1e300), ("state_high", state_high, n, 1e300),
                                         ("action_low", action_low, m, -1e300), ("action_high", action_high, m, 1e300)):
@@ -189,35 +160,23 @@ class ODEModel(SDCModel):
                 raise ValueError(f"{name} must be a number or have shape ({size},), got shape {arr.shape}")
             arr = np.broadcast_to(arr, (size,))
             bounds[name] = np.where(np.isfinite(arr), arr, fill)
-        state_low, state_high = bounds["state_low"], bounds["state_high"]
-        action_low, action_high = bounds["action_low"], bounds["action_high"]
         super().__init__(
-            dt=dt,
-            process_cov=np.eye(n) * 0.01 if process_cov is None else process_cov,
-            meas_cov=np.eye(p) * 0.01 if meas_cov is None else meas_cov,
-            Q=np.eye(n) if Q is None else Q,
-            R=np.eye(m) if R is None else R,
-            x_target=x_target,
-            state_low=state_low,
-            state_high=state_high,
-            action_low=action_low,
-            action_high=action_high,
-            substeps=substeps,
+            dt=dt, process_cov=np.eye(n) * 0.01 if process_cov is None else process_cov,
+            meas_cov=np.eye(p) * 0.01 if meas_cov is None else meas_cov, Q=np.eye(n) if Q is None else Q,
+            R=np.eye(m) if R is None else R, x_target=np.zeros(n) if x_target is None else x_target,
+            substeps=substeps, **bounds,
         )
         f0 = np.asarray(f(self.x_target.copy(), np.zeros(m)), dtype=np.float64)
         if f0.shape != (n,):
             raise ValueError(f"f(x, u) must return shape ({n},), got {f0.shape}")
         if np.max(np.abs(f0)) > 1e-9 * (1.0 + np.max(np.abs(self.x_target))):
-            raise ValueError(
-                f"f(x_target, 0) must be 0 for an SDC factorisation around x_target, got {f0}"
-            )
+            raise ValueError(f"f(x_target, 0) must be 0 for an SDC factorisation around x_target, got {f0}")
         h0 = np.asarray(h(self.x_target.copy()), dtype=np.float64)
         if h0.shape != (p,):
             raise ValueError(f"h(x) must return shape ({p},), got {h0.shape}")
         if not (np.isfinite(f0).all() and np.isfinite(h0).all()):
             raise ValueError(f"f(x_target, 0) and h(x_target) must be finite, got {f0} and {h0}")
         self._check_control_affine()
-        self._h_target = h0
         self._set_angles(angle_states, angle_outputs)
 
     def _check_control_affine(self) -> None:
@@ -276,27 +235,23 @@ class ODEModel(SDCModel):
             return np.asarray(self._jac_h(x), dtype=np.float64).reshape(self.n_obs, self.n_state)
         return numerical_jacobian(lambda z: np.asarray(self._h(z)), x, self.diff)
 
-    @_batched
-    def jac_x(self, x: Array, u: Array) -> Array:
-        return self._jx1(x, u)
-
-    @_batched
-    def jac_u(self, x: Array, u: Array) -> Array:
-        return self._ju1(x, u)
-
-    @_batched
-    def jac_h(self, x: Array) -> Array:
-        return self._jh1(x)
+    jac_x = _batched(_jx1, "jac_x")
+    jac_u = _batched(_ju1, "jac_u")
+    jac_h = _batched(_jh1, "jac_h")
 
     # -- SDC matrices by the integral factorisation
+    def _integral(self, jac1: Callable[[Array], Array], x: Array, rows: int) -> Array:
+        """``int_0^1 jac1(x* + s (x - x*)) ds`` ``(rows, n)`` by the Gauss-Legendre nodes."""
+        e = self.residual_x(x, self.x_target)  # an angle state's whole turns do not count
+        out = np.zeros((rows, self.n_state))
+        for s, w in zip(self._s, self._w, strict=True):
+            out += w * jac1(self.x_target + s * e)
+        return out
+
     @_batched
     def A(self, x: Array) -> Array:
-        e = self.residual_x(x, self.x_target)  # an angle state's whole turns do not count
         u0 = np.zeros(self.n_action)
-        out = np.zeros((self.n_state, self.n_state))
-        for s, w in zip(self._s, self._w, strict=True):
-            out += w * self._jx1(self.x_target + s * e, u0)
-        return out
+        return self._integral(lambda z: self._jx1(z, u0), x, self.n_state)
 
     @_batched
     def B(self, x: Array) -> Array:
@@ -304,11 +259,17 @@ class ODEModel(SDCModel):
 
     @_batched
     def C(self, x: Array) -> Array:
-        e = self.residual_x(x, self.x_target)
-        out = np.zeros((self.n_obs, self.n_state))
-        for s, w in zip(self._s, self._w, strict=True):
-            out += w * self._jh1(self.x_target + s * e)
-        return out
+        return self._integral(self._jh1, x, self.n_obs)
+
+
+def _of_base(name: str) -> Callable[..., Array]:
+    """The method ``name`` of :class:`SDCModel` (its signature and docstring), run on ``self.base``."""
+
+    @functools.wraps(getattr(SDCModel, name))
+    def method(self: ConvexCombinationModel, *args: Any, **kwargs: Any) -> Array:
+        return getattr(self.base, name)(*args, **kwargs)
+
+    return method
 
 
 class ConvexCombinationModel(SDCModel):
@@ -333,32 +294,18 @@ class ConvexCombinationModel(SDCModel):
         self.n_state, self.n_action, self.n_obs = model.n_state, model.n_action, model.n_obs
         self.state_names, self.action_names = model.state_names, model.action_names
         # share the validated parameters of the base model
-        for key in (
-            "dt", "substeps", "process_cov", "meas_cov", "Q", "R", "x_target", "u_target",
-            "state_low", "state_high", "action_low", "action_high",
-        ):
+        for key in ("dt", "substeps", "process_cov", "meas_cov", "Q", "R", "x_target", "u_target", "state_low",
+                    "state_high", "action_low", "action_high"):
             setattr(self, key, getattr(model, key))
-
-    def f(self, x: Array, u: Array) -> Array:
-        return self.base.f(x, u)
-
-    def h(self, x: Array) -> Array:
-        return self.base.h(x)
 
     def A(self, x: Array) -> Array:
         return self.alpha * self.base.A(x) + (1.0 - self.alpha) * np.asarray(self._A2(x))
 
-    def B(self, x: Array) -> Array:
-        return self.base.B(x)
+    f = _of_base("f")
+    h = _of_base("h")
+    B = _of_base("B")
+    C = _of_base("C")
+    jac_x = _of_base("jac_x")
+    jac_u = _of_base("jac_u")
+    jac_h = _of_base("jac_h")
 
-    def C(self, x: Array) -> Array:
-        return self.base.C(x)
-
-    def jac_x(self, x: Array, u: Array) -> Array:
-        return self.base.jac_x(x, u)
-
-    def jac_u(self, x: Array, u: Array) -> Array:
-        return self.base.jac_u(x, u)
-
-    def jac_h(self, x: Array) -> Array:
-        return self.base.jac_h(x)

@@ -58,12 +58,7 @@ def pendulum_v1(
     The env itself is noise-free; ``process_std`` (per step, both states) and ``meas_std`` are
     what the filters assume (the measurement noise you add with ``NoisyObservation``).
 
-    :param g: the env's constants (its defaults).
-    :param m: the env's constants (its defaults).
-    :param l: the env's constants (its defaults).
-    :param dt: the env's constants (its defaults).
-    :param max_speed: the env's constants (its defaults).
-    :param max_torque: the env's constants (its defaults).
+    :param g, m, l, dt, max_speed, max_torque: the env's constants, each > 0 (its defaults).
     :param process_std: per-step process-noise standard deviation assumed by the filters, > 0.
     :param meas_std: measurement-noise standard deviation of the angle (rad), > 0.
     :param measure: ``"angle"`` or ``"full"``.
@@ -140,15 +135,8 @@ def mountain_car_continuous(*, process_std: float = 1e-4, meas_std: float = 0.01
         position, velocity = (_F32(v) if _F32(v) == v else np.float64(v) for v in (x[0], x[1]))
         force = min(max(_F32(u[0]), -1.0), 1.0)
         velocity += force * power - 0.0025 * math.cos(3 * position)
-        if velocity > max_speed:
-            velocity = max_speed
-        if velocity < -max_speed:
-            velocity = -max_speed
-        position += velocity
-        if position > max_pos:
-            position = max_pos
-        if position < min_pos:
-            position = min_pos
+        velocity = min(max(velocity, -max_speed), max_speed)
+        position = min(max(position + velocity, min_pos), max_pos)
         if position == min_pos and velocity < 0:
             velocity = 0
         return np.array([position, velocity], dtype=np.float32).astype(np.float64)

@@ -1,16 +1,14 @@
 """The paper's simple pendulum, held upright.
 
-``m l theta'' = -m g sin(theta) - k l theta' + T / l``; state ``x = (theta, omega)``
-in rad and rad/s (the *unwrapped* angle, measured from hanging straight down),
-action ``u = (T,)`` in N m. The target is the upright ``x* = (pi, 0)``.
-
-In error coordinates ``e = theta - pi`` (``sin(theta) = -sin(e)``)::
+``m l theta'' = -m g sin(theta) - k l theta' + T / l``; state ``x = (theta, omega)`` in rad and rad/s (the
+*unwrapped* angle, measured from hanging straight down), action ``u = (T,)`` in N m, target the upright
+``x* = (pi, 0)``. In error coordinates ``e = theta - pi`` (``sin(theta) = -sin(e)``)::
 
     A(x) = [[0, 1], [(g/l) sin(e)/e, -k/m]],   B = [0, 1/(m l^2)]',   C = [1, 0]
 
-``sin(e)/e`` is evaluated as written, and as exactly 1 at ``e = 0``; ``(A(x), B)`` is
-controllable everywhere. The paper prints the factorisation around ``theta = 0``
-(``-(g/l) sin(theta)/theta``), which regulates to the hanging position.
+with ``sin(e)/e`` evaluated as written and as exactly 1 at ``e = 0`` (docs/design.md, 'Model convention').
+The paper prints the factorisation around ``theta = 0`` (``-(g/l) sin(theta)/theta``), which regulates to
+the hanging position.
 """
 
 from __future__ import annotations
@@ -53,8 +51,8 @@ class PendulumModel(CompanionModel):
     :param k: friction coefficient in kg/s, in ``[0, inf)`` (paper: 0.5).
     :param g: gravity in m/s^2, in ``[0, inf)`` (9.81).
     :param dt: sample time in s (paper: 0.01).
-    :param process_cov: ``Sigma_w`` (default ``0.01 I``: the paper's "0.1" read
-        as a standard deviation, see docs/design.md).
+    :param process_cov: ``Sigma_w`` (default ``0.01 I``: the paper's "0.1" read as a standard deviation,
+        docs/design.md, 'Reading the paper's numbers').
     :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``).
     :param Q: state weight (paper: ``diag(10, 10)``).
     :param R: action weight (paper: ``0.1``).
@@ -70,20 +68,9 @@ class PendulumModel(CompanionModel):
     action_names = ("torque",)
 
     def __init__(
-        self,
-        *,
-        m: float = 0.5,
-        l: float = 1.5,  # noqa: E741 - the paper's symbol
-        k: float = 0.5,
-        g: float = 9.81,
-        dt: float = 0.01,
-        process_cov: Any = (0.01, 0.01),
-        meas_cov: Any = 0.01,
-        Q: Any = (10.0, 10.0),
-        R: Any = 0.1,
-        max_torque: float = 50.0,
-        max_angle_error: float = 2.0 * np.pi,
-        max_speed: float = 50.0,
+        self, *, m: float = 0.5, l: float = 1.5, k: float = 0.5, g: float = 9.81,  # noqa: E741 - the paper's symbol
+        dt: float = 0.01, process_cov: Any = (0.01, 0.01), meas_cov: Any = 0.01, Q: Any = (10.0, 10.0),
+        R: Any = 0.1, max_torque: float = 50.0, max_angle_error: float = 2.0 * np.pi, max_speed: float = 50.0,
         substeps: int = 1,
     ) -> None:
         self.m = check_positive(m, "m")

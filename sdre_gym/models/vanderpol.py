@@ -1,13 +1,10 @@
 """The paper's Van der Pol oscillator with multiplicative control.
 
-``x1' = x2``, ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``, target ``x* = 0``::
-
-    A(x) = [[0, 1], [-1, -mu (1 - x1^2)]],   B(x) = [0, x1]',   C = [1, 0]
-
-Note the paper's sign: the origin is *stable* without control for ``|x1| < 1``
-(and the trajectory escapes for large ``|x1|``). ``B`` vanishes at ``x1 = 0``,
-where ``(A, B)`` is not controllable but is stabilisable (``A`` is Hurwitz
-there), so the Riccati solution stays finite and the gain goes smoothly to 0.
+``x1' = x2``, ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``, target ``x* = 0``, SDC form
+``A(x) = [[0, 1], [-1, -mu (1 - x1^2)]]``, ``B(x) = [0, x1]'``, ``C = [1, 0]``. Note the paper's sign: the
+origin is *stable* without control for ``|x1| < 1`` (and the trajectory escapes for large ``|x1|``). Where
+``B`` vanishes (``x1 = 0``) the pair is only stabilisable (``A`` is Hurwitz there): the Riccati solution
+stays finite and the gain goes smoothly to 0 (docs/design.md, 'Model convention').
 """
 
 from __future__ import annotations
@@ -43,10 +40,8 @@ class VanDerPolModel(CompanionModel):
 
     :param mu: nonlinearity coefficient, in ``[0, inf)`` (paper: 0.7).
     :param dt: sample time in s (paper: 0.01).
-    :param process_cov: ``Sigma_w`` (default ``0.01 I``, see docs/design.md).
-    :param meas_cov: ``Sigma_v`` (default ``0.01``).
-    :param Q: state weight (paper: ``I``).
-    :param R: action weight (paper: ``0.1``).
+    :param process_cov, meas_cov: ``Sigma_w`` and ``Sigma_v`` (defaults ``0.01 I`` and ``0.01``, as the pendulum's).
+    :param Q, R: state and action weights (paper: ``I`` and ``0.1``).
     :param max_action: symmetric action bound, in ``(0, HALF_MAX]`` (default 20; the full-state SDRE controller
         peaks at 6.1 on the first step in the paper's scenario, about 2.9 on the SDRE-KF estimate).
     :param max_state: safe region ``|x_i| <= max_state``, in ``(0, HALF_MAX]``
@@ -58,17 +53,8 @@ class VanDerPolModel(CompanionModel):
     action_names = ("u",)
 
     def __init__(
-        self,
-        *,
-        mu: float = 0.7,
-        dt: float = 0.01,
-        process_cov: Any = (0.01, 0.01),
-        meas_cov: Any = 0.01,
-        Q: Any = (1.0, 1.0),
-        R: Any = 0.1,
-        max_action: float = 20.0,
-        max_state: float = 10.0,
-        substeps: int = 1,
+        self, *, mu: float = 0.7, dt: float = 0.01, process_cov: Any = (0.01, 0.01), meas_cov: Any = 0.01,
+        Q: Any = (1.0, 1.0), R: Any = 0.1, max_action: float = 20.0, max_state: float = 10.0, substeps: int = 1,
     ) -> None:
         self.mu = check_positive(mu, "mu", allow_zero=True)
         max_action = check_positive(max_action, "max_action", high=HALF_MAX)
