@@ -11,15 +11,5 @@ from sdre_gym.envs.pendulum import SDREPendulumEnv
 from sdre_gym.envs.vanderpol import SDREVanDerPolEnv
 from sdre_gym.envs.vector import SDREPendulumVectorEnv, SDREVanDerPolVectorEnv, SDREVectorEnv
 
-__all__ = [
-    "SDREEnv",
-    "SDREPendulumEnv",
-    "SDREVanDerPolEnv",
-    "SDREVectorEnv",
-    "SDREPendulumVectorEnv",
-    "SDREVanDerPolVectorEnv",
-    "SimConfig",
-    "sim_config",
-    "simulator_kernel",
-    "psd_factor",
-]
+__all__ = ["SDREEnv", "SDREPendulumEnv", "SDREVanDerPolEnv", "SDREVectorEnv", "SDREPendulumVectorEnv",
+           "SDREVanDerPolVectorEnv", "SimConfig", "sim_config", "simulator_kernel", "psd_factor"]

@@ -1,18 +1,8 @@
 """The simulator of every sdre-gym env: one step kernel, one configuration, one generic env.
 
-Simulation (``docs/design.md``, "Model convention"), one sample interval ``dt`` per step::
-
-    "rk4" (default):   x_{k+1} = Phi_dt(x_k, u_k) + dt * Lw z_k,            Lw Lw' = Sigma_w
-    "euler-maruyama":  x_{k+1} = x_k + f(x_k, u_k) dt + sqrt(dt) G z_k,     G G' = intensity
-    measurement:       y_{k+1} = h(x_{k+1}) + Lv z'_k,                       Lv Lv' = Sigma_v
-    reward:            r_k     = -(e_k' Q e_k + u_k' R u_k) dt,              e_k = x_k - x*
-
-``Phi_dt`` is the model's RK4 flow under zero-order hold (:func:`sdre_gym.kernels.flow_kernel`),
-``Sigma_w = model.process_cov`` the covariance of the noise on the derivative (white noise of
-intensity ``Sigma_w dt``), ``Sigma_v = model.meas_cov``, ``z, z'`` standard normals. The reward
-is the integrand of the paper's cost (eq. 2, without its factor 1/2) over one interval, the cost
-the SDRE controller (eqs. 3-4) minimises. A non-finite state ends the episode, never raises
-(docs/envs.md, "How an episode ends").
+One sample interval ``dt`` per step, by the equations of docs/envs.md, "Simulation" (``Lw``,
+``G``, ``Lv``, ``L0`` below are the :func:`psd_factor` of ``Sigma_w``, the Euler-Maruyama
+intensity, ``Sigma_v`` and ``initial_state_cov``).
 
 :func:`simulator_kernel` steps and resets a batch of copies ``(N, n)``; :class:`SDREEnv` runs it
 on a batch of one, :class:`~sdre_gym.envs.vector.SDREVectorEnv` on ``N`` copies, both from one
@@ -55,8 +45,7 @@ OBS_PAD_SIGMAS = 10.0
 INTEGRATORS = ("rk4", "euler-maruyama")
 _DBL_MAX = float(np.finfo(np.float64).max)
 _F64 = np.dtype(np.float64)
-# the slices of SimConfig.constants: scalars (dt, RK4 step, substeps, Euler-Maruyama flag), action
-# box, x*, Q, R, state-noise factor, Lv, state box, observation box, initial mean, L0
+# the slices of SimConfig.constants (its docstring)
 _SCALARS, _ULO, _UHI, _XT, _Q, _R, _W, _V, _SLO, _SHI, _OLO, _OHI, _X0, _L0 = range(14)
 _RESETTING, _ZERO_STEPS = np.ones(1, dtype=bool), np.zeros(1, dtype=np.int64)
 _RESETTING.flags.writeable = _ZERO_STEPS.flags.writeable = False
@@ -72,12 +61,9 @@ def check_scale(value: Any, name: str) -> float:
 
 
 def psd_factor(cov: np.ndarray) -> np.ndarray:
-    """A square factor ``G (n, n)`` with ``G G' = cov`` for a symmetric PSD ``cov (n, n)``.
-
-    Unlike a Cholesky factor it exists for singular covariances (zero noise on some states):
-    ``G = V diag(sqrt(max(lambda, 0)))`` from ``cov = V diag(lambda) V'``; ``G z`` with
-    ``z ~ N(0, I)`` has covariance ``cov``.
-    """
+    """A square factor ``G (n, n)`` with ``G G' = cov`` for a symmetric PSD ``cov (n, n)``:
+    ``G = V diag(sqrt(max(lambda, 0)))`` from ``cov = V diag(lambda) V'``, which, unlike a Cholesky
+    factor, exists for singular covariances (zero noise on some states)."""
     lam, vec = np.linalg.eigh(np.asarray(cov, dtype=np.float64))
     return vec * np.sqrt(np.clip(lam, 0.0, None))
 
@@ -89,18 +75,14 @@ def check_state(model: SDCModel, value: Any, name: str) -> np.ndarray:
     """
     x = np.array(as_finite_array(value, name, (model.n_state,)))
     if not bool(model.in_safe_region(x)):
-        raise ValueError(
-            f"{name} must lie inside the model's safe region "
-            f"[{model.state_low.tolist()}, {model.state_high.tolist()}], got {x.tolist()}"
-        )
+        raise ValueError(f"{name} must lie inside the model's safe region "
+                         f"[{model.state_low.tolist()}, {model.state_high.tolist()}], got {x.tolist()}")
     return x
 
 
 def check_actions(a: Any, shape: tuple[int, ...], name: str = "action") -> np.ndarray:
-    """``a`` as a C-contiguous float64 array of ``shape`` (``(m,)`` or ``(N, m)``) with finite entries.
-
-    With ``m == 1`` the last axis may be missing (a scalar action, or ``(N,)``). Values are not
-    clipped here (the simulator clips them to the action box).
+    """``a`` as a C-contiguous float64 array of ``shape`` (``(m,)`` or ``(N, m)``) with finite entries,
+    not clipped (the simulator clips). With ``m == 1`` the last axis may be missing (a scalar, or ``(N,)``).
 
     :raises ValueError: naming ``name``, for a complex, non-numeric or non-finite ``a`` or a wrong shape.
     """
@@ -192,8 +174,9 @@ class SimConfig:
         check that too, after the box ``[state_low, state_high]``).
     :param constants: the kernel's constants ``(14, q, q)``, ``q = max(n, m, p, 4)``, one slice
         each (vectors in row 0, matrices top left): ``(dt, RK4 step, substeps, Euler-Maruyama
-        flag)``, action box, ``x*``, ``Q``, ``R``, state-noise factor (``dt Lw`` or ``sqrt(dt) G``),
-        ``Lv``, state box, observation box, initial mean, ``L0`` (``L0 L0' = initial_state_cov``).
+        flag)``, action box low and high, ``x*``, ``Q``, ``R``, state-noise factor (``dt Lw`` or
+        ``sqrt(dt) G``), ``Lv``, state box low and high, observation box low and high, initial
+        mean, ``L0``.
     :param params: the model's parameter rows ``(1, k)``.
     """
 
@@ -470,21 +453,11 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         """The :class:`SimConfig` of this env class from its keywords (the single and the vector env's):
         a ready ``model`` or the model keywords for :attr:`model_cls`, and :func:`sim_config`'s, with
         ``initial_state`` defaulting to :attr:`default_initial_state` and ``prior_mean`` to the
-        target where :attr:`prior_at_target`. The keywords of model mismatch and faults, each off
-        by default, are documented in docs/robustness.md:
+        target where :attr:`prior_at_target`. The keywords of model mismatch and faults (``nominal``,
+        ``param_dist`` over :attr:`parameter_names`, ``input_disturbance``, ``dropout``, ``delay``,
+        ``outliers``, ``missing_fill``, ``process_noise_scale``, ``meas_noise_scale``), each off by
+        default, are documented in docs/robustness.md.
 
-        :param nominal: the model the estimators and controllers use: a dict of model keywords that
-            replace the truth's (``{"m": 0.5}``), or an :class:`SDCModel` (default: the truth).
-        :param param_dist: ``{name: (kind, a, b)}``, the truth's parameters drawn at every reset
-            (:class:`~sdre_gym.envs.faults.ParamSpace`; names from :attr:`parameter_names`).
-        :param input_disturbance: added to the applied action (:class:`~sdre_gym.envs.faults.Disturbance`).
-        :param dropout: probability in ``[0, 1]`` that a measurement is missing.
-        :param delay: steps ``>= 0`` by which every measurement arrives late.
-        :param outliers: ``(rate, scale)``: with probability ``rate`` a measurement's noise standard
-            deviation is ``scale`` (``>= 1``) times larger.
-        :param missing_fill: ``"nan"`` or ``"hold"``: what the observation holds while missing.
-        :param process_noise_scale: as :func:`sim_config`.
-        :param meas_noise_scale: as :func:`sim_config`.
         :raises TypeError: when ``model`` is not an :class:`SDCModel` or is needed and missing.
         :raises ValueError: naming the offending argument."""
         names = ("initial_state_cov", "prior_cov", "integrator", "process_intensity")
@@ -646,11 +619,9 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         """Draw the current state: an ``(H, W, 3)`` uint8 frame in ``"rgb_array"`` mode, a window
         in ``"human"`` mode (``None`` returned)."""
         if self.render_mode is None:
-            gym.logger.warn(
-                "You are calling render method without specifying any render mode. "
-                "You can specify the render_mode at initialization, "
-                f'e.g. gym.make("{self.spec.id if self.spec else "..."}", render_mode="rgb_array")'
-            )
+            gym.logger.warn("You are calling render method without specifying any render mode. You can specify the "
+                            "render_mode at initialization, "
+                            f'e.g. gym.make("{self.spec.id if self.spec else "..."}", render_mode="rgb_array")')
             return None
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
         try:
@@ -725,5 +696,4 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
 
             pygame.display.quit()
             pygame.quit()
-            self._screen = None
-            self._clock = None
+            self._screen = self._clock = None

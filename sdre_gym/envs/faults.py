@@ -2,15 +2,8 @@
 
 The envs simulate a *truth* and hand their estimators and controllers a *nominal* model
 (``nominal=``; the truth itself by default). Everything here works on a batch of ``N`` copies;
-the single env is a batch of one (``docs/design.md``, "Robustness: mismatch, randomised parameters and faults").
-
-**Random draws.** At a reset with ``param_dist``, a copy first draws the episode's parameters from
-its own generator (one draw per parameter, in the order of ``param_dist``), then the ``n + p``
-standard normals of the noise, as every reset and step does. The measurement faults draw one
-uniform per fault switched on (dropout, then outliers) per reset and step from a *separate*
-generator, ``SeedSequence(seed, spawn_key=(FAULT_SPAWN_KEY,))`` of the copy's seed: the noise of
-a seed is the same at every dropout or outlier level, so the levels of a study are compared on
-common random numbers. A vector env with ``rng="per-env"`` equals the single env at seed + i.
+the single env is a batch of one (``docs/design.md``, "Robustness: mismatch, randomised parameters
+and faults"). The order of the random draws is in docs/robustness.md, "Seeding".
 """
 
 from __future__ import annotations
@@ -322,14 +315,10 @@ def _fill(rng: np.random.Generator | list[np.random.Generator], method: Callable
 
 class Perturbations:
     """The per-copy state of the parameter draws and the faults of ``N`` copies: one per env
-    (the single env's batch of one, or the vector env's ``N``), so that each is written once.
-
-    :param space: the truth's :class:`ParamSpace`.
-    :param faults: the env's :class:`Faults`.
-    :param params: the truth's parameter row ``(1, k)`` (the kernel's ``P``).
-    :param N: the number of copies.
-    :param shape: ``(n, m, p)``.
-    :param y_hold: the measurement held before any arrives (``missing_fill="hold"``), ``(p,)``.
+    (the single env's batch of one, or the vector env's ``N``), so that each is written once. Built
+    from the truth's :class:`ParamSpace`, the env's :class:`Faults`, the truth's parameter row
+    ``params (1, k)`` (the kernel's ``P``), ``N``, ``shape = (n, m, p)`` and ``y_hold (p,)``, the
+    measurement held before any arrives (``missing_fill="hold"``).
 
     Attributes: ``P`` (``(N, k)`` parameter rows when the env can change them, else ``(1, k)``),
     ``D`` (``(N, m)`` disturbances, ``(1, m)`` zeros without one), ``values`` (``(N, q)``: each
@@ -351,13 +340,11 @@ class Perturbations:
         self._reports = faults.on  # info carries fault keys
         self.F = np.zeros((N, faults.n_uniforms)) if faults.n_uniforms else None
         self._fault_rng: np.random.Generator | list[np.random.Generator] | None = None
-        k = faults.delay
-        self._line = np.zeros((N, k + 1, p))
-        self._line_missing = np.ones((N, k + 1), dtype=bool)
+        # the delay line: the last delay + 1 measurements of each copy, and whether each is missing
+        self._line, self._line_missing = np.zeros((N, faults.delay + 1, p)), np.ones((N, faults.delay + 1), dtype=bool)
         self._y_hold = np.array(y_hold, dtype=np.float64)
         self._held = np.tile(self._y_hold, (N, 1))
-        self.missing = np.zeros(N, dtype=bool)
-        self.outlier = np.zeros(N, dtype=bool)
+        self.missing, self.outlier = np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
 
     def seed(self, seeds: int | list[int] | None, rng: np.random.Generator) -> None:
         """Seed the faults' generator(s) at a seeded reset: one from ``seeds`` (an int), one per
@@ -368,6 +355,7 @@ class Perturbations:
             if self._fault_rng is None:
                 self._fault_rng = np.random.default_rng(rng.integers(2**63))
             return
+
         def spawn(s: int) -> np.random.Generator:
             return np.random.default_rng(np.random.SeedSequence(int(s), spawn_key=(FAULT_SPAWN_KEY,)))
 
@@ -389,10 +377,9 @@ class Perturbations:
         space, F = self.space, self.F
         idx = np.arange(Z.shape[0]) if active is None else np.flatnonzero(active)
         draw = space.random and resetting is not None
-        draws: dict[int, dict[str, float]] = {}
-        if draw:  # (per-copy generators: each draws its parameters before its noise, as a single env)
-            draws = {int(i): space.draw(rng[i] if isinstance(rng, list) else rng)
-                     for i in idx if resetting[i]}  # type: ignore[index]
+        # each copy's parameters before its noise (with per-copy generators, as in a single env)
+        draws = {int(i): space.draw(rng[i] if isinstance(rng, list) else rng)
+                 for i in idx if resetting[i]} if draw else {}  # type: ignore[index]
         _fill(rng, np.random.Generator.standard_normal, Z, idx, active is None)
         if F is not None:
             if self._fault_rng is None:
@@ -442,8 +429,7 @@ class Perturbations:
         f = self.faults
         if not (f.dropout > 0.0 or f.delay > 0):
             return Y
-        N = Y.shape[0]
-        rows = np.arange(N) if active is None else np.flatnonzero(active)
+        rows = np.arange(Y.shape[0]) if active is None else np.flatnonzero(active)
         dropped = self.F[rows, 0] < f.dropout if f.dropout > 0.0 else np.zeros(rows.size, dtype=bool)  # type: ignore[index]
         if resetting is not None and resetting.any():
             self._line_missing[resetting] = True

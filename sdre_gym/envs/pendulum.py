@@ -35,7 +35,7 @@ class SDREPendulumEnv(SDREEnv):
       non-finite state (`info["termination_reason"]`); truncated at 1000 steps by `gymnasium.make`.
 
     Keywords: `render_mode`, a ready `model` or the `PendulumModel` keywords (`m`, `l`, `k`, `g`,
-    `dt`, ...), and those of :meth:`SDREEnv.build_config`. The full card (arguments, `info`, the
+    `dt`, ...), and those of `SDREEnv.build_config`. The full card (arguments, `info`, the
     bound's margin, faults, version history) is docs/envs.md.
     """
 

@@ -30,7 +30,7 @@ class SDREVanDerPolEnv(SDREEnv):
       (`info["termination_reason"]`); truncated at 1000 steps by `gymnasium.make`.
 
     Keywords: `render_mode` (`"rgb_array"` draws the phase plane), a ready `model` or the
-    `VanDerPolModel` keywords (`mu`, `dt`, ...), and those of :meth:`SDREEnv.build_config`. The full
+    `VanDerPolModel` keywords (`mu`, `dt`, ...), and those of `SDREEnv.build_config`. The full
     card (arguments, `info`, the bound's margin, faults, version history) is docs/envs.md.
     """
 
