@@ -54,31 +54,24 @@ class SDREPendulumEnv(SDREEnv):
         from pygame import gfxdraw
 
         size = surface.get_width()
-        bound = 2.2
-        scale = size / (bound * 2)
-        offset = size // 2
-        rod_length = 1.0 * scale
-        rod_width = 0.2 * scale
-        red = (204, 77, 77)
+        scale = size / (2.2 * 2)  # the picture spans [-2.2, 2.2] rod lengths
+        offset, rod_length, half_width, red = size // 2, scale, 0.2 * scale / 2, (204, 77, 77)
         # Drawn with y up (the surface is flipped at the end); theta = 0 hangs down.
         angle = float(self.state[0]) - np.pi / 2
 
         # the target, upright
         pygame.draw.line(surface, (210, 210, 210), (offset, offset), (offset, int(offset + rod_length)), 1)
 
-        left, right, top, bottom = 0.0, rod_length, rod_width / 2, -rod_width / 2
-        coords = []
-        for c in ((left, bottom), (left, top), (right, top), (right, bottom)):
-            v = pygame.math.Vector2(c).rotate_rad(angle)
-            coords.append((v[0] + offset, v[1] + offset))
+        corners = ((0.0, -half_width), (0.0, half_width), (rod_length, half_width), (rod_length, -half_width))
+        coords = [(v[0] + offset, v[1] + offset) for v in (pygame.math.Vector2(c).rotate_rad(angle) for c in corners)]
         gfxdraw.aapolygon(surface, coords, red)
         gfxdraw.filled_polygon(surface, coords, red)
-        gfxdraw.aacircle(surface, offset, offset, int(rod_width / 2), red)
-        gfxdraw.filled_circle(surface, offset, offset, int(rod_width / 2), red)
+        gfxdraw.aacircle(surface, offset, offset, int(half_width), red)
+        gfxdraw.filled_circle(surface, offset, offset, int(half_width), red)
         end = pygame.math.Vector2((rod_length, 0.0)).rotate_rad(angle)
         ex, ey = int(end[0] + offset), int(end[1] + offset)
-        gfxdraw.aacircle(surface, ex, ey, int(rod_width / 2), red)
-        gfxdraw.filled_circle(surface, ex, ey, int(rod_width / 2), red)
+        gfxdraw.aacircle(surface, ex, ey, int(half_width), red)
+        gfxdraw.filled_circle(surface, ex, ey, int(half_width), red)
 
         # torque arrow: full size at a quarter of the torque bound
         u = float(self._urow[0])
@@ -86,8 +79,7 @@ class SDREPendulumEnv(SDREEnv):
         if img is not None and u != 0.0:
             frac = min(1.0, abs(u) / (0.25 * float(self.model.action_high[0])))
             side = max(1.0, float(scale * frac))
-            arrow = pygame.transform.smoothscale(img, (side, side))
-            arrow = pygame.transform.flip(arrow, u > 0, True)
+            arrow = pygame.transform.flip(pygame.transform.smoothscale(img, (side, side)), u > 0, True)
             surface.blit(arrow, (offset - arrow.get_rect().centerx, offset - arrow.get_rect().centery))
 
         gfxdraw.aacircle(surface, offset, offset, int(0.05 * scale), (0, 0, 0))
