@@ -1,23 +1,15 @@
 """How the one implementation of each algorithm runs: compiled kernels that loop over a batch.
 
-Every algorithm of the library (the simulator's step, each filter's update, the
-SDRE gain) is written once, as a plain Python function over a leading batch axis
-``(N, ...)`` that loops over the copies and, inside the loop, calls a model's
-*row functions* on one state at a time. One env is a batch of one.
+Every algorithm of the library (the simulator's step, each filter's update, the SDRE gain) is written
+once, as a plain Python function over a leading batch axis ``(N, ...)`` that loops over the copies and
+calls a model's *row functions* on one state at a time; one env is a batch of one. Where a model offers
+:class:`ModelRows` with ``jit=True`` (both paper systems) the rows and the algorithm are compiled by
+numba's ``@njit``, once per process and model class (well under a microsecond of overhead per call at
+N = 1); any other model (a user's :class:`~sdre_gym.models.ODEModel`) gets rows that call its numpy
+methods, and the *same* algorithm runs as ordinary Python (docs/design.md, "How the code runs").
 
-How that function runs depends on the model (see ``docs/design.md``, "How the
-code runs"):
-
-* a model that offers :class:`ModelRows` with ``jit=True`` (both paper systems)
-  has row functions compiled by numba's ``@njit``; the algorithm is then
-  compiled too, once per process and model class, and one call costs well
-  under a microsecond of overhead at N = 1;
-* any other model (a user's :class:`~sdre_gym.models.ODEModel` of plain numpy
-  functions) gets row functions that call its numpy methods, and the *same*
-  algorithm runs as ordinary Python, row by row.
-
-The row-function protocol (``x (n,)``, ``u (m,)``, ``p (k,)`` the model's
-parameter vector; results are written into the trailing ``out`` arrays)::
+The row-function protocol (``x (n,)``, ``u (m,)``, ``p (k,)`` the model's parameter vector; results are
+written into the trailing ``out`` arrays)::
 
     f(x, u, p, dx)               drift dx/dt = f(x, u), (n,)
     h(x, p, y)                   measurement y = h(x), (p,)
@@ -31,9 +23,9 @@ and, optional (``None``: the defaults below)::
     res_x(x, x_ref, p, out)      state residual (default x - x_ref)
     mean_x(points, w, p, out)    weighted mean of states points (K, n), weights (K,) (default w @ points)
 
-A kernel factory takes a :class:`ModelRows` and returns the compiled (or plain)
-function; factories are memoised, so each kernel is compiled once per process.
-This module imports nothing from the rest of the project.
+A kernel factory (:func:`kernel_factory`) takes a :class:`ModelRows` and returns the compiled (or
+plain) function, memoised: each kernel is compiled once per process. This module imports nothing from
+the rest of the project.
 """
 
 from __future__ import annotations
@@ -57,9 +49,8 @@ njit = functools.partial(numba.njit, cache=False, fastmath=False, nogil=True)
 def jit_if(fn: Callable[..., Any], jit: bool, *, inline: bool = False) -> Callable[..., Any]:
     """``njit(fn)`` when ``jit`` is true, else ``fn`` itself (the same code, run as Python).
 
-    :param inline: compiled, ``fn`` is inlined into every compiled caller (for the small
-        building blocks of a kernel: no call overhead, and the caller's constant sizes reach
-        its loops).
+    :param inline: compiled, ``fn`` is inlined into every compiled caller (for the small building blocks
+        of a kernel: no call overhead, and the caller's constant sizes reach its loops).
     """
     if not jit:
         return fn
@@ -69,8 +60,8 @@ def jit_if(fn: Callable[..., Any], jit: bool, *, inline: bool = False) -> Callab
 def quiet_if_python(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
     """A kernel as :func:`jit_if` builds it; run as Python, numpy's floating-point warnings are off.
 
-    The kernels detect overflow and NaN themselves and count or report them (as the compiled
-    code does, silently), so the Python run of the same code must not warn either.
+    The kernels detect overflow and NaN themselves and count or report them (as the compiled code does,
+    silently), so the Python run of the same code must not warn either.
     """
     if jit:
         return njit(fn)
@@ -87,27 +78,19 @@ def quiet_if_python(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
 class ModelRows:
     """A model's row functions (the protocol in the module docstring) and how to run them.
 
-    :param f: the drift row function.
-    :param h: the measurement row function.
-    :param sdc: the SDC-matrix row function.
-    :param jac: the Jacobian row function.
+    ``f``, ``h``, ``sdc``, ``jac`` are the four row functions; ``step``, ``res_y``, ``res_x``, ``mean_x`` the
+    optional ones (``None``: the defaults there; read the last three through :func:`residual_rows`). With
+    ``step`` the model is a discrete-time map, which ``flow_kernel`` applies once, whatever the step length.
+
     :param params: the parameter vector ``p`` ``(k,)`` handed to every row function.
     :param jit: the row functions are numba-compiled; kernels built on them are compiled too.
-    :param companion: for every state, ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` and
-        ``C = [g, 0]`` (single input and output, two states): the Riccati equations of SDRE
-        control and of the SDRE-KF then have a closed form
-        (:func:`sdre_gym.riccati.companion_care`).
-    :param key: identifies the row functions for memoising kernels (same key, same
-        functions); ``params`` is not part of it, so models that differ only in their
-        parameters share compiled kernels.
-    :param dims: ``(n, m, p)``, the state, action and measurement sizes (``None``: not
-        declared). Kernels may close over them, so compiled loops have constant bounds.
-    :param step: a discrete-time model's map (then ``flow_kernel`` applies it once, whatever
-        the step length: every part that steps a model steps it the same way).
-    :param res_y: the measurement residual, for models with angles (``None``: the plain difference).
-    :param res_x: the state residual, for models with angles (``None``: the plain difference).
-    :param mean_x: the weighted state mean, for models with angles (``None``: the plain mean).
-        Read the three through :func:`residual_rows`.
+    :param companion: for every state, ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` and ``C = [g, 0]``
+        (single input and output, two states): the Riccati equations of SDRE control and of the SDRE-KF
+        then have a closed form (:func:`sdre_gym.riccati.companion_care`).
+    :param key: identifies the row functions for memoising kernels (same key, same functions);
+        ``params`` is not part of it, so models that differ only in their parameters share kernels.
+    :param dims: ``(n, m, p)``, the state, action and measurement sizes (``None``: not declared).
+        Kernels may close over them, so compiled loops have constant bounds.
     """
 
     f: Callable[..., Any]
@@ -141,8 +124,8 @@ _FACTORY_CACHE: dict[tuple[str, Any, tuple[Any, ...]], Any] = {}
 def kernel_factory(build: Callable[..., Any]) -> Callable[..., Any]:
     """Memoise a kernel factory ``build(rows, *options)`` on the rows' key and the options.
 
-    The factory receives the :class:`ModelRows` of the first model it is built for; its
-    kernel must take the parameter vector as an argument (never close over ``rows.params``).
+    The factory receives the :class:`ModelRows` of the first model it is built for; its kernel must take
+    the parameter vector as an argument (never close over ``rows.params``).
     """
 
     @functools.wraps(build)
@@ -150,11 +133,9 @@ def kernel_factory(build: Callable[..., Any]) -> Callable[..., Any]:
         if not rows.jit:  # Python rows close over one model: nothing to share, nothing to compile
             return build(rows, *options)
         key = (build.__qualname__, rows.kernel_key(), options)
-        kern = _FACTORY_CACHE.get(key)
-        if kern is None:
-            kern = build(rows, *options)
-            _FACTORY_CACHE[key] = kern
-        return kern
+        if key not in _FACTORY_CACHE:
+            _FACTORY_CACHE[key] = build(rows, *options)
+        return _FACTORY_CACHE[key]
 
     return get
 
@@ -174,18 +155,17 @@ def _stage_tangent(J: np.ndarray, Dprev: np.ndarray, c: float, out: np.ndarray) 
 
 @kernel_factory
 def flow_kernel(rows: ModelRows, tangent: bool = False) -> Callable[..., None]:
-    """The RK4 flow of one state under zero-order hold, ``k`` steps of ``h`` seconds, and with
-    ``tangent`` its exact Jacobian: the one RK4 of the library.
+    """The RK4 flow of one state under zero-order hold, ``k`` steps of ``h`` seconds, and with ``tangent``
+    its exact Jacobian: the one RK4 of the library.
 
-    ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` receives ``Phi(x, u)``;
-    ``work`` is scratch space. ``out`` may be ``x`` itself. With ``tangent``,
+    ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` (may be ``x`` itself) receives
+    ``Phi(x, u)``; ``work`` is scratch space. With ``tangent``,
     ``flowjac(x, u, p, h, k, out, F (n, n), work, D (6, n, n), Fu (n, m), H (p, n))`` also writes
     ``F = d Phi / dx``, each RK4 stage differentiated with the model's ``jac`` row:
     ``F = prod_j (I + h/6 (D1 + 2 D2 + 2 D3 + D4))`` with ``D1 = J(x)``, ``D2 = J(x2)(I + h/2 D1)``,
-    ``D3 = J(x3)(I + h/2 D2)``, ``D4 = J(x4)(I + h D3)`` (``D``, ``Fu``, ``H`` scratch); ``out`` is
-    the same operations' value either way. For a discrete-time model (``rows.step``) the flow is
-    its map, applied once (``h`` and ``k`` are ignored: a map has one step), and ``F`` its
-    Jacobian ``dF/dx`` from the ``jac`` row.
+    ``D3 = J(x3)(I + h/2 D2)``, ``D4 = J(x4)(I + h D3)`` (``D``, ``Fu``, ``H`` scratch); ``out`` is the
+    same operations' value either way. For a discrete-time model (``rows.step``) the flow is its map,
+    applied once (``h`` and ``k`` are ignored), and ``F`` its Jacobian ``dF/dx`` from the ``jac`` row.
     """
     f, jac, step = rows.f, rows.jac, rows.step
     n_const = rows.dims[0] if rows.dims is not None else 0
@@ -213,24 +193,14 @@ def flow_kernel(rows: ModelRows, tangent: bool = False) -> Callable[..., None]:
             f(out, u, p, k1)
             if tangent:
                 jac(out, u, p, D1, Fu, H)
-            for j in range(n):
-                z[j] = out[j] + h2 * k1[j]
-            f(z, u, p, k2)
-            if tangent:
-                jac(z, u, p, J, Fu, H)
-                _stage_tangent(J, D1, h2, D2)
-            for j in range(n):
-                z[j] = out[j] + h2 * k2[j]
-            f(z, u, p, k3)
-            if tangent:
-                jac(z, u, p, J, Fu, H)
-                _stage_tangent(J, D2, h2, D3)
-            for j in range(n):
-                z[j] = out[j] + h * k3[j]
-            f(z, u, p, k4)
-            if tangent:
-                jac(z, u, p, J, Fu, H)
-                _stage_tangent(J, D3, h, D4)
+            for s in range(1, 4):  # stage s + 1: k_s = f(x + hs k_{s-1}), D_s = J(x + hs k_{s-1}) (I + hs D_{s-1})
+                hs = h if s == 3 else h2
+                for j in range(n):
+                    z[j] = out[j] + hs * work[s - 1, j]
+                f(z, u, p, work[s])
+                if tangent:
+                    jac(z, u, p, J, Fu, H)
+                    _stage_tangent(J, D[s - 1], hs, D[s])
             for j in range(n):
                 out[j] = out[j] + h6 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
             if tangent:
@@ -257,9 +227,8 @@ def flow_kernel(rows: ModelRows, tangent: bool = False) -> Callable[..., None]:
 def rows_kernels(rows: ModelRows) -> tuple[Callable[..., None], ...]:
     """Batch evaluators of the row functions, for a model's numpy methods.
 
-    Returns ``(f, h, sdc, jac, flow)``, each looping over a leading batch axis of
-    broadcast inputs ``X (N, n)``, ``U (N, m)`` and parameters ``P (Np, k)`` with
-    ``Np`` 1 or ``N``::
+    Returns ``(f, h, sdc, jac, flow)``, each looping over a leading batch axis of broadcast inputs
+    ``X (N, n)``, ``U (N, m)`` and parameters ``P (Np, k)`` with ``Np`` 1 or ``N``::
 
         f(X, U, P, out (N, n))    h(X, P, out (N, p))    sdc(X, P, A, B, C)
         jac(X, U, P, Fx, Fu, H)   flow(X, U, P, h, k, out (N, n))
@@ -288,8 +257,7 @@ def rows_kernels(rows: ModelRows) -> tuple[Callable[..., None], ...]:
         for i in range(X.shape[0]):
             flow1(X[i], U[i], P[min(i, P.shape[0] - 1)], h, k, out[i], work)
 
-    jit = rows.jit
-    return tuple(jit_if(fn, jit) for fn in (f_b, h_b, sdc_b, jac_b, flow_b))
+    return tuple(jit_if(fn, rows.jit) for fn in (f_b, h_b, sdc_b, jac_b, flow_b))
 
 
 # ------------------------------------------------------------------- residuals and means
@@ -311,9 +279,8 @@ _wmean_jit = njit(_wmean, inline="always")
 
 
 def residual_rows(rows: ModelRows) -> tuple[Callable[..., None], Callable[..., None], Callable[..., None]]:
-    """``(res_y, res_x, mean_x)`` of ``rows``: the model's own, or the plain difference and mean
-    (compiled where the rows are). Every filter forms its innovations, state residuals and
-    weighted means through these."""
+    """``(res_y, res_x, mean_x)`` of ``rows``: the model's own, or the plain difference and mean (compiled
+    where the rows are). Every filter forms its innovations, state residuals and weighted means so."""
     sub, wmean = (_sub_jit, _wmean_jit) if rows.jit else (_sub, _wmean)
     return (rows.res_y or sub, rows.res_x or sub, rows.mean_x or wmean)
 
@@ -321,8 +288,8 @@ def residual_rows(rows: ModelRows) -> tuple[Callable[..., None], Callable[..., N
 # ----------------------------------------------------------------- model-independent helpers
 @njit(inline="always")
 def chol_solve_rows(L: np.ndarray, B: np.ndarray, K: np.ndarray) -> None:  # pragma: no cover - compiled
-    """``K = B S^{-1}`` for ``S = L L'`` (``L (p, p)`` lower Cholesky factor, ``B, K (n, p)``): each row
-    ``a`` solves ``S K[a]' = B[a]'`` by forward, then backward substitution (a Kalman gain from a
+    """``K = B S^{-1}`` for ``S = L L'`` (``L (p, p)`` lower Cholesky factor, ``B, K (n, p)``): each row ``a``
+    solves ``S K[a]' = B[a]'`` by forward, then backward substitution (a Kalman gain from a
     cross-covariance and a factored innovation covariance)."""
     n, p = B.shape[0], L.shape[0]
     for a in range(n):
@@ -342,8 +309,8 @@ def chol_solve_rows(L: np.ndarray, B: np.ndarray, K: np.ndarray) -> None:  # pra
 def chol_psd(M: np.ndarray, L: np.ndarray) -> bool:  # pragma: no cover - compiled
     """Lower Cholesky factor of a symmetric PSD ``M (n, n)`` into ``L``; zero pivots allowed.
 
-    A pivot below ``1e-14`` of the diagonal's scale counts as zero (a semi-definite
-    direction); a clearly negative one returns ``False`` (``L`` then unspecified).
+    A pivot below ``1e-14`` of the diagonal's scale counts as zero (a semi-definite direction); a clearly
+    negative one returns ``False`` (``L`` then unspecified).
     """
     n = M.shape[0]
     scale = 0.0
