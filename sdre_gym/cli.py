@@ -1,11 +1,10 @@
 """The ``sdre-gym`` command: the project's scripts as subcommands.
 
-``sdre-gym <command> [options]`` runs ``main(options)`` of the script in ``scripts/`` that the command
-names; the files are the same (the package ships ``scripts/`` as :mod:`sdre_gym.scripts`), so
-``sdre-gym reproduce --runs 5`` and ``python scripts/reproduce_paper.py --runs 5`` run the same code.
-``sdre-gym <command> --help`` shows the script's own options. Each script is imported only when its
-command runs, so a script that is missing, or whose optional dependencies are not installed, makes only
-its own command fail, with a message that says so.
+``sdre-gym <command> [options]`` runs ``main(options)`` of the script in ``scripts/`` that the command names
+(the package ships ``scripts/`` as :mod:`sdre_gym.scripts`), so ``sdre-gym reproduce --runs 5`` and
+``python scripts/reproduce_paper.py --runs 5`` run the same code; ``sdre-gym <command> --help`` shows the
+script's own options. Each script is imported only when its command runs, so a script that is missing, or
+whose optional dependencies are not installed, makes only its own command fail, with a message that says so.
 
 Exit status: the script's (0 on success, 2 for refused options), 2 for an unknown or unavailable command.
 """
@@ -35,13 +34,9 @@ _EXTRAS = {
 }
 
 
-def _version() -> str:
+def _parser() -> argparse.ArgumentParser:
     from sdre_gym import __version__
 
-    return __version__
-
-
-def _parser() -> argparse.ArgumentParser:
     lines = [f"  {name:<11} {desc}" for name, (_, desc) in COMMANDS.items()]
     p = argparse.ArgumentParser(
         prog="sdre-gym",
@@ -49,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
         epilog="commands:\n" + "\n".join(lines) + "\n\n'sdre-gym <command> --help' lists a command's options.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("command", metavar="command", choices=list(COMMANDS), help="one of: " + ", ".join(COMMANDS))
     p.add_argument("args", nargs=argparse.REMAINDER, help="the command's own options")
     return p

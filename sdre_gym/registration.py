@@ -1,16 +1,14 @@
 """The gymnasium ids of sdre-gym and their entry points, with an optional state estimator.
 
-``gym.make("SDREPendulum-v0", estimator="sdre-kf")`` calls :func:`make_pendulum` with
-``estimator="sdre-kf"``: the keywords ``estimator``, ``estimator_kwargs`` and
-``include_covariance`` go to :class:`~sdre_gym.wrappers.EstimatedObservation`, every
-other keyword to the env class. ``gym.make_vec(id, num_envs=N, estimator=...)`` does the
-same with the native vector env and
-:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`. Without ``estimator`` the
-bare env is returned (and ``estimator_kwargs``/``include_covariance`` are refused).
+``gym.make("SDREPendulum-v0", estimator="sdre-kf")`` calls :func:`make_pendulum` with ``estimator="sdre-kf"``:
+the keywords ``estimator``, ``estimator_kwargs`` and ``include_covariance`` go to
+:class:`~sdre_gym.wrappers.EstimatedObservation`, every other keyword to the env class.
+``gym.make_vec(id, num_envs=N, estimator=...)`` does the same with the native vector env and
+:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`. Without ``estimator`` the bare env is
+returned (and ``estimator_kwargs``/``include_covariance`` are refused).
 
-This is the one module that ties the envs and the wrappers together; it imports both
-lazily, inside the entry points, so ``import sdre_gym`` (which calls :func:`register_envs`)
-stays cheap.
+This is the one module that ties the envs and the wrappers together; it imports both lazily, inside
+the entry points, so ``import sdre_gym`` (which calls :func:`register_envs`) stays cheap.
 """
 
 from __future__ import annotations
@@ -20,14 +18,8 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.envs.registration import register, registry
 
-__all__ = [
-    "ENV_IDS",
-    "register_envs",
-    "make_pendulum",
-    "make_vanderpol",
-    "make_pendulum_vector",
-    "make_vanderpol_vector",
-]
+__all__ = ["ENV_IDS", "register_envs", "make_pendulum", "make_vanderpol", "make_pendulum_vector",
+           "make_vanderpol_vector"]
 
 #: the registered ids, with their single and vector entry points
 ENV_IDS: dict[str, tuple[str, str]] = {
@@ -53,8 +45,7 @@ def register_envs() -> None:
 def _wrap(env: Any, estimator: Any, estimator_kwargs: dict[str, Any] | None, include_covariance: Any,
           vector: bool) -> Any:
     """``env`` itself without an estimator (then no estimator option may be given), else wrapped
-    (:func:`sdre_gym.wrappers.with_estimator`, the one place of that rule). A bare env with no
-    estimator option imports no wrapper."""
+    (:func:`sdre_gym.wrappers.with_estimator`, the one place of that rule); a bare env imports no wrapper."""
     if estimator is None and estimator_kwargs is None and include_covariance is False:
         return env
     from sdre_gym.wrappers import with_estimator
@@ -73,8 +64,8 @@ def make_pendulum(
     """Entry point of ``SDREPendulum-v0``: :class:`~sdre_gym.envs.SDREPendulumEnv`, wrapped in
     :class:`~sdre_gym.wrappers.EstimatedObservation` when ``estimator`` is given.
 
-    :param estimator: ``None`` (the bare env), a registry name (``"sdre-kf"``, ``"ekf"``,
-        ``"pf"``, ``"ukf"``, ``"dekf"``) or an Estimator instance.
+    :param estimator: ``None`` (the bare env), a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``, ``"ukf"``,
+        ``"dekf"``) or an Estimator instance.
     :param estimator_kwargs: the estimator's keywords (with a name).
     :param include_covariance: ``True``/``False``: append ``diag(cov)`` to the observation.
     :param kwargs: the env's own keywords (``render_mode``, model keywords, ...).
@@ -99,16 +90,15 @@ def make_pendulum_vector(
     num_envs: int = 1, *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
     include_covariance: bool = False, **kwargs: Any,
 ) -> Any:
-    """Vector entry point of ``SDREPendulum-v0`` (``gym.make_vec``):
-    :class:`~sdre_gym.envs.SDREPendulumVectorEnv`, wrapped in
-    :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` when ``estimator`` is given.
+    """Vector entry point of ``SDREPendulum-v0`` (``gym.make_vec``): :class:`~sdre_gym.envs.SDREPendulumVectorEnv`,
+    wrapped in :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` when ``estimator`` is given.
+
+    ``estimator`` (``None``: the bare vector env), ``estimator_kwargs``, ``include_covariance`` (each copy's
+    ``diag(cov)``): as :func:`make_pendulum`.
 
     :param num_envs: number of copies.
-    :param estimator: ``None`` (the bare vector env), a registry name or a batched estimator.
-    :param estimator_kwargs: the estimator's keywords (with a name).
-    :param include_covariance: ``True``/``False``: append each copy's ``diag(cov)``.
-    :param kwargs: :class:`~sdre_gym.envs.SDREVectorEnv` keywords (``max_episode_steps``,
-        ``rng``, env and model keywords).
+    :param kwargs: :class:`~sdre_gym.envs.SDREVectorEnv` keywords (``max_episode_steps``, ``rng``, env and
+        model keywords).
     """
     from sdre_gym.envs.vector import SDREPendulumVectorEnv
 

@@ -1,9 +1,8 @@
 """Vector wrappers: a vector env whose observation is the state estimate of every copy.
 
-:class:`EstimatedVectorObservation` does for a vector env what
-:class:`~sdre_gym.wrappers.EstimatedObservation` does for one env, with the same
-estimator classes run as one batch over all copies of a vector env whose
-observations are measurements ``(N, p)``::
+:class:`EstimatedVectorObservation` does for a vector env whose observations are measurements ``(N, p)``
+what :class:`~sdre_gym.wrappers.EstimatedObservation` does for one env, with the same estimator classes
+run as one batch over all copies::
 
     venv = gym.make_vec("SDREPendulum-v0", num_envs=1024)          # obs (1024, 1)
     venv = EstimatedVectorObservation(venv, "sdre-kf")              # obs (1024, 2)
@@ -26,7 +25,7 @@ from gymnasium.vector.utils import batch_space
 from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
-from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY, check_flag
+from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY, applied_action, check_flag
 
 __all__ = ["EstimatedVectorObservation"]
 
@@ -34,35 +33,30 @@ __all__ = ["EstimatedVectorObservation"]
 class EstimatedVectorObservation(VectorWrapper):
     """Replace a vector env's measurements ``(N, p)`` by state estimates ``(N, n)`` (or ``(N, 2n)``).
 
-    Per copy, exactly what :class:`~sdre_gym.wrappers.EstimatedObservation` does
-    for a single env: ``step`` updates the copy's estimator with the action the
-    env applied (``info["action"]`` when the env reports it, else the clipped
-    action) and the new measurement; ``reset`` starts every estimator from the
-    prior, and the first observation is the estimator's mean after that reset.
+    Per copy, exactly what :class:`~sdre_gym.wrappers.EstimatedObservation` does for a single env:
+    ``step`` updates the copy's estimator with the action the env applied and the new measurement;
+    ``reset`` starts every estimator from the prior, and the first observation is the estimator's mean
+    after that reset.
 
-    **Autoreset** (Gymnasium's ``NEXT_STEP`` mode, the sdre-gym vector envs'):
-    a copy that ended at step ``t`` is reset by the env at step ``t + 1``; its
-    estimator is then reset to the prior too (without a seed: a particle
-    filter keeps its generator, as the single wrapper's ``reset()`` does) and is
-    not updated with that step's reset measurement.
+    **Autoreset** (Gymnasium's ``NEXT_STEP`` mode, the sdre-gym vector envs'): a copy that ended at
+    step ``t`` is reset by the env at step ``t + 1``; its estimator is then reset to the prior too
+    (without a seed: a particle filter keeps its generator, as the single wrapper's ``reset()`` does)
+    and is not updated with that step's reset measurement.
 
-    **Seeding** as the single wrapper, per copy: with the env's ``rng="per-env"``
-    layout (copy ``i`` seeded ``seed + i``) copy ``i``'s estimator gets
-    ``SeedSequence(seed + i, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, so copy ``i``
-    equals the single wrapper reset with ``seed + i``: bit for bit for the
-    SDRE-KF, EKF, UKF and PF (tests/test_vector_wrappers.py). With
-    ``rng="shared"`` the estimator gets the one seed
+    **Seeding** as the single wrapper, per copy: with the env's ``rng="per-env"`` layout (copy ``i`` seeded
+    ``seed + i``) copy ``i``'s estimator gets ``SeedSequence(seed + i, spawn_key=(ESTIMATOR_SPAWN_KEY,))``,
+    so copy ``i`` equals the single wrapper reset with ``seed + i``, bit for bit for the SDRE-KF, EKF, UKF
+    and PF (tests/test_vector_wrappers.py). With ``rng="shared"`` the estimator gets the one seed
     ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``.
 
-    **info** gains ``"measurement" (N, p)`` (the env's observation, which the
-    estimate replaces), ``"estimate_cov" (N, n, n)`` and, where the env reports
-    ``"state" (N, n)``, ``"estimation_error" (N, n)`` = state - estimate.
+    **info** gains ``"measurement" (N, p)`` (the env's observation, which the estimate replaces),
+    ``"estimate_cov" (N, n, n)`` and, where the env reports ``"state" (N, n)``, ``"estimation_error" (N, n)``
+    = state - estimate.
 
-    :param env: a vector env with Box observations ``(N, p)`` and actions ``(N, m)``,
-        autoreset mode ``NEXT_STEP``.
-    :param estimator: a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``, ``"ukf"``,
-        ``"dekf"``), built with ``env.unwrapped.model`` and ``estimator_kwargs``; or a ready
-        :class:`~sdre_gym.estimators.Estimator` (the same classes as for one env).
+    :param env: a vector env with Box observations ``(N, p)`` and actions ``(N, m)``, autoreset mode
+        ``NEXT_STEP``.
+    :param estimator: a registry name, built with the env's ``nominal_model`` (else ``model``) and
+        ``estimator_kwargs``; or a ready :class:`~sdre_gym.estimators.Estimator`.
     :param include_covariance: append each copy's ``diag(cov)`` to its observation.
     :param prior_mean: prior mean ``(n,)`` (default ``env.unwrapped.prior_mean``).
     :param prior_cov: prior covariance ``(n, n)`` (default ``env.unwrapped.prior_cov``).
@@ -71,14 +65,8 @@ class EstimatedVectorObservation(VectorWrapper):
     """
 
     def __init__(
-        self,
-        env: VectorEnv,
-        estimator: str | Estimator,
-        *,
-        include_covariance: bool = False,
-        prior_mean: Any = None,
-        prior_cov: Any = None,
-        estimator_kwargs: dict[str, Any] | None = None,
+        self, env: VectorEnv, estimator: str | Estimator, *, include_covariance: bool = False,
+        prior_mean: Any = None, prior_cov: Any = None, estimator_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(env)
         N = env.num_envs
@@ -89,10 +77,8 @@ class EstimatedVectorObservation(VectorWrapper):
         if isinstance(estimator, str):
             model = getattr(base, "nominal_model", None) or getattr(base, "model", None)
             if not isinstance(model, SDCModel):
-                raise ValueError(
-                    f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`; "
-                    "pass an Estimator instance instead"
-                )
+                raise ValueError(f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`; "
+                                 "pass an Estimator instance instead")
             estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
         elif isinstance(estimator, Estimator):
             if estimator_kwargs:
@@ -126,15 +112,11 @@ class EstimatedVectorObservation(VectorWrapper):
     def _estimator_seeds(self, seed: int | list[int] | None) -> Any:
         if seed is None:
             return None
-        N = self.num_envs
-        per_env = getattr(self.env.unwrapped, "rng_layout", "per-env") == "per-env"
         if isinstance(seed, int | np.integer):
-            if not per_env:
+            if getattr(self.env.unwrapped, "rng_layout", "per-env") != "per-env":
                 return np.random.SeedSequence(int(seed), spawn_key=(ESTIMATOR_SPAWN_KEY,))
-            seeds = [int(seed) + i for i in range(N)]
-        else:
-            seeds = [int(s) for s in seed]
-        return [np.random.SeedSequence(s, spawn_key=(ESTIMATOR_SPAWN_KEY,)) for s in seeds]
+            seed = [int(seed) + i for i in range(self.num_envs)]
+        return [np.random.SeedSequence(int(s), spawn_key=(ESTIMATOR_SPAWN_KEY,)) for s in seed]
 
     def _observation(self, mean: np.ndarray) -> np.ndarray:
         if self.include_covariance:
@@ -150,22 +132,12 @@ class EstimatedVectorObservation(VectorWrapper):
             info["estimation_error"] = np.asarray(state, dtype=np.float64) - mean
         return info
 
-    def _applied_action(self, actions: Any, info: dict[str, Any]) -> np.ndarray:
-        applied = info.get("action")
-        N, m = self.num_envs, self._act_low.shape[0]
-        if applied is not None:
-            return np.asarray(applied, dtype=np.float64).reshape(N, m)
-        a = np.asarray(actions, dtype=np.float64).reshape(N, m)
-        return np.minimum(np.maximum(a, self._act_low), self._act_high)
-
     # ------------------------------------------------------------------ gym API
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """Reset the env and every copy's estimator (see the class docstring for the seeding).
 
-        :param options: passed to the env; with ``{"reset_mask": (N,) bool}`` (a partial reset)
-            only those copies' estimators restart from the prior, the others keep their estimates.
+        :param options: passed to the env; with ``{"reset_mask": (N,) bool}`` (a partial reset) only those
+            copies' estimators restart from the prior, the others keep their estimates.
         :returns: ``(estimates (N, n) or (N, 2n), info)``.
         """
         y, info = self.env.reset(seed=seed, options=options)
@@ -181,7 +153,7 @@ class EstimatedVectorObservation(VectorWrapper):
     def step(self, actions: Any) -> tuple[np.ndarray, Any, Any, Any, dict[str, Any]]:
         """Step the env, update the estimators of the copies that were not reset, reset the others."""
         y, reward, terminated, truncated, info = self.env.step(actions)
-        u = self._applied_action(actions, info)
+        u = applied_action(actions, info, self._act_low, self._act_high, (self.num_envs, self._act_low.shape[0]))
         missing = info.get("measurement_missing")
         y_est = y  # held measurements (missing_fill="hold") are no measurements
         if missing is not None and missing.any():

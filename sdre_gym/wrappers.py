@@ -1,8 +1,7 @@
 """Wrappers: turn a partially observed env into one whose observation is a state estimate.
 
-:class:`EstimatedObservation` runs an :class:`~sdre_gym.estimators.Estimator`
-beside any Gymnasium env whose observation is a measurement ``y (p,)`` and
-whose action is a Box ``(m,)``::
+:class:`EstimatedObservation` runs an :class:`~sdre_gym.estimators.Estimator` beside any Gymnasium env
+whose observation is a measurement ``y (p,)`` and whose action is a Box ``(m,)``::
 
     env = gym.make("SDREPendulum-v0")                 # obs = noisy angle (1,)
     env = EstimatedObservation(env, "sdre-kf")        # obs = SDRE-KF estimate (2,)
@@ -10,8 +9,8 @@ whose action is a Box ``(m,)``::
     env = MyEnv()                                     # any env, with a model of it
     env = EstimatedObservation(env, ParticleFilter(model, seed=0), prior_mean=m0, prior_cov=P0)
 
-:func:`make_estimated_env` builds and wraps in one call; it is the entry
-point behind ``gym.make("SDREPendulum-v0", estimator="sdre-kf")``.
+:func:`make_estimated_env` builds and wraps in one call; it is the entry point behind
+``gym.make("SDREPendulum-v0", estimator="sdre-kf")``.
 """
 
 from __future__ import annotations
@@ -29,16 +28,8 @@ from sdre_gym.estimators import Estimator, make_estimator
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
 
-__all__ = [
-    "EstimatedObservation",
-    "NoisyObservation",
-    "make_estimated",
-    "make_estimated_env",
-    "with_estimator",
-    "check_flag",
-    "ESTIMATOR_SPAWN_KEY",
-    "NOISE_SPAWN_KEY",
-]
+__all__ = ["EstimatedObservation", "NoisyObservation", "make_estimated", "make_estimated_env", "with_estimator",
+           "check_flag", "applied_action", "ESTIMATOR_SPAWN_KEY", "NOISE_SPAWN_KEY"]
 
 
 def check_flag(value: Any, name: str) -> bool:
@@ -49,6 +40,18 @@ def check_flag(value: Any, name: str) -> bool:
     if isinstance(value, bool | np.bool_):
         return bool(value)
     raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+def applied_action(action: Any, info: dict[str, Any], low: np.ndarray, high: np.ndarray, shape: tuple) -> np.ndarray:
+    """The action the env applied, ``shape`` float64: ``info["action"]`` where the env reports it (the
+    sdre-gym envs do: the clipped action), else ``action`` clipped to ``[low, high]``."""
+    applied = info.get("action")
+    if applied is not None:
+        if type(applied) is np.ndarray and applied.dtype == np.float64 and applied.shape == shape:
+            return applied
+        return np.asarray(applied, dtype=np.float64).reshape(shape)
+    return np.minimum(np.maximum(np.asarray(action, dtype=np.float64).reshape(shape), low), high)
+
 
 #: spawn key that separates the estimator's random stream from the env's: the
 #: estimator is seeded with ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``
@@ -61,73 +64,49 @@ NOISE_SPAWN_KEY = 0x5D7F
 class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Replace an env's measurement observation by a state estimate ``(n,)`` (or ``(2n,)``).
 
-    **Observation.** The estimate's mean ``(n,)``; with ``include_covariance``
-    the mean followed by the variances ``diag(cov)``, ``(2n,)``. The space is a
-    float64 Box with infinite bounds.
+    **Observation**: the estimate's mean ``(n,)``; with ``include_covariance`` the mean followed by the
+    variances ``diag(cov)``, ``(2n,)``. The space is a float64 Box with infinite bounds.
 
-    **Step.** ``env.step(action)``, then ``estimator.update(u, y)`` with ``y``
-    the env's observation and ``u`` the action the env actually applied:
-    ``info["action"]`` when the env reports it (the sdre-gym envs do: the
-    clipped action), else ``action`` clipped to the action space.
+    **Step**: ``env.step(action)``, then ``estimator.update(u, y)`` with ``y`` the env's observation and
+    ``u`` the action the env applied (:func:`applied_action`).
 
-    **Reset.** ``env.reset(seed, options)``, then ``estimator.reset(prior_mean,
-    prior_cov, seed=...)``. The prior is, in order: the ``prior_mean`` /
-    ``prior_cov`` given here; else ``env.unwrapped.prior_mean`` /
-    ``env.unwrapped.prior_cov`` read at every reset (the sdre-gym envs expose
-    the paper's prior there); else a ValueError at construction asks for them.
-    The reset measurement ``y_0`` is *not* used: the first observation is the
-    estimator's mean right after its reset (the prior mean; for the PF the
-    mean of the particles drawn from the prior), and the first ``step``
-    conditions on ``y_1`` (the paper's filters start from ``x_hat(0) = E[x_0]``). A stochastic estimator (the
-    PF) is seeded from the reset seed through
-    ``np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, a
-    stream independent of the env's and without drawing from
-    ``env.np_random``: for one seed every filter sees the same env noise
-    (common random numbers) and the whole episode is reproducible. With
-    ``seed=None`` the estimator keeps its own generator.
+    **Reset**: ``env.reset(seed, options)``, then ``estimator.reset(prior_mean, prior_cov, seed=...)``. The
+    prior is the one given here, else ``env.unwrapped.prior_mean``/``prior_cov`` read at every reset (the
+    sdre-gym envs expose the paper's prior there), else a ValueError at construction asks for it. The
+    reset measurement ``y_0`` is *not* used: the first observation is the estimator's mean right after
+    its reset (the prior mean; for the PF the mean of the particles drawn from the prior), and the first
+    ``step`` conditions on ``y_1`` (the paper's filters start from ``x_hat(0) = E[x_0]``). A stochastic
+    estimator (the PF) is seeded with ``np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``,
+    without drawing from ``env.np_random``: for one seed every filter sees the same env noise and the
+    whole episode is reproducible. With ``seed=None`` the estimator keeps its own generator.
 
-    **info** gains ``"estimate_cov"`` (``(n, n)``) and, where the env reports
-    the true ``"state"``, ``"estimation_error"`` = state - estimate (``(n,)``).
+    **info** gains ``"estimate_cov"`` ``(n, n)`` and, where the env reports the true ``"state"``,
+    ``"estimation_error"`` = state - estimate ``(n,)``.
 
-    :param env: the env to wrap; its observation space must be a Box ``(p,)``
-        and its action space a Box ``(m,)`` matching the estimator's model.
-    :param estimator: a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``,
-        ``"ukf"``, ``"dekf"``), built with ``env.unwrapped.model`` and
-        ``estimator_kwargs``; or a ready :class:`Estimator` with any model
-        (how to wrap an env that has no ``.model``).
+    :param env: the env to wrap; its observation space must be a Box ``(p,)`` and its action space a Box
+        ``(m,)`` matching the estimator's model.
+    :param estimator: a registry name (``"sdre-kf"``, ``"ekf"``, ``"pf"``, ``"ukf"``, ``"dekf"``), built
+        with ``model`` and ``estimator_kwargs``; or a ready :class:`Estimator` with any model.
     :param include_covariance: append ``diag(cov)`` to the observation.
     :param prior_mean: prior mean ``(n,)`` (overrides the env's).
     :param prior_cov: prior covariance ``(n, n)`` (overrides the env's).
     :param estimator_kwargs: constructor keywords when ``estimator`` is a name.
-    :param model: the :class:`~sdre_gym.models.base.SDCModel` to build a named
-        estimator with (default ``env.unwrapped.model``): how a filter given by name
-        goes on an env that carries no model, e.g. ``EstimatedObservation(env, "ukf",
-        model=m, prior_mean=..., prior_cov=...)``.
-    :raises ValueError: for an unknown name, an env without a model when a name
-        is given, mismatched spaces, or no prior available.
+    :param model: the :class:`~sdre_gym.models.base.SDCModel` to build a named estimator with (default
+        ``env.unwrapped.nominal_model``, else ``.model``): how a named filter goes on an env without one.
+    :raises ValueError: for an unknown name, an env without a model when a name is given, mismatched
+        spaces, or no prior available.
     """
 
     def __init__(
-        self,
-        env: gym.Env,
-        estimator: str | Estimator,
-        *,
-        include_covariance: bool = False,
-        prior_mean: Any = None,
-        prior_cov: Any = None,
-        estimator_kwargs: dict[str, Any] | None = None,
+        self, env: gym.Env, estimator: str | Estimator, *, include_covariance: bool = False,
+        prior_mean: Any = None, prior_cov: Any = None, estimator_kwargs: dict[str, Any] | None = None,
         model: SDCModel | None = None,
     ) -> None:
         # recorded so that env.spec can rebuild the wrapper; an instance is copied, never shared
         gym.utils.RecordConstructorArgs.__init__(
-            self,
-            estimator=estimator if isinstance(estimator, str) else copy.deepcopy(estimator),
-            include_covariance=include_covariance,
-            prior_mean=prior_mean,
-            prior_cov=prior_cov,
-            estimator_kwargs=estimator_kwargs,
-            model=model,
-        )
+            self, estimator=estimator if isinstance(estimator, str) else copy.deepcopy(estimator),
+            include_covariance=include_covariance, prior_mean=prior_mean, prior_cov=prior_cov,
+            estimator_kwargs=estimator_kwargs, model=model)
         gym.Wrapper.__init__(self, env)
         if model is not None and not isinstance(model, SDCModel):
             raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
@@ -135,12 +114,10 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if model is None:  # the nominal model where the env has one (the truth unless nominal= was given)
                 model = getattr(env.unwrapped, "nominal_model", None) or getattr(env.unwrapped, "model", None)
             if not isinstance(model, SDCModel):
-                raise ValueError(
-                    f"estimator={estimator!r} is a name, but {type(env.unwrapped).__name__} has no "
-                    "`.model` (an sdre_gym SDCModel) to build it with; pass an Estimator instance instead, "
-                    "or model=..., e.g. EstimatedObservation(env, 'ukf', model=m, prior_mean=..., prior_cov=...) "
-                    "with m = sdre_gym.models.ODEModel(f, h, ...)"
-                )
+                raise ValueError(f"estimator={estimator!r} is a name, but {type(env.unwrapped).__name__} has no "
+                                 "`.model` (an sdre_gym SDCModel) to build it with; pass an Estimator instance "
+                                 "instead, or model=..., e.g. EstimatedObservation(env, 'ukf', model=m, "
+                                 "prior_mean=..., prior_cov=...) with m = sdre_gym.models.ODEModel(f, h, ...)")
             estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
         elif isinstance(estimator, Estimator):
             if estimator_kwargs or model is not None:
@@ -151,29 +128,21 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.estimator = estimator
         self.include_covariance = check_flag(include_covariance, "include_covariance")
         n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
-
         obs_space, act_space = env.observation_space, env.action_space
         if not isinstance(obs_space, spaces.Box) or obs_space.shape != (p,):
-            raise ValueError(
-                f"the env's observation space must be a Box of shape ({p},) (the estimator's measurement), "
-                f"got {obs_space}"
-            )
+            raise ValueError(f"the env's observation space must be a Box of shape ({p},) (the estimator's "
+                             f"measurement), got {obs_space}")
         if not isinstance(act_space, spaces.Box) or act_space.shape != (m,):
-            raise ValueError(
-                f"the env's action space must be a Box of shape ({m},) (the estimator's action), got {act_space}"
-            )
+            raise ValueError(f"the env's action space must be a Box of shape ({m},) (the estimator's action), "
+                             f"got {act_space}")
         self._act_low = np.asarray(act_space.low, dtype=np.float64)
         self._act_high = np.asarray(act_space.high, dtype=np.float64)
-        self._act_shape = self._act_low.shape
-
         self._prior_mean = None if prior_mean is None else as_finite_array(prior_mean, "prior_mean", (n,))
         self._prior_cov = None if prior_cov is None else check_covariance(prior_cov, "prior_cov", n)
         for name, given in (("prior_mean", self._prior_mean), ("prior_cov", self._prior_cov)):
             if given is None and getattr(env.unwrapped, name, None) is None:
-                raise ValueError(
-                    f"no {name}: {type(env.unwrapped).__name__} does not define `{name}`; "
-                    f"pass {name}=... to EstimatedObservation"
-                )
+                raise ValueError(f"no {name}: {type(env.unwrapped).__name__} does not define `{name}`; "
+                                 f"pass {name}=... to EstimatedObservation")
 
         dim = 2 * n if self.include_covariance else n
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float64)
@@ -185,10 +154,8 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         cov = self._prior_cov if self._prior_cov is not None else base.prior_cov
         n = self.estimator.n_state
         if np.shape(mean) != (n,) or np.shape(cov) != (n, n):
-            raise ValueError(
-                f"the prior must be mean ({n},) and cov ({n}, {n}) for the estimator's model, got "
-                f"{np.shape(mean)} and {np.shape(cov)}; pass prior_mean/prior_cov to EstimatedObservation"
-            )
+            raise ValueError(f"the prior must be mean ({n},) and cov ({n}, {n}) for the estimator's model, got "
+                             f"{np.shape(mean)} and {np.shape(cov)}; pass prior_mean/prior_cov to EstimatedObservation")
         return mean, cov
 
     def _observation(self) -> np.ndarray:
@@ -205,23 +172,12 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info["estimation_error"] = state - mean
         return info
 
-    def _applied_action(self, action: Any, info: dict[str, Any]) -> np.ndarray:
-        applied = info.get("action")
-        if applied is not None:
-            if type(applied) is np.ndarray and applied.dtype == np.float64 and applied.shape == self._act_shape:
-                return applied
-            return np.asarray(applied, dtype=np.float64).reshape(self._act_low.shape)
-        a = np.asarray(action, dtype=np.float64).reshape(self._act_low.shape)
-        return np.minimum(np.maximum(a, self._act_low), self._act_high)
-
     # ------------------------------------------------------------------ gym API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """Reset the env and the estimator (see the class docstring for the prior and the seeding).
 
-        :returns: ``(estimate observation, info)``; the observation is the estimator's mean after
-            its reset (the prior mean, or the PF's particle mean).
+        :returns: ``(estimate observation, info)``; the observation is the estimator's mean after its
+            reset (the prior mean, or the PF's particle mean).
         """
         _, info = self.env.reset(seed=seed, options=options)
         est_seed = None if seed is None else np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))
@@ -234,27 +190,25 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         y, reward, terminated, truncated, info = self.env.step(action)
         if info.get("measurement_missing", False):  # a held measurement (missing_fill="hold") is no measurement
             y = np.full(self.estimator.n_obs, np.nan)
-        mean = self.estimator.update(self._applied_action(action, info), y)  # a fresh copy of the estimate
+        u = applied_action(action, info, self._act_low, self._act_high, self._act_low.shape)
+        mean = self.estimator.update(u, y)  # a fresh copy of the estimate
         obs = self._observation() if self.include_covariance else mean
         return obs, reward, terminated, truncated, self._augment(dict(info), mean)
 
 
 def make_estimated_env(
-    env_cls_or_id: str | Callable[..., gym.Env],
-    estimator: str | Estimator | None = None,
-    include_covariance: bool = False,
-    estimator_kwargs: dict[str, Any] | None = None,
-    **env_kwargs: Any,
+    env_cls_or_id: str | Callable[..., gym.Env], estimator: str | Estimator | None = None,
+    include_covariance: bool = False, estimator_kwargs: dict[str, Any] | None = None, **env_kwargs: Any,
 ) -> gym.Env:
     """Build an env and, when ``estimator`` is given, wrap it in :class:`EstimatedObservation`.
 
-    :param env_cls_or_id: an env class (or any callable returning an env), or
-        a registered id (built with ``gymnasium.make``).
+    :param env_cls_or_id: an env class (or any callable returning an env), or a registered id (built with
+        ``gymnasium.make``).
     :param estimator: ``None`` (the bare env), a registry name or an :class:`Estimator`.
     :param include_covariance: see :class:`EstimatedObservation`.
     :param estimator_kwargs: estimator constructor keywords (with a name).
-    :param env_kwargs: the env's own keywords (``render_mode``, model keywords,
-        ``prior_mean``/``prior_cov`` of the sdre-gym envs, ...).
+    :param env_kwargs: the env's own keywords (``render_mode``, model keywords, ``prior_mean``/``prior_cov``
+        of the sdre-gym envs, ...).
     :raises ValueError: when estimator options are given without an estimator.
     """
     if isinstance(env_cls_or_id, str):
@@ -273,8 +227,8 @@ def with_estimator(
     """``env`` itself when ``estimator`` is ``None`` (then no estimator option may be given), else
     ``wrapper(env, estimator, ...)``: the rule of :func:`make_estimated_env` and the vector entry points.
 
-    :raises ValueError: on ``include_covariance``/``estimator_kwargs`` without an estimator, a
-        non-bool ``include_covariance`` or a non-dict ``estimator_kwargs``.
+    :raises ValueError: on ``include_covariance``/``estimator_kwargs`` without an estimator, a non-bool
+        ``include_covariance`` or a non-dict ``estimator_kwargs``.
     """
     include_covariance = check_flag(include_covariance, "include_covariance")
     if estimator_kwargs is not None and not isinstance(estimator_kwargs, dict):
@@ -289,28 +243,20 @@ def with_estimator(
 class NoisyObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Make any env with a Box observation partially observed and noisy: ``y = g(obs) + v``.
 
-    ``g`` selects what is measured: a list of observation indices, or a callable of the
-    observation returning ``(p,)``. ``v ~ N(0, noise_cov)`` is drawn from the wrapper's own
-    generator, and with probability ``dropout`` a step's whole measurement is missing
-    (all NaN), which every sdre-gym estimator reads as "predict only". The wrapper draws
-    nothing from the env's generator, so the env's own randomness is unchanged.
-
-    **Seeding.** ``reset(seed=s)`` seeds the generator with
-    ``SeedSequence(s, spawn_key=(NOISE_SPAWN_KEY,))``; ``reset()`` without a seed keeps it.
-    Every step draws ``p`` normals and one uniform (whether or not ``dropout`` is 0), so a
-    seed fixes the noise sequence.
-
-    **info** gains ``"clean_observation"`` (the env's observation, copied) and
-    ``"measurement_missing"`` (bool).
-
-    Composes with :class:`EstimatedObservation` given a model of the env::
+    ``g`` selects what is measured (``observe``); ``v ~ N(0, noise_cov)`` is drawn from the wrapper's own
+    generator, and with probability ``dropout`` a step's whole measurement is missing (all NaN), which
+    every sdre-gym estimator reads as "predict only". Nothing is drawn from the env's generator, so the
+    env's own randomness is unchanged. **Seeding**: ``reset(seed=s)`` seeds the wrapper's generator with
+    ``SeedSequence(s, spawn_key=(NOISE_SPAWN_KEY,))``, ``reset()`` keeps it; every step draws ``p``
+    normals and one uniform (whether or not ``dropout`` is 0), so a seed fixes the noise sequence.
+    **info** gains ``"clean_observation"`` (the env's observation, copied) and ``"measurement_missing"``
+    (bool). Composes with :class:`EstimatedObservation` given a model of the env::
 
         env = NoisyObservation(gym.make("Pendulum-v1"), observe=[0, 1], noise_cov=1e-4)
         env = EstimatedObservation(env, "ukf", model=m, prior_mean=m0, prior_cov=P0)
 
     :param env: an env with a ``Box`` observation space.
-    :param observe: indices of the observation to measure (default: all), or a callable
-        ``obs -> (p,)`` array.
+    :param observe: indices of the observation to measure (default: all), or a callable ``obs -> (p,)``.
     :param noise_cov: covariance of ``v``: a scalar, a vector of variances or ``(p, p)``, PSD.
     :param dropout: probability in ``[0, 1]`` that a step's measurement is missing.
     :raises ValueError: naming the parameter (bad indices, shapes, covariance, dropout).
@@ -396,35 +342,28 @@ _RECIPES: dict[str, tuple[str, dict[str, tuple[str, Any]], tuple[float, ...], tu
 
 
 def make_estimated(
-    env_id: str,
-    observe: str = "angle",
-    noise_std: float = 0.05,
-    estimator: str | Estimator = "ukf",
-    *,
-    dropout: float = 0.0,
-    prior_mean: Any = None,
-    prior_cov: Any = None,
-    estimator_kwargs: dict[str, Any] | None = None,
-    include_covariance: bool = False,
-    **make_kwargs: Any,
+    env_id: str, observe: str = "angle", noise_std: float = 0.05, estimator: str | Estimator = "ukf", *,
+    dropout: float = 0.0, prior_mean: Any = None, prior_cov: Any = None,
+    estimator_kwargs: dict[str, Any] | None = None, include_covariance: bool = False, **make_kwargs: Any,
 ) -> EstimatedObservation:
     """A Gymnasium control task, measured noisily and filtered, in one call.
 
     ``make_estimated("Pendulum-v1", observe="angle", noise_std=0.05, estimator="ukf")`` is
-    ``gym.make("Pendulum-v1")`` wrapped in :class:`NoisyObservation` (only the angle,
-    standard deviation 0.05 rad) and then in :class:`EstimatedObservation` with the matching
-    model of :mod:`sdre_gym.models.gymnasium` and a prior that covers the env's own start.
-    ``agents.SDREAgent.for_env`` accepts the result (the model comes from the estimator).
-    Reset options of the inner env (``Pendulum-v1``'s ``x_init``/``y_init``) pass through.
+    ``gym.make("Pendulum-v1")`` wrapped in :class:`NoisyObservation` (only the angle, standard deviation
+    0.05 rad) and then in :class:`EstimatedObservation` with the matching model of
+    :mod:`sdre_gym.models.gymnasium` and a prior that covers the env's own start.
+    ``agents.SDREAgent.for_env`` accepts the result (the model comes from the estimator). Reset options
+    of the inner env (``Pendulum-v1``'s ``x_init``/``y_init``) pass through.
 
-    :param env_id: ``"Pendulum-v1"`` (``observe`` ``"angle"`` or ``"full"``) or
-        ``"MountainCarContinuous-v0"`` (``observe="position"``).
+    :param env_id: ``"Pendulum-v1"`` (``observe`` ``"angle"`` or ``"full"``) or ``"MountainCarContinuous-v0"``
+        (``observe="position"``).
     :param noise_std: measurement-noise standard deviation, > 0 (rad for the angle).
     :param estimator: a registry name or an Estimator.
     :param dropout: probability of a missing measurement, in ``[0, 1]``.
     :param prior_mean: override the prior (default: the env's start distribution).
     :param prior_cov: override the prior (default: the env's start distribution).
     :param estimator_kwargs: the estimator's keywords (with a name).
+    :param include_covariance: as :class:`EstimatedObservation`.
     :param make_kwargs: keywords of ``gymnasium.make``.
     :raises ValueError: for an env id or an ``observe`` without a recipe.
     """
@@ -447,9 +386,7 @@ def make_estimated(
         selector = getattr(gym_models, selector)
     env = NoisyObservation(gym.make(env_id, **make_kwargs), observe=selector, noise_cov=noise_std**2,
                            dropout=dropout)
-    return EstimatedObservation(
-        env, estimator, model=None if isinstance(estimator, Estimator) else model,
-        prior_mean=np.array(mean0) if prior_mean is None else prior_mean,
-        prior_cov=np.diag(var0) if prior_cov is None else prior_cov,
-        estimator_kwargs=estimator_kwargs, include_covariance=include_covariance,
-    )
+    return EstimatedObservation(env, estimator, model=None if isinstance(estimator, Estimator) else model,
+                                prior_mean=np.array(mean0) if prior_mean is None else prior_mean,
+                                prior_cov=np.diag(var0) if prior_cov is None else prior_cov,
+                                estimator_kwargs=estimator_kwargs, include_covariance=include_covariance)
