@@ -3,12 +3,10 @@
 SDRE control (paper eqs. 3-4) solves ``A'P + PA - P B R^{-1} B' P + Q = 0``, ``K = R^{-1} B' P``,
 ``u = -K (x - x*)``, and the SDRE Kalman filter (paper eq. 15) the dual equation with ``(A', C')``,
 ``A S + S A' - S C' R^{-1} C S + Q = 0``, ``L = S C' R^{-1}``. Both go through :func:`solve_care`
-(:func:`lqr_gain`, :func:`kalman_gain`), which picks the fastest exact method: the closed form of the
-companion form ``A = [[0, 1], [a, c]]``, ``B = [0, b]'`` (:func:`companion_care`; its observer dual for
-``C = [g, 0]``, :func:`observer_companion_care`; the compiled row forms :func:`companion_care_row` and
-:func:`observer_companion_care_row` are what the kernels call), else for ``n <= 6`` the Hamiltonian
-eigenvectors refined by Newton-Kleinman steps and verified, else ``scipy.linalg.solve_continuous_are``.
-The methods and the closed forms' derivation: docs/design.md, "One Riccati solver, two uses".
+(:func:`lqr_gain`, :func:`kalman_gain`), which picks the fastest exact method: the closed forms of the
+companion form (:func:`companion_care`, :func:`observer_companion_care`; the kernels call their compiled
+rows :func:`companion_care_row`, :func:`observer_companion_care_row`), else verified Hamiltonian
+eigenvectors for ``n <= 6``, else scipy (docs/design.md, "One Riccati solver, two uses").
 
 Discrete-time maps ``x_{k+1} = A x_k + B u_k`` (discrete SDRE control and the discrete SDRE-KF of a
 :class:`~sdre_gym.models.DiscreteModel`) solve ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q``,
@@ -84,9 +82,9 @@ def _scaled_rank(A: np.ndarray, B: np.ndarray, rtol: float) -> int:
 def is_controllable(A: np.ndarray, B: np.ndarray, rtol: float = 1e-9) -> bool:
     """Rank test of ``[B, AB, ..., A^{n-1}B]`` (paper eq. 5) with a scaled tolerance.
 
-    ``A`` and ``B`` are divided by ``max(||A||, ||B||)`` first; a singular value of
-    the scaled controllability matrix counts when it exceeds ``rtol``. Controllability
-    is sufficient, not necessary, for a stabilising Riccati solution (stabilisability is).
+    ``A`` and ``B`` are divided by ``max(||A||, ||B||)`` first; a singular value of the scaled controllability
+    matrix counts when it exceeds ``rtol``. Controllability is sufficient, not necessary, for a stabilising
+    Riccati solution (stabilisability is).
 
     :param A: ``(n, n)``.
     :param B: ``(n, m)``.
@@ -151,9 +149,7 @@ def companion_care(a: Any, c: Any, s: Any, q11: Any, q12: Any, q22: Any) -> tupl
     return _closed_form(False, "a c s q11 q12 q22", (a, c, s, q11, q12, q22), "the pair (A, B) is not stabilisable")
 
 
-def observer_companion_care(
-    a: Any, c: Any, g: Any, w11: Any, w12: Any, w22: Any, r: Any
-) -> tuple[Any, Any, Any]:
+def observer_companion_care(a: Any, c: Any, g: Any, w11: Any, w12: Any, w22: Any, r: Any) -> tuple[Any, Any, Any]:
     """Closed-form stabilising ``S`` of ``A S + S A' - S C' r^{-1} C S + W = 0`` (the filter ARE,
     paper eq. 15) for ``A = [[0, 1], [a, c]]`` and ``C = [g, 0]``.
 
@@ -285,9 +281,9 @@ def _scipy_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> 
 
 
 def _dense_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, method: str) -> np.ndarray:
-    """The Hamiltonian answer when stabilising and its last Newton step is below :data:`_CONVERGED`;
-    else scipy's stabilising answer; else the Hamiltonian answer if stabilising with a last step
-    below :data:`_USABLE`; else :class:`RiccatiError`."""
+    """The Hamiltonian answer when stabilising and its last Newton step is below :data:`_CONVERGED`; else
+    scipy's stabilising answer; else the Hamiltonian one if its last step is below :data:`_USABLE`; else
+    :class:`RiccatiError`."""
     P_h, step = None, math.inf
     if method == "hamiltonian" or (method == "auto" and A.shape[0] <= _HAMILTONIAN_MAX_N):
         try:
@@ -338,12 +334,11 @@ def solve_care(A: Any, B: Any, Q: Any, R: Any, *, method: str = "auto", validate
     :param B: ``(n, m)`` input matrix.
     :param Q: ``(n, n)`` symmetric PSD weight (scalar/vector: diagonal).
     :param R: ``(m, m)`` symmetric PD weight (scalar/vector: diagonal).
-    :param method: ``"auto"`` (companion closed form, else the Hamiltonian path for
-        ``n <= 6``, else scipy), ``"companion"`` (the closed form; a ``ValueError`` for
-        other shapes), ``"hamiltonian"`` (for any ``n``) or ``"scipy"``. The Hamiltonian
-        path falls back on scipy where its answer is not verified.
-    :param validate: check shapes, finiteness and definiteness (skip only in hot loops
-        whose inputs are known good: shapes ``(n, n)``, ``(n, m)``, ``(n, n)``, ``(m, m)``).
+    :param method: ``"auto"`` (companion closed form, else the Hamiltonian path for ``n <= 6``, else scipy),
+        ``"companion"`` (the closed form; a ``ValueError`` for other shapes), ``"hamiltonian"`` (for any
+        ``n``) or ``"scipy"``. The Hamiltonian path falls back on scipy where its answer is not verified.
+    :param validate: check shapes, finiteness and definiteness (skip only in hot loops whose inputs are
+        known good: shapes ``(n, n)``, ``(n, m)``, ``(n, n)``, ``(m, m)``).
     :returns: ``P``, ``(n, n)`` symmetric PSD.
     :raises RiccatiError: when no stabilising solution exists.
     :raises ValueError: on bad input (shapes, NaN/inf, non-PSD ``Q``, non-PD ``R``, unknown method).
@@ -359,9 +354,8 @@ def solve_care(A: Any, B: Any, Q: Any, R: Any, *, method: str = "auto", validate
     return _dense_solve(A, B, Q, R, method)
 
 
-def lqr_gain(
-    A: Any, B: Any, Q: Any, R: Any, *, method: str = "auto", validate: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
+def lqr_gain(A: Any, B: Any, Q: Any, R: Any, *, method: str = "auto",
+             validate: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """LQR gain ``K = R^{-1} B' P`` and ``P`` (paper eq. 3); the control law is ``u = -K (x - x*)``.
 
     ``A``, ``B``, ``Q``, ``R``, ``method``, ``validate``: as :func:`solve_care`.
@@ -375,21 +369,20 @@ def lqr_gain(
     return np.linalg.solve(R, B.T @ P), P
 
 
-def kalman_gain(
-    A: Any, C: Any, W: Any, V: Any, *, method: str = "auto", validate: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
+def kalman_gain(A: Any, C: Any, W: Any, V: Any, *, method: str = "auto",
+                validate: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Steady-state Kalman-Bucy gain ``L = S C' V^{-1}`` (the dual of :func:`lqr_gain`).
 
     ``S`` solves ``A S + S A' - S C' V^{-1} C S + W = 0`` (paper eq. 15); the filter is
-    ``x_hat' = f(x_hat, u) + L (y - h(x_hat))``. ``(A, C)`` need only be detectable
-    (an unobservable mode must be stable), not observable. ``validate``: as :func:`solve_care`.
+    ``x_hat' = f(x_hat, u) + L (y - h(x_hat))``. ``(A, C)`` need only be detectable (an unobservable mode
+    must be stable), not observable. ``validate``: as :func:`solve_care`.
 
     :param A: ``(n, n)``.
     :param C: ``(p, n)``.
     :param W: ``(n, n)`` process-noise intensity (PSD).
     :param V: ``(p, p)`` measurement-noise intensity (PD).
-    :param method: as :func:`solve_care` (``"auto"`` takes the observer closed form for a
-        companion ``A`` with ``C = [g, 0]``).
+    :param method: as :func:`solve_care` (``"auto"`` takes the observer closed form for a companion ``A``
+        with ``C = [g, 0]``).
     :returns: ``(L (n, p), S (n, n))``.
     :raises RiccatiError: when ``(A, C)`` is not detectable.
     """
@@ -485,9 +478,7 @@ def discrete_kalman_gain(A: Any, C: Any, Q: Any, R: Any, *, validate: bool = Tru
 
 # ------------------------------------------------------------------ compiled closed forms
 @njit
-def companion_care_row(  # pragma: no cover - compiled
-    a: float, c: float, s: float, q11: float, q12: float, q22: float
-):
+def companion_care_row(a: float, c: float, s: float, q11: float, q12: float, q22: float):  # pragma: no cover
     """The compiled row form of :func:`companion_care` (the same equations), for kernels: returns
     ``(ok, d, p1, p2, p3)``, ``d = sqrt(a^2 + s q11)``, with ``ok`` false where no stabilising
     solution exists (then the values are unspecified) instead of raising."""
