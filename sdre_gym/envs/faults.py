@@ -254,16 +254,9 @@ class ParamSpace:
 # ----------------------------------------------------------------------------- the faults
 @dataclass(frozen=True, eq=False)
 class Faults:
-    """The env's fault keywords, validated (each off by default).
-
-    :param disturbance: :class:`Disturbance` or ``None`` (``input_disturbance``).
-    :param dropout: probability in ``[0, 1]`` that a measurement is missing.
-    :param delay: steps ``k >= 0``: the measurement of step t is observed at step t + k.
-    :param outlier_rate: probability in ``[0, 1]`` that a measurement's noise is ``outlier_scale`` x larger.
-    :param outlier_scale: the factor on the noise standard deviation, ``>= 1``.
-    :param missing_fill: ``"nan"`` or ``"hold"``: a missing measurement is observed as NaN, or as the
-        last one received (docs/robustness.md); ``info["measurement_missing"]`` flags it either way.
-    """
+    """The env's fault keywords, validated (each off by default; their meaning: docs/robustness.md):
+    ``disturbance`` (the parsed ``input_disturbance`` or ``None``), ``dropout``, ``delay``,
+    ``outlier_rate`` and ``outlier_scale`` (``outliers``), ``missing_fill``."""
 
     disturbance: Disturbance | None = None
     dropout: float = 0.0
