@@ -1,12 +1,10 @@
 """How the one implementation of each algorithm runs: compiled kernels that loop over a batch.
 
-Every algorithm of the library (the simulator's step, each filter's update, the SDRE gain) is written
-once, as a plain Python function over a leading batch axis ``(N, ...)`` that loops over the copies and
-calls a model's *row functions* on one state at a time; one env is a batch of one. Where a model offers
-:class:`ModelRows` with ``jit=True`` (both paper systems) the rows and the algorithm are compiled by
-numba's ``@njit``, once per process and model class (well under a microsecond of overhead per call at
-N = 1); any other model (a user's :class:`~sdre_gym.models.ODEModel`) gets rows that call its numpy
-methods, and the *same* algorithm runs as ordinary Python (docs/design.md, "How the code runs").
+Every algorithm (the simulator's step, each filter's update, the SDRE gain) is written once, as a plain
+Python function over a leading batch axis ``(N, ...)`` that calls a model's *row functions* on one state
+at a time; one env is a batch of one. It is compiled by numba's ``@njit`` where the rows are
+(:class:`ModelRows` with ``jit=True``: both paper systems), once per process and model class, and runs as
+ordinary Python on the rows of any other model (docs/design.md, "How the code runs").
 
 The row-function protocol (``x (n,)``, ``u (m,)``, ``p (k,)`` the model's parameter vector; results are
 written into the trailing ``out`` arrays)::

@@ -134,10 +134,9 @@ def _closed_form(observer: bool, names: str, args: tuple[Any, ...], what: str) -
 
 def companion_care(a: Any, c: Any, s: Any, q11: Any, q12: Any, q22: Any) -> tuple[Any, Any, Any]:
     """Closed-form stabilising solution ``P = [[p1, p2], [p2, p3]]`` for ``A = [[0, 1], [a, c]]``,
-    ``B R^{-1} B' = diag(0, s)``, free of cancellation and exact down to the Lyapunov limit ``s -> 0``
-    (the formulas: docs/design.md, "One Riccati solver, two uses"). Each entry is one call of the
-    compiled :func:`companion_care_row`. All arguments are scalars or arrays that broadcast together;
-    ``q11``, ``q12``, ``q22`` are the entries of the symmetric weight ``Q``.
+    ``B R^{-1} B' = diag(0, s)``, exact down to the Lyapunov limit ``s -> 0`` (docs/design.md, "One Riccati
+    solver, two uses"); each entry is one call of the compiled :func:`companion_care_row`. The arguments
+    broadcast together; ``q11``, ``q12``, ``q22`` are the entries of the symmetric weight ``Q``.
 
     :param a: entry (2, 1) of ``A``.
     :param c: entry (2, 2) of ``A``.
@@ -153,9 +152,8 @@ def observer_companion_care(a: Any, c: Any, g: Any, w11: Any, w12: Any, w22: Any
     """Closed-form stabilising ``S`` of ``A S + S A' - S C' r^{-1} C S + W = 0`` (the filter ARE,
     paper eq. 15) for ``A = [[0, 1], [a, c]]`` and ``C = [g, 0]``.
 
-    The observer dual of :func:`companion_care` (see :func:`observer_companion_care_row`); ``(A, C)``
-    is observable for every ``g != 0``. Arguments broadcast as there; ``w11``, ``w12``, ``w22`` are
-    the entries of the symmetric ``W``.
+    The observer dual of :func:`companion_care` (see :func:`observer_companion_care_row`); ``(A, C)`` is
+    observable for every ``g != 0``. Arguments broadcast as there; ``w11``, ``w12``, ``w22``: the symmetric ``W``.
 
     :param g: the measurement coefficient.
     :param r: the measurement-noise intensity, ``> 0``.
