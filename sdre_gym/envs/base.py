@@ -536,9 +536,8 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
     state = state_property("_xrow", "The true state ``(n,)`` (a copy); assigning an ``(n,)`` array sets it.")
 
     def _info(self, reason: str | None, y: np.ndarray) -> dict[str, Any]:
-        extra = self._pert.info(True)
         return {"state": self._xrow.copy(), "action": self._urow.copy(), "measurement": y.copy(),
-                "t": self._k * self.dt, "termination_reason": reason, **extra}
+                "t": self._k * self.dt, "termination_reason": reason, **self._pert.info(True)}
 
     # --------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None,

@@ -101,13 +101,10 @@ class SDREVectorEnv(VectorEnv):
     # ---------------------------------------------------------------- helpers
     def _run(self, mode: np.ndarray, U: np.ndarray, resetting: np.ndarray | None,
              fixed: dict[str, Any] | None = None) -> tuple[np.ndarray, ...]:
-        """Draw the randomness of every copy (:mod:`~sdre_gym.envs.faults`' order) and run the kernel.
-
-        :param mode: the kernel's mode per copy (``SKIP`` copies draw nothing).
-        :param resetting: ``(N,)`` the copies that start an episode (``None``: none).
-        :param fixed: ``reset(options={"params": ...})``.
-        :returns: fresh ``(Ua, Y, reward, code, ended)``; ``Y`` the measurements (before the faults'
-            :meth:`~sdre_gym.envs.faults.Perturbations.deliver`).
+        """Draw the randomness of every copy (docs/robustness.md's order) and run the kernel on ``mode``
+        per copy (``SKIP`` copies draw nothing), ``resetting (N,)`` the copies that start an episode
+        (or ``None``), ``fixed`` from ``reset(options={"params": ...})``. Returns fresh ``(Ua, Y,
+        reward, code, ended)``, ``Y`` the measurements before the faults' ``Perturbations.deliver``.
         """
         pert = self._pert
         active = mode != SKIP
