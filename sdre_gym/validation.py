@@ -54,11 +54,11 @@ def check_positive(value: Any, name: str, *, allow_zero: bool = False, high: flo
 
 
 def check_int(value: Any, name: str, low: int = 1, high: int = 2**62) -> int:
-    """Return ``value`` as an ``int`` in ``[low, high]``: a Python or numpy integer, or a float with an
-    integral value (``2.0``).
+    """Return ``value`` as an ``int`` in ``[low, high]``: a Python or numpy integer, or a float with an integral
+    value (``2.0``).
 
-    :raises ValueError: naming ``name`` and the range for anything else: a string, ``None``, a bool, NaN,
-        inf, a fraction such as ``1.5``, or a value out of range (``1e300`` with the default ``high``).
+    :raises ValueError: naming ``name`` and the range for anything else: a string, ``None``, a bool, NaN, inf,
+        a fraction such as ``1.5``, or a value out of range (``1e300`` with the default ``high``).
     """
     ok = not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer | float | np.floating)
     if ok and isinstance(value, float | np.floating):
@@ -102,15 +102,8 @@ def check_covariance(value: Any, name: str, n: int | None = None, *, definite: b
         raise ValueError(f"{name} must be symmetric, got {arr.tolist()}")
     arr = 0.5 * (arr + arr.T)
     eig_min = float(np.min(np.linalg.eigvalsh(arr)))
-    if definite:
-        if eig_min <= 0.0:
-            raise ValueError(
-                f"{name} must be positive definite (all eigenvalues in (0, inf)), "
-                f"smallest eigenvalue is {eig_min:.3g}"
-            )
-    elif eig_min < -rtol * scale:
-        raise ValueError(
-            f"{name} must be positive semi-definite (all eigenvalues in [0, inf)), "
-            f"smallest eigenvalue is {eig_min:.3g}"
-        )
+    if (eig_min <= 0.0) if definite else (eig_min < -rtol * scale):
+        kind = ("positive definite (all eigenvalues in (0, inf))" if definite
+                else "positive semi-definite (all eigenvalues in [0, inf))")
+        raise ValueError(f"{name} must be {kind}, smallest eigenvalue is {eig_min:.3g}")
     return arr

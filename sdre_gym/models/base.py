@@ -1,17 +1,13 @@
 """The model interface: a controlled stochastic system in state-dependent-coefficient form.
 
-A model is the single source of truth that the simulator integrates, that every
-estimator filters with and that the SDRE agent controls with (docs/design.md,
-'Model convention', carries the noise convention)::
+A model is the single source of truth that the simulator integrates, that every estimator filters with and
+that the SDRE agent controls with: ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k`` (the RK4 flow under zero-order
+hold, ``w_k ~ N(0, Sigma_w)``) and ``y_k = h(x_k) + v_k`` (``v_k ~ N(0, Sigma_v)``), in the SDC form
+``f(x, u) = A(x)(x - x*) + B(x) u``, ``h(x) = h(x*) + C(x)(x - x*)`` about the target ``x*`` (docs/design.md,
+'Model convention').
 
-    x_{k+1} = Phi_dt(x_k, u_k) + dt * w_k,    w_k ~ N(0, Sigma_w)   (RK4 flow, zero-order hold)
-    y_k     = h(x_k) + v_k,                   v_k ~ N(0, Sigma_v)
-    f(x, u) = A(x) (x - x*) + B(x) u                                 (SDC form around x*)
-    h(x)    = h(x*) + C(x) (x - x*)
-
-Every method accepts one state ``(n,)`` or a batch with any leading axes ``(..., n)``
-and returns arrays with the same leading axes (the shapes are in each method's
-docstring); actions ``u (..., m)`` broadcast against the state's leading axes.
+Every method accepts one state ``(n,)`` or a batch with any leading axes ``(..., n)`` and returns arrays with
+the same leading axes (the shapes are in each method's docstring); actions ``u (..., m)`` broadcast against them.
 """
 
 from __future__ import annotations
@@ -26,8 +22,6 @@ from sdre_gym.validation import as_finite_array, check_covariance, check_int, ch
 
 __all__ = ["MAX_SUBSTEPS", "SDCModel", "wrap_angles"]
 
-_DBL_MAX = float(np.finfo(np.float64).max)
-
 #: the most RK4 sub-steps per sample interval a model accepts (a larger count would stall every step)
 MAX_SUBSTEPS = 1_000_000
 
@@ -36,12 +30,10 @@ class SDCModel:
     """Abstract base of every sdre-gym model.
 
     :param dt: sample time in seconds, in ``(0, inf)``.
-    :param process_cov: ``Sigma_w``, covariance of the per-step noise on the derivative, ``(n, n)``
-        symmetric positive semi-definite, in (state units / s)^2. Here and for the next three a
-        scalar or a vector means a diagonal matrix.
+    :param process_cov: ``Sigma_w``, covariance of the per-step noise on the derivative, ``(n, n)`` symmetric
+        positive semi-definite, in (state units / s)^2 (here and below a scalar or a vector means a diagonal matrix).
     :param meas_cov: ``Sigma_v``, measurement-noise covariance ``(p, p)``, symmetric positive definite.
-    :param Q: state cost weight ``(n, n)``, symmetric PSD.
-    :param R: action cost weight ``(m, m)``, symmetric PD.
+    :param Q, R: state and action cost weights, ``(n, n)`` symmetric PSD and ``(m, m)`` symmetric PD.
     :param x_target: target (equilibrium) state ``(n,)``.
     :param state_low, state_high: corners ``(n,)`` of the safe region (may be infinite).
     :param action_low, action_high: corners ``(m,)`` of the action box (finite).
@@ -71,7 +63,7 @@ class SDCModel:
         self.action_low = as_finite_array(np.broadcast_to(action_low, (m,)), "action_low", (m,))
         self.action_high = as_finite_array(np.broadcast_to(action_high, (m,)), "action_high", (m,))
         _check_box("action", self.action_low, self.action_high,
-                   f"in every component (an action box wider than {_DBL_MAX:.3g}")
+                   f"in every component (an action box wider than {float(np.finfo(np.float64).max):.3g}")
         if np.any((self.x_target < self.state_low) | (self.x_target > self.state_high)):
             raise ValueError("x_target must lie inside [state_low, state_high]")
         self.u_target = np.zeros(m)
@@ -127,8 +119,8 @@ class SDCModel:
         return lead, X, U
 
     def _run(self, j: int, x: Any, u: Any | None, *shapes: tuple[int, ...]) -> tuple[np.ndarray, ...]:
-        """Batch evaluator ``j`` of :func:`~sdre_gym.kernels.rows_kernels` on the compiled rows, into
-        zeroed outputs of the row ``shapes``, returned with the inputs' leading axes."""
+        """Batch evaluator ``j`` (:func:`~sdre_gym.kernels.rows_kernels`) of the compiled rows into zeroed rows of
+        ``shapes``, returned with the inputs' leading axes."""
         lead, X, U = self._batch(x, u)
         outs = [np.zeros((X.shape[0],) + shape) for shape in shapes]
         if self._jit_rows is None:
@@ -176,10 +168,8 @@ class SDCModel:
         return self._matrices(3, x, np.zeros(self.n_action))[2]
 
     def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state.pop("_rows", None)  # rebuilt on demand (Python rows close over the model)
-        state.pop("_jit_rows_obj", None)
-        return state
+        # the rows are rebuilt on demand (Python rows close over the model)
+        return {key: val for key, val in self.__dict__.items() if key not in ("_rows", "_jit_rows_obj")}
 
     # ------------------------------------------------------------ residuals and means
     #: indices of state components that are angles (wrapped to (-pi, pi] in residuals, averaged
@@ -229,11 +219,10 @@ class SDCModel:
         return self.residual_x(x, self.x_target)
 
     def flow(self, x: np.ndarray, u: np.ndarray, dt: float | None = None, substeps: int | None = None) -> np.ndarray:
-        """Noise-free RK4 flow ``Phi_dt(x, u)`` under zero-order hold: the one RK4 of the library
-        (:func:`sdre_gym.kernels.flow_kernel`), as the simulator and the filters run it.
+        """Noise-free RK4 flow ``Phi_dt(x, u)`` of states ``x (..., n)`` under actions ``u (..., m)`` held over
+        the interval: the one RK4 of the library (:func:`sdre_gym.kernels.flow_kernel`), as the simulator and
+        the filters run it.
 
-        :param x: state ``(..., n)``.
-        :param u: action ``(..., m)``, held constant over the interval.
         :param dt: interval in seconds (default: the model's ``dt``).
         :param substeps: RK4 sub-steps in ``[1, MAX_SUBSTEPS]`` (default: the model's ``substeps``).
         :returns: state after ``dt``, ``(..., n)``.

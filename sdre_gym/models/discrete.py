@@ -6,13 +6,12 @@ Euler step with its speed clipped). :class:`DiscreteModel` describes one::
     x_{k+1} = F(x_k, u_k) + w_k,    w_k ~ N(0, step_cov)      (per step)
     y_k     = h(x_k) + v_k,         v_k ~ N(0, meas_cov)
 
-How it fits the library's one convention is in docs/design.md, 'Model convention': the
-``process_cov`` keyword is the per-step covariance, stored as ``Sigma_w = step_cov / dt^2``
-in :attr:`process_cov` (:attr:`step_cov` gives it back); :meth:`flow` is ``F`` itself;
-``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with the integral factorisation of ``dF/dx``
-(as :class:`~sdre_gym.models.ODEModel` builds it) and ``B(x) = dF/du(x, 0)`` for a map
-affine in ``u``. :meth:`f` is that increment ``F(x, u) - x*``, not a time derivative: the
-continuous-time filters refuse discrete models.
+How it fits the library's one convention is in docs/design.md, 'Model convention': the ``process_cov``
+keyword is the per-step covariance, stored as ``Sigma_w = step_cov / dt^2`` in :attr:`process_cov`
+(:attr:`step_cov` gives it back); :meth:`flow` is ``F`` itself; ``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with
+the integral factorisation of ``dF/dx`` (as :class:`~sdre_gym.models.ODEModel` builds it) and
+``B(x) = dF/du(x, 0)`` for a map affine in ``u``. :meth:`f` is that increment ``F(x, u) - x*``, not a time
+derivative: the continuous-time filters refuse discrete models.
 """
 
 from __future__ import annotations
@@ -42,11 +41,10 @@ class DiscreteModel(ODEModel):
     :param process_cov: per-step covariance of ``w_k``, ``(n, n)`` PSD (default ``1e-4 I``).
     :param meas_cov: ``(p, p)`` PD (default ``1e-2 I``).
     :param jac_x, jac_u, jac_h: optional Jacobians ``dF/dx``, ``dF/du``, ``dh/dx`` of one state.
-    :param kwargs: the other :class:`~sdre_gym.models.ODEModel` keywords (``Q``, ``R``,
-        ``state_low``/``state_high``, ``action_low``/``action_high``, ``n_quad``, ``diff``,
-        ``state_names``, ``angle_states``, ``angle_outputs``).
-    :raises ValueError: naming the argument when ``F`` has the wrong shape, is not finite at
-        the target or does not fix it.
+    :param kwargs: the other :class:`~sdre_gym.models.ODEModel` keywords (``Q``, ``R``, ``state_low``/``state_high``,
+        ``action_low``/``action_high``, ``n_quad``, ``diff``, ``state_names``, ``angle_states``, ``angle_outputs``).
+    :raises ValueError: naming the argument when ``F`` has the wrong shape, is not finite at the target or does
+        not fix it.
     """
 
     time_model = "discrete"
@@ -60,13 +58,12 @@ class DiscreteModel(ODEModel):
         if not callable(F):
             raise ValueError(f"F must be a callable F(x, u) -> (n,), got {F!r}")
         dt = check_positive(dt, "dt")
-        n_state, n_action, n_obs = check_dims(n_state, n_action, n_obs)
-        n = n_state
+        n, m, p = check_dims(n_state, n_action, n_obs)
         target = np.zeros(n) if x_target is None else as_finite_array(x_target, "x_target")
         if target.shape != (n,):
             raise ValueError(f"x_target must have shape ({n},), got {target.shape}")
         try:
-            F0 = np.asarray(F(target.copy(), np.zeros(n_action)), dtype=np.float64)
+            F0 = np.asarray(F(target.copy(), np.zeros(m)), dtype=np.float64)
         except Exception as exc:  # the user's function: report which argument failed
             raise ValueError(f"F(x_target, 0) failed: {exc!r}") from exc
         if F0.shape != (n,):
@@ -79,7 +76,7 @@ class DiscreteModel(ODEModel):
         self._F = F
         self._target_copy = target.copy()
         super().__init__(
-            lambda x, u: F(x, u) - self._target_copy, h, n_state=n_state, n_action=n_action, n_obs=n_obs,
+            lambda x, u: F(x, u) - self._target_copy, h, n_state=n, n_action=m, n_obs=p,
             x_target=target, jac_x=jac_x, jac_u=jac_u, jac_h=jac_h, dt=dt, process_cov=step_cov / dt**2,
             meas_cov=meas_cov, **kwargs,
         )
@@ -92,8 +89,7 @@ class DiscreteModel(ODEModel):
     def flow(self, x: np.ndarray, u: np.ndarray, dt: float | None = None, substeps: int | None = None) -> np.ndarray:
         """One step of the map, ``F(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``.
 
-        :param dt: must be ``None`` or the model's ``dt`` (a map has one step).
-        :param substeps: must be ``None`` or 1.
+        :param dt, substeps: ``None`` or the model's ``dt`` (a map has one step), and ``None`` or 1.
         """
         if dt is not None and dt != self.dt:
             raise ValueError(f"dt must be the model's step {self.dt} for a discrete model, got {dt!r}")

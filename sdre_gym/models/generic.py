@@ -1,7 +1,6 @@
 """SDRE-ready models built from a user's ODE, and convex combinations of factorisations.
 
-:class:`ODEModel` turns any control-affine ``f(x, u)`` and ``h(x)`` into an
-:class:`~sdre_gym.models.base.SDCModel` with nothing else given:
+:class:`ODEModel` turns any control-affine ``f(x, u)`` and ``h(x)`` into an :class:`~sdre_gym.models.base.SDCModel`:
 
 * ``A(x) = int_0^1 df/dx(x* + s (x - x*), 0) ds`` by Gauss-Legendre quadrature over ``s``
   (docs/design.md, 'Model convention'): ``f(x, 0) = A(x)(x - x*)`` up to quadrature error,
@@ -11,8 +10,7 @@
 * Jacobians by complex-step differentiation (exact to rounding) when ``f`` accepts complex
   input, else by central differences, unless the user gives them.
 
-:class:`ConvexCombinationModel` is the paper's eq. (6): ``A(x, alpha) =
-alpha A1(x) + (1 - alpha) A2(x)`` of two valid factorisations.
+:class:`ConvexCombinationModel` is the paper's eq. (6): ``A(x, alpha) = alpha A1(x) + (1 - alpha) A2(x)``.
 """
 
 from __future__ import annotations
@@ -37,9 +35,8 @@ MAX_QUAD = 1_000
 Array = np.ndarray
 
 
-def numerical_jacobian(
-    fun: Callable[[Array], Array], x: Array, method: str = "auto", eps: float | None = None
-) -> Array:
+def numerical_jacobian(fun: Callable[[Array], Array], x: Array, method: str = "auto",
+                       eps: float | None = None) -> Array:
     """Jacobian of ``fun: (n,) -> (k,)`` at ``x (n,)``, shape ``(k, n)``.
 
     :param method: ``"complex-step"`` (step ``1e-30 i``, exact to rounding, needs
@@ -48,12 +45,11 @@ def numerical_jacobian(
         back on central differences when ``fun`` rejects complex numbers).
     """
     x = np.asarray(x, dtype=np.float64)
-    n = x.shape[0]
     if method in ("auto", "complex-step"):
         try:
             h = 1e-30
             cols = []
-            for j in range(n):
+            for j in range(x.shape[0]):
                 xc = x.astype(np.complex128)
                 xc[j] += 1j * h
                 with warnings.catch_warnings():
@@ -69,7 +65,7 @@ def numerical_jacobian(
     if method not in ("auto", "central", "complex-step"):
         raise ValueError(f"method must be 'auto', 'complex-step' or 'central', got {method!r}")
     cols = []
-    for j in range(n):
+    for j in range(x.shape[0]):
         step = eps if eps is not None else np.cbrt(np.finfo(float).eps) * max(1.0, abs(x[j]))
         xp, xm = x.copy(), x.copy()
         xp[j] += step
@@ -95,8 +91,7 @@ def _batched(single: Callable[..., Array], name: str | None = None) -> Callable[
         args_b = [np.broadcast_to(np.asarray(a, dtype=np.float64), lead + np.shape(a)[-1:]) for a in args]
         flat_x = x.reshape(-1, x.shape[-1])
         flat_args = [a.reshape(-1, a.shape[-1]) for a in args_b]
-        outs = [single(self, flat_x[i], *(a[i] for a in flat_args)) for i in range(flat_x.shape[0])]
-        out = np.stack(outs)
+        out = np.stack([single(self, flat_x[i], *(a[i] for a in flat_args)) for i in range(flat_x.shape[0])])
         return out.reshape(lead + out.shape[1:])
 
     wrapper.__doc__ = single.__doc__
@@ -107,9 +102,8 @@ def _batched(single: Callable[..., Array], name: str | None = None) -> Callable[
 class ODEModel(SDCModel):
     """An SDRE-ready model from a user's control-affine ODE ``x' = f(x, u)`` and ``y = h(x)``.
 
-    :param f: ``f(x (n,), u (m,)) -> (n,)``, the drift; must be control-affine
-        and satisfy ``f(x*, 0) = 0``. Vectorised ``f`` (any leading axes) is used
-        directly when ``vectorized=True``.
+    :param f: ``f(x (n,), u (m,)) -> (n,)``, the drift; must be control-affine and satisfy ``f(x*, 0) = 0``.
+        Vectorised ``f`` (any leading axes) is used directly when ``vectorized=True``.
     :param h: ``h(x (n,)) -> (p,)``, the noise-free measurement.
     :param n_state, n_action, n_obs: the dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
     :param x_target: the equilibrium ``x* (n,)`` (default 0).
@@ -180,25 +174,22 @@ class ODEModel(SDCModel):
         self._set_angles(angle_states, angle_outputs)
 
     def _check_control_affine(self) -> None:
-        """``f`` must be affine in ``u`` (the SDC form ``A(x)(x - x*) + B(x) u``): checked at a few
-        seeded points near the target with small actions (inside any clipping a map may do), as
-        ``f(x, 2u) - 2 f(x, u) + f(x, 0) = 0``.
+        """``f`` must be affine in ``u`` (the SDC form ``A(x)(x - x*) + B(x) u``), checked as
+        ``f(x, 2u) - 2 f(x, u) + f(x, 0) = 0`` at a few seeded points near the target with small actions
+        (inside any clipping a map may do).
 
         :raises ValueError: naming ``f`` when it is not.
         """
         rng = np.random.default_rng(0)
-        n, m = self.n_state, self.n_action
         for _ in range(3):
-            x = self.x_target + 0.01 * rng.standard_normal(n)
-            u = 0.05 * rng.standard_normal(m)
+            x = self.x_target + 0.01 * rng.standard_normal(self.n_state)
+            u = 0.05 * rng.standard_normal(self.n_action)
             f0, f1, f2 = (np.asarray(self._f(x.copy(), c * u), dtype=np.float64) for c in (0.0, 1.0, 2.0))
             second = f2 - 2.0 * f1 + f0
             scale = 1e-7 * (1.0 + np.abs(f0).max() + np.abs(f1).max() + np.abs(f2).max())
             if np.isfinite(second).all() and np.abs(second).max() > scale:
-                raise ValueError(
-                    "f must be control-affine, f(x, u) = a(x) + B(x) u, for the SDC form; "
-                    f"f(x, 2u) - 2 f(x, u) + f(x, 0) = {second} at x = {x}, u = {u}"
-                )
+                raise ValueError("f must be control-affine, f(x, u) = a(x) + B(x) u, for the SDC form; "
+                                 f"f(x, 2u) - 2 f(x, u) + f(x, 0) = {second} at x = {x}, u = {u}")
 
     # -- user functions, batched
     def f(self, x: Array, u: Array) -> Array:
@@ -273,14 +264,12 @@ def _of_base(name: str) -> Callable[..., Array]:
 
 
 class ConvexCombinationModel(SDCModel):
-    """``A(x, alpha) = alpha A1(x) + (1 - alpha) A2(x)`` (paper eq. 6).
-
-    Every other part (``f``, ``h``, ``B``, ``C``, Jacobians, noise, bounds) is
-    the first model's. Both ``A1`` and ``A2`` must factorise the same drift.
+    """``A(x, alpha) = alpha A1(x) + (1 - alpha) A2(x)`` (paper eq. 6) of two factorisations of the same drift;
+    every other part (``f``, ``h``, ``B``, ``C``, Jacobians, noise, bounds) is the first model's.
 
     :param model: the model providing ``A1`` and everything else.
-    :param other: a second factorisation: an :class:`SDCModel` (its ``A`` is
-        used) or a callable ``A2(x (..., n)) -> (..., n, n)``.
+    :param other: a second factorisation: an :class:`SDCModel` (its ``A`` is used) or a callable
+        ``A2(x (..., n)) -> (..., n, n)``.
     :param alpha: weight of ``A1``, in ``[0, 1]``.
     """
 

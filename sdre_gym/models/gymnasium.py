@@ -4,20 +4,15 @@ Each function returns a :class:`~sdre_gym.models.DiscreteModel` that reproduces 
 map step for step, its clipping included, for the actions of its ``float32`` action space
 (the envs compute part of their step in ``float32``, and so do these maps).
 
-Recipe for ``Pendulum-v1`` with only a noisy angle observed::
-
-    from sdre_gym.models.gymnasium import pendulum_v1
-    from sdre_gym.wrappers import EstimatedObservation, NoisyObservation
-
-    model = pendulum_v1(meas_std=0.05)
-    env = NoisyObservation(gym.make("Pendulum-v1"), observe=angle_of_pendulum_v1, noise_cov=0.05**2)
-    env = EstimatedObservation(env, "ukf", model=model, prior_mean=[0, 0], prior_cov=np.diag([1.0, 1.0]))
+``Pendulum-v1`` with only a noisy angle observed is
+``EstimatedObservation(NoisyObservation(gym.make("Pendulum-v1"), observe=angle_of_pendulum_v1, noise_cov=0.05**2),
+"ukf", model=pendulum_v1(meas_std=0.05), prior_mean=..., prior_cov=...)``, or ``sdre_gym.make_estimated`` in one
+call (docs/wrapping.md).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -74,8 +69,7 @@ def pendulum_v1(
     def F(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         th, thdot = x[0], x[1]
         torque = np.clip(_F32(u[0]), -max_torque, max_torque)  # the env clips its float32 action
-        newthdot = thdot + (a * np.sin(th) + b * torque) * dt
-        newthdot = np.clip(newthdot, -max_speed, max_speed)
+        newthdot = np.clip(thdot + (a * np.sin(th) + b * torque) * dt, -max_speed, max_speed)
         return np.array([th + newthdot * dt, newthdot], dtype=np.float64)
 
     def jac_x(x: np.ndarray, u: np.ndarray) -> np.ndarray:  # away from the speed clip
@@ -85,28 +79,25 @@ def pendulum_v1(
     def jac_u(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return np.array([[b * dt * dt], [b * dt]])
 
-    if measure == "angle":
+    angle = measure == "angle"
+    if angle:
         def h(x: np.ndarray) -> np.ndarray:
             return np.array([math.remainder(x[0], 2.0 * math.pi)])
 
         def jac_h(x: np.ndarray) -> np.ndarray:
             return np.array([[1.0, 0.0]])
-        meas_cov: Any = meas_std**2
-        angle_outputs: tuple[int, ...] = (0,)
     else:
         def h(x: np.ndarray) -> np.ndarray:
             return np.array([math.cos(x[0]), math.sin(x[0]), x[1]])
 
         def jac_h(x: np.ndarray) -> np.ndarray:
             return np.array([[-math.sin(x[0]), 0.0], [math.cos(x[0]), 0.0], [0.0, 1.0]])
-        meas_cov = np.full(3, meas_std**2)
-        angle_outputs = ()
     return DiscreteModel(
-        F, h, n_state=2, n_action=1, n_obs=1 if measure == "angle" else 3, x_target=(0.0, 0.0), dt=dt,
-        process_cov=np.full(2, process_std**2), meas_cov=meas_cov, jac_x=jac_x, jac_u=jac_u, jac_h=jac_h,
-        Q=(1.0, 0.1), R=0.001, action_low=-max_torque, action_high=max_torque,
+        F, h, n_state=2, n_action=1, n_obs=1 if angle else 3, x_target=(0.0, 0.0), dt=dt,
+        process_cov=np.full(2, process_std**2), meas_cov=np.full(1 if angle else 3, meas_std**2), jac_x=jac_x,
+        jac_u=jac_u, jac_h=jac_h, Q=(1.0, 0.1), R=0.001, action_low=-max_torque, action_high=max_torque,
         state_low=(-np.inf, -max_speed), state_high=(np.inf, max_speed), state_names=("theta", "theta_dot"),
-        angle_states=(0,), angle_outputs=angle_outputs,
+        angle_states=(0,), angle_outputs=(0,) if angle else (),
     )
 
 

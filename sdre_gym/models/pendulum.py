@@ -46,16 +46,13 @@ def _jac(x, u, p, Fx, Fu, H):  # pragma: no cover
 class PendulumModel(CompanionModel):
     """Simple pendulum with viscous friction, regulated to the upright.
 
-    :param m: bob mass in kg, in ``(0, inf)`` (paper: 0.5).
-    :param l: rod length in m, in ``(0, inf)`` (paper: 1.5).
+    :param m, l: bob mass in kg and rod length in m, in ``(0, inf)`` (paper: 0.5 and 1.5).
     :param k: friction coefficient in kg/s, in ``[0, inf)`` (paper: 0.5).
     :param g: gravity in m/s^2, in ``[0, inf)`` (9.81).
     :param dt: sample time in s (paper: 0.01).
-    :param process_cov: ``Sigma_w`` (default ``0.01 I``: the paper's "0.1" read as a standard deviation,
-        docs/design.md, 'Reading the paper's numbers').
-    :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``).
-    :param Q: state weight (paper: ``diag(10, 10)``).
-    :param R: action weight (paper: ``0.1``).
+    :param process_cov, meas_cov: ``Sigma_w`` (default ``0.01 I``) and ``Sigma_v`` in rad^2 (default ``0.01``):
+        the paper's "0.1" read as a standard deviation (docs/design.md, 'Reading the paper's numbers').
+    :param Q, R: state and action weights (paper: ``diag(10, 10)`` and ``0.1``).
     :param max_torque: symmetric action bound in N m (default 50: the SDRE controller peaks at
         9.7 N m, on the first step, in the paper's scenario).
     :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad.
@@ -84,18 +81,14 @@ class PendulumModel(CompanionModel):
         l2 = self.l * self.l
         ml2 = self.m * l2
         if not (0.0 < l2 < math.inf and 0.0 < ml2 < math.inf and 0.0 < 1.0 / ml2 < math.inf):
-            raise ValueError(
-                f"m and l must give a finite, positive 1/(m l^2) (and a finite l^2), got m={m!r}, l={l!r}"
-            )
+            raise ValueError(f"m and l must give a finite, positive 1/(m l^2) (and a finite l^2), got m={m!r}, l={l!r}")
         if not math.isfinite(self.g / self.l):
             raise ValueError(f"g and l must give a finite g/l, got g={g!r}, l={l!r}")
         if not math.isfinite(self.k / self.m):
             raise ValueError(f"k and m must give a finite k/m, got k={k!r}, m={m!r}")
         if not np.pi - max_angle_error < np.pi < np.pi + max_angle_error:
-            raise ValueError(
-                f"max_angle_error must be large enough that pi -/+ max_angle_error differ from pi "
-                f"(at least {float(np.spacing(np.pi)):.3g} rad), got {max_angle_error!r}"
-            )
+            raise ValueError(f"max_angle_error must be large enough that pi -/+ max_angle_error differ from pi "
+                             f"(at least {float(np.spacing(np.pi)):.3g} rad), got {max_angle_error!r}")
         super().__init__(dt=dt, process_cov=process_cov, meas_cov=meas_cov, Q=Q, R=R, x_target=(np.pi, 0.0),
                          state_low=(np.pi - max_angle_error, -max_speed),
                          state_high=(np.pi + max_angle_error, max_speed),
