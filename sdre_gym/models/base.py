@@ -33,10 +33,13 @@ class SDCModel:
     :param process_cov: ``Sigma_w``, covariance of the per-step noise on the derivative, ``(n, n)`` symmetric
         positive semi-definite, in (state units / s)^2 (here and below a scalar or a vector means a diagonal matrix).
     :param meas_cov: ``Sigma_v``, measurement-noise covariance ``(p, p)``, symmetric positive definite.
-    :param Q, R: state and action cost weights, ``(n, n)`` symmetric PSD and ``(m, m)`` symmetric PD.
+    :param Q: state cost weight ``(n, n)``, symmetric PSD.
+    :param R: action cost weight ``(m, m)``, symmetric PD.
     :param x_target: target (equilibrium) state ``(n,)``.
-    :param state_low, state_high: corners ``(n,)`` of the safe region (may be infinite).
-    :param action_low, action_high: corners ``(m,)`` of the action box (finite).
+    :param state_low: lower corner ``(n,)`` of the safe region (may be infinite).
+    :param state_high: upper corner ``(n,)`` of the safe region (may be infinite).
+    :param action_low: lower corner ``(m,)`` of the action box (finite).
+    :param action_high: upper corner ``(m,)`` of the action box (finite).
     :param substeps: RK4 sub-steps per sample interval, an integer in ``[1, MAX_SUBSTEPS]``.
     :raises ValueError: naming the parameter that is out of its range.
     """

@@ -35,12 +35,16 @@ class DiscreteModel(ODEModel):
     :param F: ``F(x (n,), u (m,)) -> (n,)``, the next state; ``F(x_target, 0)`` must equal
         ``x_target``.
     :param h: ``h(x (n,)) -> (p,)``.
-    :param n_state, n_action, n_obs: the dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
+    :param n_state: ``n``, an integer in ``[1, MAX_DIM]``.
+    :param n_action: ``m``, an integer in ``[1, MAX_DIM]``.
+    :param n_obs: ``p``, an integer in ``[1, MAX_DIM]``.
     :param x_target: the fixed point ``x* (n,)`` (default 0).
     :param dt: the step in seconds (default 1: a map without a physical step).
     :param process_cov: per-step covariance of ``w_k``, ``(n, n)`` PSD (default ``1e-4 I``).
     :param meas_cov: ``(p, p)`` PD (default ``1e-2 I``).
-    :param jac_x, jac_u, jac_h: optional Jacobians ``dF/dx``, ``dF/du``, ``dh/dx`` of one state.
+    :param jac_x: optional Jacobian ``dF/dx (n, n)`` of one state.
+    :param jac_u: optional Jacobian ``dF/du (n, m)``.
+    :param jac_h: optional Jacobian ``dh/dx (p, n)``.
     :param kwargs: the other :class:`~sdre_gym.models.ODEModel` keywords (``Q``, ``R``, ``state_low``/``state_high``,
         ``action_low``/``action_high``, ``n_quad``, ``diff``, ``state_names``, ``angle_states``, ``angle_outputs``).
     :raises ValueError: naming the argument when ``F`` has the wrong shape, is not finite at the target or does
@@ -89,7 +93,8 @@ class DiscreteModel(ODEModel):
     def flow(self, x: np.ndarray, u: np.ndarray, dt: float | None = None, substeps: int | None = None) -> np.ndarray:
         """One step of the map, ``F(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``.
 
-        :param dt, substeps: ``None`` or the model's ``dt`` (a map has one step), and ``None`` or 1.
+        :param dt: ``None`` or the model's ``dt`` (a map has one step).
+        :param substeps: ``None`` or 1.
         """
         if dt is not None and dt != self.dt:
             raise ValueError(f"dt must be the model's step {self.dt} for a discrete model, got {dt!r}")

@@ -105,20 +105,29 @@ class ODEModel(SDCModel):
     :param f: ``f(x (n,), u (m,)) -> (n,)``, the drift; must be control-affine and satisfy ``f(x*, 0) = 0``.
         Vectorised ``f`` (any leading axes) is used directly when ``vectorized=True``.
     :param h: ``h(x (n,)) -> (p,)``, the noise-free measurement.
-    :param n_state, n_action, n_obs: the dimensions ``n``, ``m``, ``p``, integers in ``[1, MAX_DIM]``.
+    :param n_state: ``n``, an integer in ``[1, MAX_DIM]``.
+    :param n_action: ``m``, an integer in ``[1, MAX_DIM]``.
+    :param n_obs: ``p``, an integer in ``[1, MAX_DIM]``.
     :param x_target: the equilibrium ``x* (n,)`` (default 0).
-    :param jac_x, jac_u, jac_h: optional analytic Jacobians ``df/dx``, ``df/du``, ``dh/dx`` of one state.
+    :param jac_x: optional analytic Jacobian ``df/dx (n, n)`` of one state.
+    :param jac_u: optional analytic Jacobian ``df/du (n, m)``.
+    :param jac_h: optional analytic Jacobian ``dh/dx (p, n)``.
     :param n_quad: Gauss-Legendre nodes for the integral factorisation, in ``[1, MAX_QUAD]``.
     :param diff: ``"auto"``, ``"complex-step"`` or ``"central"`` (see :func:`numerical_jacobian`).
     :param vectorized: ``f`` and ``h`` accept batches ``(..., n)``.
     :param angle_states: indices of state components that are angles: every filter wraps their
         residuals to ``(-pi, pi]`` and averages them on the circle.
     :param angle_outputs: indices of measured components that are angles (innovations wrapped).
-    :param dt, substeps: the sample interval in s and the RK4 sub-steps per interval.
-    :param process_cov, meas_cov, Q, R: ``Sigma_w (n, n)`` (noise on the derivative), ``Sigma_v (p, p)``
-        and the state and action weights (neutral defaults: ``0.01 I``, ``0.01 I``, ``I``, ``I``).
-    :param state_low, state_high, action_low, action_high: the state bounds ``(n,)`` and action
-        bounds ``(m,)`` (default ``-inf`` and ``inf``; an infinite bound is stored as ``+-1e300``).
+    :param dt: the sample interval in s.
+    :param substeps: RK4 sub-steps per interval.
+    :param process_cov: ``Sigma_w (n, n)``, the noise on the derivative (default ``0.01 I``).
+    :param meas_cov: ``Sigma_v (p, p)`` (default ``0.01 I``).
+    :param Q: state weight ``(n, n)`` (default ``I``).
+    :param R: action weight ``(m, m)`` (default ``I``).
+    :param state_low: lower state bound ``(n,)`` (default ``-inf``, stored as ``-1e300``).
+    :param state_high: upper state bound ``(n,)`` (default ``inf``, stored as ``1e300``).
+    :param action_low: lower action bound ``(m,)`` (default ``-inf``, stored as ``-1e300``).
+    :param action_high: upper action bound ``(m,)`` (default ``inf``, stored as ``1e300``).
     :param state_names: names of the state components (default ``x1, x2, ...``).
     :raises ValueError: when ``f(x*, 0)`` is not zero (no SDC form around x*).
     """

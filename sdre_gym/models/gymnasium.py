@@ -53,7 +53,12 @@ def pendulum_v1(
     The env itself is noise-free; ``process_std`` (per step, both states) and ``meas_std`` are
     what the filters assume (the measurement noise you add with ``NoisyObservation``).
 
-    :param g, m, l, dt, max_speed, max_torque: the env's constants, each > 0 (its defaults).
+    :param g: gravity in m/s^2, > 0 (the env's default).
+    :param m: mass in kg, > 0 (the env's default).
+    :param l: length in m, > 0 (the env's default).
+    :param dt: the env's step in s, > 0.
+    :param max_speed: the env's speed clip in rad/s, > 0.
+    :param max_torque: the env's torque bound in N m, > 0.
     :param process_std: per-step process-noise standard deviation assumed by the filters, > 0.
     :param meas_std: measurement-noise standard deviation of the angle (rad), > 0.
     :param measure: ``"angle"`` or ``"full"``.

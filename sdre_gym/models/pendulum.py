@@ -46,13 +46,16 @@ def _jac(x, u, p, Fx, Fu, H):  # pragma: no cover
 class PendulumModel(CompanionModel):
     """Simple pendulum with viscous friction, regulated to the upright.
 
-    :param m, l: bob mass in kg and rod length in m, in ``(0, inf)`` (paper: 0.5 and 1.5).
+    :param m: bob mass in kg, in ``(0, inf)`` (paper: 0.5).
+    :param l: rod length in m, in ``(0, inf)`` (paper: 1.5).
     :param k: friction coefficient in kg/s, in ``[0, inf)`` (paper: 0.5).
     :param g: gravity in m/s^2, in ``[0, inf)`` (9.81).
     :param dt: sample time in s (paper: 0.01).
-    :param process_cov, meas_cov: ``Sigma_w`` (default ``0.01 I``) and ``Sigma_v`` in rad^2 (default ``0.01``):
-        the paper's "0.1" read as a standard deviation (docs/design.md, 'Reading the paper's numbers').
-    :param Q, R: state and action weights (paper: ``diag(10, 10)`` and ``0.1``).
+    :param process_cov: ``Sigma_w`` (default ``0.01 I``: the paper's "0.1" read as a standard deviation,
+        docs/design.md, 'Reading the paper's numbers').
+    :param meas_cov: ``Sigma_v`` in rad^2 (default ``0.01``, read the same way).
+    :param Q: state weight (paper: ``diag(10, 10)``).
+    :param R: action weight (paper: ``0.1``).
     :param max_torque: symmetric action bound in N m (default 50: the SDRE controller peaks at
         9.7 N m, on the first step, in the paper's scenario).
     :param max_angle_error: safe region ``|theta - pi| <= max_angle_error`` rad.

@@ -40,8 +40,10 @@ class VanDerPolModel(CompanionModel):
 
     :param mu: nonlinearity coefficient, in ``[0, inf)`` (paper: 0.7).
     :param dt: sample time in s (paper: 0.01).
-    :param process_cov, meas_cov: ``Sigma_w`` and ``Sigma_v`` (defaults ``0.01 I`` and ``0.01``, as the pendulum's).
-    :param Q, R: state and action weights (paper: ``I`` and ``0.1``).
+    :param process_cov: ``Sigma_w`` (default ``0.01 I``, as the pendulum's).
+    :param meas_cov: ``Sigma_v`` (default ``0.01``).
+    :param Q: state weight (paper: ``I``).
+    :param R: action weight (paper: ``0.1``).
     :param max_action: symmetric action bound, in ``(0, HALF_MAX]`` (default 20; the full-state SDRE controller
         peaks at 6.1 on the first step in the paper's scenario, about 2.9 on the SDRE-KF estimate).
     :param max_state: safe region ``|x_i| <= max_state``, in ``(0, HALF_MAX]``
