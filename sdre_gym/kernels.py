@@ -38,8 +38,11 @@ import numba
 import numpy as np
 
 __all__ = ["ModelRows", "jit_if", "quiet_if_python", "kernel_factory", "flow_kernel", "rows_kernels", "njit",
-           "chol_psd", "chol_solve_rows", "matmul", "model_params", "residual_rows"]
+           "all_finite", "chol_psd", "chol_shifted", "PIVOT_RTOL", "chol_solve_rows", "matmul", "model_params",
+           "residual_rows"]
 
+#: a Cholesky pivot at or below this fraction of its diagonal entry counts as lost definiteness
+PIVOT_RTOL = 1e-14
 #: numba's ``@njit`` with the project's settings (no fastmath: results are bit-reproducible)
 njit = functools.partial(numba.njit, cache=False, fastmath=False, nogil=True)
 
@@ -304,6 +307,35 @@ def chol_solve_rows(L: np.ndarray, B: np.ndarray, K: np.ndarray) -> None:  # pra
 
 
 @njit
+def chol_shifted(M: np.ndarray, L: np.ndarray, shift: float) -> bool:  # pragma: no cover - compiled
+    """Lower Cholesky factor of ``M + shift I`` (``M (n, n)`` symmetric) into ``L``; ``False`` at a pivot not
+    above :data:`PIVOT_RTOL` times its diagonal entry (an exactly zero row gives a zero column)."""
+    n = M.shape[0]
+    for j in range(n):
+        djj = M[j, j] + shift
+        s = djj
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s > PIVOT_RTOL * abs(djj) and s > 0.0:
+            d = math.sqrt(s)
+        elif s == 0.0 and djj == 0.0:  # an exactly zero row: a direction known exactly
+            d = 0.0
+        else:
+            return False
+        for i in range(j + 1, n):
+            t = M[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            if d == 0.0 and t != 0.0:
+                return False
+            L[i, j] = t / d if d != 0.0 else 0.0
+        L[j, j] = d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit
 def chol_psd(M: np.ndarray, L: np.ndarray) -> bool:  # pragma: no cover - compiled
     """Lower Cholesky factor of a symmetric PSD ``M (n, n)`` into ``L``; zero pivots allowed.
 
@@ -330,6 +362,16 @@ def chol_psd(M: np.ndarray, L: np.ndarray) -> bool:  # pragma: no cover - compil
             L[i, j] = s / d if d > 0.0 else 0.0
         for i in range(j):
             L[i, j] = 0.0
+    return True
+
+
+@njit
+def all_finite(X: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Every entry of the 2-D array ``X`` is finite."""
+    for i in range(X.shape[0]):
+        for j in range(X.shape[1]):
+            if not math.isfinite(X[i, j]):
+                return False
     return True
 
 

@@ -8,11 +8,13 @@ This module imports nothing from the rest of the project.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-__all__ = ["HALF_MAX", "as_finite_array", "check_int", "check_positive", "check_covariance", "check_square"]
+__all__ = ["HALF_MAX", "as_finite_array", "check_int", "check_real", "check_positive", "check_covariance",
+           "check_square"]
 
 
 def as_finite_array(value: Any, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -53,19 +55,41 @@ def check_positive(value: Any, name: str, *, allow_zero: bool = False, high: flo
     return v
 
 
-def check_int(value: Any, name: str, low: int = 1, high: int = 2**62) -> int:
-    """Return ``value`` as an ``int`` in ``[low, high]``: a Python or numpy integer, or a float with an integral
-    value (``2.0``).
+def check_int(value: Any, name: str, low: int = 1, high: int = 2**62, *, integral_float: bool = True) -> int:
+    """Return ``value`` as an ``int`` in ``[low, high]``: a Python or numpy integer, or (``integral_float``) a
+    float with an integral value (``2.0``).
 
     :raises ValueError: naming ``name`` and the range for anything else: a string, ``None``, a bool, NaN, inf,
         a fraction such as ``1.5``, or a value out of range (``1e300`` with the default ``high``).
     """
-    ok = not isinstance(value, bool | np.bool_) and isinstance(value, int | np.integer | float | np.floating)
+    kinds = int | np.integer | float | np.floating if integral_float else int | np.integer
+    ok = not isinstance(value, bool | np.bool_) and isinstance(value, kinds)
     if ok and isinstance(value, float | np.floating):
         ok = math.isfinite(value) and float(value).is_integer()
     if ok and low <= int(value) <= high:
         return int(value)
     raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+
+
+def check_real(value: Any, name: str, bound: str, ok: Callable[[float], bool], *, finite: bool = False) -> float:
+    """``value`` as a float for which ``ok(value)`` holds (NaN never passes a bound written as a comparison).
+
+    :param bound: the allowed range as the message states it, e.g. ``"[1, inf)"``.
+    :param finite: read ``value`` as :func:`as_finite_array` does (NaN and inf are rejected as not finite,
+        complex numbers as not real).
+    :raises ValueError: naming ``name`` and ``bound``; ``bool`` and strings are no real numbers.
+    """
+    try:
+        if isinstance(value, bool | np.bool_ | str) or np.iscomplexobj(value):
+            raise TypeError
+        v = float(as_finite_array(value, name, ())) if finite else float(value)
+    except (TypeError, ValueError) as exc:
+        if finite and isinstance(exc, ValueError):
+            raise
+        raise ValueError(f"{name} must be a real number, got {value!r}") from exc
+    if not ok(v):
+        raise ValueError(f"{name} must be in {bound}, got {value!r}")
+    return v
 
 
 def check_square(value: Any, name: str, n: int | None = None) -> np.ndarray:

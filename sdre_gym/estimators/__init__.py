@@ -66,11 +66,9 @@ _SYSTEMS = ("pendulum", "vanderpol", "vdp")
 def make_estimator(name: str, model: SDCModel, **kwargs: Any) -> Estimator:
     """Build an estimator by registry name.
 
-    :param name: one of :data:`ESTIMATORS` (``"sdre-kf"``, ``"ekf"``, ``"pf"``,
-        ``"ukf"``, ``"dekf"``); case-insensitive, ``_`` and ``-`` alike.
+    :param name: one of :data:`ESTIMATORS`, as :func:`estimator_key` reads it.
     :param model: the SDC model the filter uses.
-    :param kwargs: the estimator's own keyword arguments (``process_cov``,
-        ``meas_cov``, ``n_particles``, ``seed``, ...).
+    :param kwargs: the estimator's own keyword arguments (``process_cov``, ``meas_cov``, ``n_particles``, ...).
     :raises ValueError: for an unknown name.
     """
     return ESTIMATORS[estimator_key(name)](model, **kwargs)

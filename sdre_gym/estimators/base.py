@@ -12,21 +12,17 @@ NaN is a missing measurement under ``nan_policy="skip"`` (predict only, counted)
 
 from __future__ import annotations
 
-import contextlib
 import math
-import operator
 import time
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym.kernels import njit
+from sdre_gym.kernels import all_finite, njit
 from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
 
-__all__ = ["Estimator", "SeedLike", "scan_inputs", "all_finite", "MAX_SUBSTEPS", "check_substeps", "check_real",
-           "continuous_noise", "discrete_noise"]
+__all__ = ["Estimator", "SeedLike", "scan_inputs", "MAX_SUBSTEPS", "continuous_noise", "discrete_noise"]
 
 #: what ``reset(..., seed=...)`` accepts: an int, a SeedSequence, a Generator or None
 SeedLike = int | np.random.SeedSequence | np.random.Generator | None
@@ -38,42 +34,7 @@ _F64 = np.dtype(np.float64)
 MAX_SUBSTEPS = 10_000
 
 
-# ------------------------------------------------------------------------ option checks
-def check_substeps(value: Any, name: str = "substeps") -> int:
-    """``value`` as an ``int`` in ``[1, MAX_SUBSTEPS]``: a Python or numpy integer.
-
-    :raises ValueError: naming ``name`` and the range for anything else (``bool``, floats
-        such as ``1.5`` or ``4.0``, NaN, inf, strings, ``None``, a value out of range).
-    """
-    if not isinstance(value, bool | np.bool_):
-        with contextlib.suppress(TypeError):
-            k = operator.index(value)
-            if 1 <= k <= MAX_SUBSTEPS:
-                return int(k)
-    raise ValueError(f"{name} must be an integer in [1, {MAX_SUBSTEPS}], got {value!r}")
-
-
-def check_real(value: Any, name: str, bound: str, ok: Callable[[float], bool], *, finite: bool = False) -> float:
-    """``value`` as a float for which ``ok(value)`` holds (NaN never passes a bound written as a comparison).
-
-    :param bound: the allowed range as the message states it, e.g. ``"[1, inf)"``.
-    :param finite: read ``value`` as :func:`~sdre_gym.validation.as_finite_array` does (NaN and inf
-        are rejected as not finite, complex numbers as not real).
-    :raises ValueError: naming ``name`` and ``bound``; ``bool`` and strings are no real numbers.
-    """
-    try:
-        if isinstance(value, bool | np.bool_ | str) or np.iscomplexobj(value):
-            raise TypeError
-        v = float(as_finite_array(value, name, ())) if finite else float(value)
-    except (TypeError, ValueError) as exc:
-        if finite and isinstance(exc, ValueError):
-            raise
-        raise ValueError(f"{name} must be a real number, got {value!r}") from exc
-    if not ok(v):
-        raise ValueError(f"{name} must be in {bound}, got {value!r}")
-    return v
-
-
+# ------------------------------------------------------------------------ noise settings
 def continuous_noise(model: SDCModel, process_cov: Any, meas_cov: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Validated noise settings ``(W, R, R_c = R dt)`` of a continuous-time filter (SDRE-KF, EKF) on ``model``.
 
@@ -126,16 +87,6 @@ def scan_inputs(U: np.ndarray, Y: np.ndarray, miss: np.ndarray) -> int:  # pragm
         if m:
             code |= 4
     return code
-
-
-@njit
-def all_finite(X: np.ndarray) -> bool:  # pragma: no cover - compiled
-    """Every entry of the 2-D array ``X`` is finite."""
-    for i in range(X.shape[0]):
-        for j in range(X.shape[1]):
-            if not math.isfinite(X[i, j]):
-                return False
-    return True
 
 
 class Estimator:

@@ -10,14 +10,14 @@ EKF one step of ``dt`` with ``Q_d = process_cov dt^2`` and ``meas_cov``. The equ
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, check_substeps, continuous_noise, discrete_noise
+from sdre_gym.estimators.base import MAX_SUBSTEPS, Estimator, continuous_noise, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
+    chol_shifted,
     chol_solve_rows,
     flow_kernel,
     kernel_factory,
@@ -27,6 +27,7 @@ from sdre_gym.kernels import (
     residual_rows,
 )
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import check_int
 
 __all__ = ["ExtendedKalmanFilter", "DiscreteExtendedKalmanFilter", "predict_covariance", "joseph_update", "ekf_kernel"]
 
@@ -60,7 +61,7 @@ def joseph_update(  # pragma: no cover - compiled
     the PD measurement covariance ``R (p, p)`` (continuous EKF: ``R_c / h``, the exact
     measurement part of eq. (10) over a sub-step). ``PHt, Sm, Lc, K, T1, T2`` are scratch
     ``(n, p), (p, p), (p, p), (n, p), (n, n), (n, n)``. Returns ``False`` (``x``, ``P``
-    untouched) when ``S`` is not positive definite or not finite.
+    untouched) when ``S`` is not finite or not clearly positive definite (:func:`~sdre_gym.kernels.chol_shifted`).
     """
     n, p = x.shape[0], e.shape[0]
     matmul(P, H, PHt, True)
@@ -70,19 +71,8 @@ def joseph_update(  # pragma: no cover - compiled
             for b in range(n):
                 s += H[i, b] * PHt[b, j]
             Sm[i, j] = s
-    for j in range(p):  # Cholesky S = Lc Lc'
-        s = Sm[j, j]
-        for q in range(j):
-            s -= Lc[j, q] * Lc[j, q]
-        if not (s > 0.0 and math.isfinite(s)):
-            return False
-        d = math.sqrt(s)
-        Lc[j, j] = d
-        for i in range(j + 1, p):
-            s = Sm[i, j]
-            for q in range(j):
-                s -= Lc[i, q] * Lc[j, q]
-            Lc[i, j] = s / d
+    if not chol_shifted(Sm, Lc, 0.0):  # S = Lc Lc'
+        return False
     chol_solve_rows(Lc, PHt, K)  # K = P H' S^{-1}
     for a in range(n):
         s = 0.0
@@ -215,7 +205,7 @@ class ExtendedKalmanFilter(_JosephKalmanFilter):
             raise ValueError(f"ExtendedKalmanFilter is a continuous-time filter; use 'dekf', 'ukf', 'pf' or "
                              f"'sdre-kf' for a DiscreteModel (got {model!r})")
         self.process_cov, self.meas_cov, self.meas_intensity = continuous_noise(model, process_cov, meas_cov)
-        self.substeps = check_substeps(substeps)
+        self.substeps = check_int(substeps, "substeps", 1, MAX_SUBSTEPS, integral_float=False)
         h = self.dt / self.substeps
         self._setup(self.process_cov * h, self.meas_intensity / h, h, self.substeps, 2)  # W h, R_c / h
 

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numba.typed import List as TypedList
 
-from sdre_gym.estimators.base import Estimator, SeedLike, check_real, discrete_noise
+from sdre_gym.estimators.base import Estimator, SeedLike, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     chol_psd,
@@ -30,7 +30,7 @@ from sdre_gym.kernels import (
     residual_rows,
 )
 from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import check_int
+from sdre_gym.validation import check_int, check_real
 
 __all__ = ["ParticleFilter", "pf_kernel", "heun_kernel", "systematic_resample", "kernel_bandwidth",
            "INTEGRATORS", "LOG_WEIGHT_FLOOR", "MAX_INFLATION"]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike, check_substeps, continuous_noise, discrete_noise
+from sdre_gym.estimators.base import MAX_SUBSTEPS, Estimator, SeedLike, continuous_noise, discrete_noise
 from sdre_gym.kernels import (
     ModelRows,
     flow_kernel,
@@ -28,6 +28,7 @@ from sdre_gym.kernels import (
 )
 from sdre_gym.models.base import SDCModel
 from sdre_gym.riccati import RiccatiError, discrete_kalman_gain, kalman_gain, observer_companion_care_row
+from sdre_gym.validation import check_int
 
 __all__ = ["SDREKalmanFilter", "filter_gain", "companion_filter_are", "solved_are", "phi_correction_scalar",
            "phi_correction", "pack_constants", "sdre_kf_kernels", "discrete_filter_gain", "discrete_correction"]
@@ -282,7 +283,7 @@ class SDREKalmanFilter(Estimator):
     def __init__(self, model: SDCModel, process_cov: Any = None, meas_cov: Any = None, *, substeps: int = 1,
                  nan_policy: str = "skip") -> None:
         super().__init__(model, nan_policy=nan_policy)
-        self.substeps = check_substeps(substeps)
+        self.substeps = check_int(substeps, "substeps", 1, MAX_SUBSTEPS, integral_float=False)
         if self.rows.discrete:
             if self.substeps != 1:
                 raise ValueError(f"substeps must be 1 for a discrete-time model ({model!r}), got {substeps!r}")

@@ -16,9 +16,20 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sdre_gym.estimators.base import Estimator, SeedLike, all_finite, check_real, discrete_noise
-from sdre_gym.kernels import ModelRows, chol_solve_rows, flow_kernel, jit_if, kernel_factory, njit, residual_rows
+from sdre_gym.estimators.base import Estimator, SeedLike, discrete_noise
+from sdre_gym.kernels import (
+    ModelRows,
+    all_finite,
+    chol_shifted,
+    chol_solve_rows,
+    flow_kernel,
+    jit_if,
+    kernel_factory,
+    njit,
+    residual_rows,
+)
 from sdre_gym.models.base import SDCModel
+from sdre_gym.validation import check_real
 
 __all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "merwe_weights", "chol_jitter", "sigma_points",
            "weighted_outer", "resolved", "ukf_kernel"]
@@ -26,8 +37,6 @@ __all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "merwe_weights", "
 #: relative diagonal jitters tried, in order, by :func:`chol_jitter` (times ``trace / n``)
 JITTERS: tuple[float, ...] = (1e-12, 1e-9, 1e-6, 1e-3, 1.0)
 _JITTERS = np.array(JITTERS)
-#: a Cholesky pivot at or below this fraction of its diagonal entry counts as lost definiteness
-PIVOT_RTOL = 1e-14
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -38,8 +47,7 @@ def sigma_point_parameters(alpha: Any, beta: Any, kappa: Any, n: int) -> tuple[f
     :param beta: prior-knowledge weight of the central point, in ``[0, inf)`` (2: optimal for Gaussians).
     :param kappa: secondary scaling, in ``(-n, inf)``; ``None`` means ``max(3 - n, 0)``.
     :param n: state dimension.
-    :raises ValueError: naming the parameter and its range, or if ``alpha**2 (n + kappa)`` is not
-        a positive normal number.
+    :raises ValueError: naming the parameter and its range, or where ``alpha**2 (n + kappa)`` is not positive normal.
     """
     a = check_real(alpha, "alpha", "(0, 1]", lambda v: 0.0 < v <= 1.0, finite=True)
     b = check_real(beta, "beta", "[0, inf)", lambda v: v >= 0.0, finite=True)
@@ -81,43 +89,15 @@ def chol_jitter(M: np.ndarray, L: np.ndarray) -> int:  # pragma: no cover - comp
             if not math.isfinite(M[i, j]):
                 return 2
         trace += M[i, i]
-    if _chol_shifted(M, L, 0.0):
+    if chol_shifted(M, L, 0.0):
         return 0
     mean_var = trace / n
     if not mean_var > 0.0:
         return 3
     for r in _JITTERS:
-        if _chol_shifted(M, L, r * mean_var):
+        if chol_shifted(M, L, r * mean_var):
             return 1
     return 3
-
-
-@njit
-def _chol_shifted(M: np.ndarray, L: np.ndarray, shift: float) -> bool:  # pragma: no cover - compiled
-    """Cholesky of ``M + shift I`` into ``L``; ``False`` at a pivot that is not clearly positive."""
-    n = M.shape[0]
-    for j in range(n):
-        djj = M[j, j] + shift
-        s = djj
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if s > PIVOT_RTOL * abs(djj) and s > 0.0:
-            d = math.sqrt(s)
-        elif s == 0.0 and djj == 0.0:  # an exactly zero row: a direction known exactly
-            d = 0.0
-        else:
-            return False
-        for i in range(j + 1, n):
-            t = M[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            if d == 0.0 and t != 0.0:
-                return False
-            L[i, j] = t / d if d != 0.0 else 0.0
-        L[j, j] = d
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
 
 
 @njit
