@@ -57,10 +57,8 @@ def _wrap(env: Any, estimator: Any, estimator_kwargs: dict[str, Any] | None, inc
     return with_estimator(env, estimator, wrapper, estimator_kwargs, include_covariance)
 
 
-def make_pendulum(
-    *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None, include_covariance: bool = False,
-    **kwargs: Any,
-) -> gym.Env:
+def make_pendulum(*, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
+                  include_covariance: bool = False, **kwargs: Any) -> gym.Env:
     """Entry point of ``SDREPendulum-v0``: :class:`~sdre_gym.envs.SDREPendulumEnv`, wrapped in
     :class:`~sdre_gym.wrappers.EstimatedObservation` when ``estimator`` is given.
 
@@ -75,10 +73,8 @@ def make_pendulum(
     return _wrap(SDREPendulumEnv(**kwargs), estimator, estimator_kwargs, include_covariance, vector=False)
 
 
-def make_vanderpol(
-    *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None, include_covariance: bool = False,
-    **kwargs: Any,
-) -> gym.Env:
+def make_vanderpol(*, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
+                   include_covariance: bool = False, **kwargs: Any) -> gym.Env:
     """Entry point of ``SDREVanDerPol-v0`` (:class:`~sdre_gym.envs.SDREVanDerPolEnv`); parameters as
     :func:`make_pendulum`."""
     from sdre_gym.envs.vanderpol import SDREVanDerPolEnv
@@ -86,15 +82,11 @@ def make_vanderpol(
     return _wrap(SDREVanDerPolEnv(**kwargs), estimator, estimator_kwargs, include_covariance, vector=False)
 
 
-def make_pendulum_vector(
-    num_envs: int = 1, *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
-    include_covariance: bool = False, **kwargs: Any,
-) -> Any:
+def make_pendulum_vector(num_envs: int = 1, *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
+                         include_covariance: bool = False, **kwargs: Any) -> Any:
     """Vector entry point of ``SDREPendulum-v0`` (``gym.make_vec``): :class:`~sdre_gym.envs.SDREPendulumVectorEnv`,
-    wrapped in :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` when ``estimator`` is given.
-
-    ``estimator`` (``None``: the bare vector env), ``estimator_kwargs``, ``include_covariance`` (each copy's
-    ``diag(cov)``): as :func:`make_pendulum`.
+    wrapped in :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation` when ``estimator`` is given;
+    ``estimator``, ``estimator_kwargs`` and ``include_covariance`` (each copy's ``diag(cov)``) as :func:`make_pendulum`.
 
     :param num_envs: number of copies.
     :param kwargs: :class:`~sdre_gym.envs.SDREVectorEnv` keywords (``max_episode_steps``, ``rng``, env and
@@ -102,19 +94,15 @@ def make_pendulum_vector(
     """
     from sdre_gym.envs.vector import SDREPendulumVectorEnv
 
-    return _wrap(SDREPendulumVectorEnv(num_envs, **kwargs), estimator, estimator_kwargs, include_covariance,
-                 vector=True)
+    return _wrap(SDREPendulumVectorEnv(num_envs, **kwargs), estimator, estimator_kwargs, include_covariance, True)
 
 
-def make_vanderpol_vector(
-    num_envs: int = 1, *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
-    include_covariance: bool = False, **kwargs: Any,
-) -> Any:
+def make_vanderpol_vector(num_envs: int = 1, *, estimator: Any = None, estimator_kwargs: dict[str, Any] | None = None,
+                          include_covariance: bool = False, **kwargs: Any) -> Any:
     """Vector entry point of ``SDREVanDerPol-v0``; parameters as :func:`make_pendulum_vector`."""
     from sdre_gym.envs.vector import SDREVanDerPolVectorEnv
 
-    return _wrap(SDREVanDerPolVectorEnv(num_envs, **kwargs), estimator, estimator_kwargs, include_covariance,
-                 vector=True)
+    return _wrap(SDREVanDerPolVectorEnv(num_envs, **kwargs), estimator, estimator_kwargs, include_covariance, True)
 
 
 # gymnasium.make reads the creator's metadata to check render_mode
