@@ -21,9 +21,8 @@ and, optional (``None``: the defaults below)::
     res_x(x, x_ref, p, out)      state residual (default x - x_ref)
     mean_x(points, w, p, out)    weighted mean of states points (K, n), weights (K,) (default w @ points)
 
-A kernel factory (:func:`kernel_factory`) takes a :class:`ModelRows` and returns the compiled (or
-plain) function, memoised: each kernel is compiled once per process. This module imports nothing from
-the rest of the project.
+Kernels are built by memoised factories (:func:`kernel_factory`). This module imports nothing from the
+rest of the project.
 """
 
 from __future__ import annotations
@@ -59,11 +58,8 @@ def jit_if(fn: Callable[..., Any], jit: bool, *, inline: bool = False) -> Callab
 
 
 def quiet_if_python(fn: Callable[..., Any], jit: bool) -> Callable[..., Any]:
-    """A kernel as :func:`jit_if` builds it; run as Python, numpy's floating-point warnings are off.
-
-    The kernels detect overflow and NaN themselves and count or report them (as the compiled code does,
-    silently), so the Python run of the same code must not warn either.
-    """
+    """A kernel as :func:`jit_if` builds it; run as Python, numpy's floating-point warnings are off (kernels
+    detect overflow and NaN themselves, and the compiled code does not warn either)."""
     if jit:
         return njit(fn)
 
@@ -162,11 +158,9 @@ def flow_kernel(rows: ModelRows, tangent: bool = False) -> Callable[..., None]:
     ``flow(x (n,), u (m,), p, h, k, out (n,), work (5, n))``: ``out`` (may be ``x`` itself) receives
     ``Phi(x, u)``; ``work`` is scratch space. With ``tangent``,
     ``flowjac(x, u, p, h, k, out, F (n, n), work, D (6, n, n), Fu (n, m), H (p, n))`` also writes
-    ``F = d Phi / dx``, each RK4 stage differentiated with the model's ``jac`` row:
-    ``F = prod_j (I + h/6 (D1 + 2 D2 + 2 D3 + D4))`` with ``D1 = J(x)``, ``D2 = J(x2)(I + h/2 D1)``,
-    ``D3 = J(x3)(I + h/2 D2)``, ``D4 = J(x4)(I + h D3)`` (``D``, ``Fu``, ``H`` scratch); ``out`` is the
-    same operations' value either way. For a discrete-time model (``rows.step``) the flow is its map,
-    applied once (``h`` and ``k`` are ignored), and ``F`` its Jacobian ``dF/dx`` from the ``jac`` row.
+    ``F = d Phi / dx``, each RK4 stage differentiated with the model's ``jac`` row (docs/design.md, "How the
+    code runs"; ``D``, ``Fu``, ``H`` scratch); ``out`` is the same value either way. For a discrete-time
+    model (``rows.step``) the flow is its map, applied once (``h``, ``k`` ignored), and ``F = dF/dx`` its ``jac``.
     """
     f, jac, step = rows.f, rows.jac, rows.step
     n_const = rows.dims[0] if rows.dims is not None else 0

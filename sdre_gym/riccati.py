@@ -1,16 +1,11 @@
 """Continuous- and discrete-time algebraic Riccati equations, LQR and Kalman gains, rank tests.
 
-SDRE control (paper eqs. 3-4) solves ``A'P + PA - P B R^{-1} B' P + Q = 0``, ``K = R^{-1} B' P``,
-``u = -K (x - x*)``, and the SDRE Kalman filter (paper eq. 15) the dual equation with ``(A', C')``,
-``A S + S A' - S C' R^{-1} C S + Q = 0``, ``L = S C' R^{-1}``. Both go through :func:`solve_care`
-(:func:`lqr_gain`, :func:`kalman_gain`), which picks the fastest exact method: the closed forms of the
-companion form (:func:`companion_care`, :func:`observer_companion_care`; the kernels call their compiled
-rows :func:`companion_care_row`, :func:`observer_companion_care_row`), else verified Hamiltonian
-eigenvectors for ``n <= 6``, else scipy (docs/design.md, "One Riccati solver, two uses").
-
-Discrete-time maps ``x_{k+1} = A x_k + B u_k`` (discrete SDRE control and the discrete SDRE-KF of a
-:class:`~sdre_gym.models.DiscreteModel`) solve ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q``,
-``K = (R + B'PB)^{-1} B'PA`` through :func:`solve_dare` (:func:`dlqr_gain`, :func:`discrete_kalman_gain`).
+SDRE control (paper eqs. 3-4) and the SDRE Kalman filter (paper eq. 15, the dual with ``(A', C')``) both go
+through :func:`solve_care` (:func:`lqr_gain`, :func:`kalman_gain`), which picks the fastest exact method: the
+companion form's closed forms (:func:`companion_care`, :func:`observer_companion_care`; kernels call their
+compiled rows), else verified Hamiltonian eigenvectors for ``n <= 6``, else scipy (docs/design.md, "One
+Riccati solver, two uses"). Discrete-time maps (a :class:`~sdre_gym.models.DiscreteModel`) go through
+:func:`solve_dare` (:func:`dlqr_gain`, :func:`discrete_kalman_gain`).
 
 Every solution is checked: an equation with no stabilising solution raises :class:`RiccatiError`
 (a subclass of ``numpy.linalg.LinAlgError``); no other ``LinAlgError`` escapes, and no NaN is returned.
@@ -19,6 +14,7 @@ Every solution is checked: an equation with no stabilising solution raises :clas
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -263,19 +259,14 @@ def _hamiltonian_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarra
     return P, step
 
 
-def _scipy_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray | None:
-    """``scipy.linalg.solve_continuous_are``, or ``None`` where it finds no finite solution."""
-    import warnings
+def _scipy(name: str, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``scipy.linalg.<name>(A, B, Q, R)`` symmetrised, with its floating-point warnings silenced."""
+    import scipy.linalg
 
-    from scipy.linalg import solve_continuous_are
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            P = solve_continuous_are(A, B, Q, R)
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    return 0.5 * (P + P.T)
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        P = getattr(scipy.linalg, name)(A, B, Q, R)
+        return 0.5 * (P + P.T)
 
 
 def _dense_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, method: str) -> np.ndarray:
@@ -293,7 +284,10 @@ def _dense_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, met
             P_h, step = found
             if step <= _CONVERGED:
                 return P_h
-    P_s = _scipy_solve(A, B, Q, R)
+    try:
+        P_s = _scipy("solve_continuous_are", A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError):
+        P_s = None
     if P_s is not None and _stabilising(A, B, R, P_s):
         return P_s
     if P_h is not None and step <= _USABLE:
@@ -413,17 +407,11 @@ def solve_dare(A: Any, B: Any, Q: Any, R: Any, *, validate: bool = True) -> np.n
         or an eigenvalue of the closed loop would sit on the unit circle).
     :raises ValueError: on bad input (shapes, NaN/inf, non-PSD ``Q``, non-PD ``R``).
     """
-    import warnings
-
-    from scipy.linalg import solve_discrete_are
-
     if validate:
         A, B, Q, R = _validate(A, B, Q, R)
     try:
-        with warnings.catch_warnings(), np.errstate(all="ignore"):
-            warnings.simplefilter("ignore", RuntimeWarning)
-            P = solve_discrete_are(A, B, Q, R)
-            P = 0.5 * (P + P.T)
+        P = _scipy("solve_discrete_are", A, B, Q, R)
+        with np.errstate(all="ignore"):
             ok = bool(np.all(np.isfinite(P)))
             if ok:
                 Acl = A - B @ _dlqr_from(A, B, R, P)
