@@ -39,14 +39,9 @@ __all__ = [
     "PAPER_PRIOR_COV",
 ]
 
-#: every estimator by registry name
-ESTIMATORS: dict[str, type[Estimator]] = {
-    "sdre-kf": SDREKalmanFilter,
-    "ekf": ExtendedKalmanFilter,
-    "pf": ParticleFilter,
-    "ukf": UnscentedKalmanFilter,
-    "dekf": DiscreteExtendedKalmanFilter,
-}
+#: every estimator by registry name (its class's ``name``)
+ESTIMATORS: dict[str, type[Estimator]] = {cls.name: cls for cls in (
+    SDREKalmanFilter, ExtendedKalmanFilter, ParticleFilter, UnscentedKalmanFilter, DiscreteExtendedKalmanFilter)}
 
 #: the three filters the paper compares
 PAPER_ESTIMATORS: tuple[str, ...] = ("sdre-kf", "ekf", "pf")

@@ -92,14 +92,13 @@ def scan_inputs(U: np.ndarray, Y: np.ndarray, miss: np.ndarray) -> int:  # pragm
 class Estimator:
     """State estimator: ``reset(mean, cov)``, then ``update(u, y)`` once per sample interval.
 
-    Subclasses implement :meth:`_reset` and :meth:`_update` on the batch arrays
-    ``self._X (N, n)`` (and, where they keep one, ``self._P (N, n, n)``), and may
-    extend :attr:`counters`.
+    Subclasses implement :meth:`_reset` and :meth:`_update` on the batch arrays ``self._X (N, n)`` (and,
+    where they keep one, ``self._P (N, n, n)``), and may extend :attr:`counters`.
 
-    :param model: the :class:`~sdre_gym.models.base.SDCModel` the filter uses
-        (dynamics, measurement, ``dt``, default noise levels).
-    :param nan_policy: ``"skip"`` (a NaN measurement is a missing one: predict
-        only, count it) or ``"raise"`` (``ValueError``).
+    :param model: the :class:`~sdre_gym.models.base.SDCModel` the filter uses (dynamics, measurement,
+        ``dt``, default noise levels).
+    :param nan_policy: ``"skip"`` (a NaN measurement is a missing one: predict only, count it) or
+        ``"raise"`` (``ValueError``).
     """
 
     #: registry name, e.g. ``"sdre-kf"``
@@ -128,9 +127,8 @@ class Estimator:
         self._miss = np.zeros(1, dtype=bool)
         #: the model's parameter vector as one row ``(1, k)``, shared by every copy
         self._params = np.ascontiguousarray(model.rows().params.reshape(1, -1))
-        #: wall time spent in :meth:`update` since construction, in s, and the number of calls, both
-        #: without the first call (which compiles the kernel in a fresh process; its time is
-        #: :attr:`first_update_seconds`)
+        #: wall time in :meth:`update` since construction, in s, and the number of calls, both without the
+        #: first call (which compiles the kernel in a fresh process; its time is :attr:`first_update_seconds`)
         self.update_seconds = 0.0
         self.update_calls = 0
         self.first_update_seconds: float | None = None
@@ -159,25 +157,20 @@ class Estimator:
         """Start from the prior ``x_0 ~ N(mean, cov)``; clears the counters of the copies reset.
 
         :param mean: prior mean ``(n,)`` (one filter) or ``(N, n)`` (a batch of ``N``), finite.
-        :param cov: prior covariance ``(n, n)`` (every copy) or ``(N, n, n)``,
-            symmetric PSD (a scalar or a vector of variances means a diagonal matrix).
-        :param seed: seeds the estimator's own random generator (only the particle
-            filter draws); ``None`` keeps its current generator.
-        :param mask: batches only: ``(N,)`` booleans, reset only these copies
-            (``None``: all). Requires an earlier reset of the same batch size.
+        :param cov: prior covariance ``(n, n)`` (every copy) or ``(N, n, n)``, symmetric PSD (a scalar
+            or a vector of variances means a diagonal matrix).
+        :param seed: seeds the estimator's own generator (only the particle filter draws); ``None`` keeps it.
+        :param mask: batches only: ``(N,)`` booleans, reset only these copies (``None``: all); needs an
+            earlier reset of the same batch size.
         :returns: the estimate after the reset, ``(n,)`` or ``(N, n)``.
         :raises ValueError: on a wrong shape, NaN/inf, or a non-PSD ``cov``.
         """
         n = self.n_state
         mean = as_finite_array(mean, "mean")
-        if mean.ndim == 1 and mean.shape == (n,):
-            batched, N = False, 1
-            means = mean.reshape(1, n)
-        elif mean.ndim == 2 and mean.shape[1] == n and mean.shape[0] >= 1:
-            batched, N = True, mean.shape[0]
-            means = mean
-        else:
+        if mean.ndim not in (1, 2) or mean.shape[-1] != n or mean.size == 0:
             raise ValueError(f"mean must have shape ({n},) or (N, {n}), got {mean.shape}")
+        batched, means = mean.ndim == 2, mean.reshape(-1, n)
+        N = means.shape[0]
         if mask is not None:
             if not batched or self._X is None or self._X.shape[0] != N or not self.batched:
                 raise ValueError("mask needs a batch (mean of shape (N, n)) reset before with the same N")
@@ -212,11 +205,10 @@ class Estimator:
     def update(self, u: Any, y: Any, active: Any = None) -> np.ndarray:
         """Advance the estimate over one sample interval and condition on the new measurement.
 
-        :param u: the action ``u_k`` applied over ``[t_k, t_{k+1}]`` (after any
-            clipping): ``(m,)`` for one filter, ``(N, m)`` (or ``(N,)`` when ``m == 1``)
-            for a batch; finite.
-        :param y: the measurement ``y_{k+1}`` at ``t_{k+1}``: ``(p,)``, or ``(N, p)``
-            (``(N,)`` when ``p == 1``); NaN marks a missing measurement (``nan_policy``).
+        :param u: the action ``u_k`` applied over ``[t_k, t_{k+1}]`` (after any clipping): ``(m,)`` for one
+            filter, ``(N, m)`` (or ``(N,)`` when ``m == 1``) for a batch; finite.
+        :param y: the measurement ``y_{k+1}`` at ``t_{k+1}``: ``(p,)``, or ``(N, p)`` (``(N,)`` when
+            ``p == 1``); NaN marks a missing measurement (``nan_policy``).
         :param active: batches only: ``(N,)`` booleans, update only these copies.
         :returns: the new mean ``(n,)`` or ``(N, n)`` (a copy).
         :raises ValueError: on a wrong shape or a non-finite ``u``, an infinite ``y``.

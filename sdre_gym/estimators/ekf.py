@@ -1,11 +1,9 @@
 """Extended Kalman filters: the paper's continuous-time EKF (Sec. III-A, eqs. 7-11) and a discrete cross-check.
 
-Both run one kernel (:func:`ekf_kernel`): per sub-step, predict with the model's RK4 flow and
-``P^- = F P F' + Q`` (``F`` the flow's exact Jacobian), then a Joseph-form Kalman update. The
-continuous EKF uses ``Q = W h`` and measurement covariance ``R_c / h`` over sub-steps of ``h``
-(the exact solution of each part of its splitting, stable for any prior or ``R_c``); the discrete
-EKF one step of ``dt`` with ``Q_d = process_cov dt^2`` and ``meas_cov``. The equations:
-``docs/estimators.md``, "The equations". The continuous EKF refuses a discrete-time model.
+Both run :func:`ekf_kernel`: per step, predict with the model's RK4 flow and ``P^- = F P F' + Q`` (``F`` the
+flow's exact Jacobian), then a Joseph-form Kalman update; the continuous EKF with ``Q = W h`` and ``R_c / h``
+over sub-steps of ``h`` (each part of its splitting exact), the discrete EKF with one step of ``dt``. The
+equations: ``docs/estimators.md``, "The equations". The continuous EKF refuses a discrete-time model.
 """
 
 from __future__ import annotations
@@ -104,12 +102,11 @@ def joseph_update(  # pragma: no cover - compiled
 def ekf_kernel(rows: ModelRows) -> Any:
     """The EKF update kernel (continuous and discrete EKF alike) for a model's rows.
 
-    ``update(X (N, n), Pc (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), P (Np, k),
-    QR (2, q, q), hm, ms, k, col, counts (N, C))``, ``Q = QR[0, :n, :n]``, ``R = QR[1, :p, :p]``:
-    ``k`` times, predict with ``ms`` RK4 steps of ``hm`` s and ``P = F P F' + Q``, then, with a
-    measurement, the Joseph update with ``R``; ``counts[i, col] += k`` when ``col >= 0``. A
-    copy whose innovation covariance is not PD (only from overflow) gets a NaN estimate, which
-    the base class reports.
+    ``update(X (N, n), Pc (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), P (Np, k), QR (2, q, q),
+    hm, ms, k, col, counts (N, C))``, ``Q = QR[0, :n, :n]``, ``R = QR[1, :p, :p]``: ``k`` times, predict
+    with ``ms`` RK4 steps of ``hm`` s and ``P = F P F' + Q``, then, with a measurement, the Joseph update
+    with ``R``; ``counts[i, col] += k`` when ``col >= 0``. A copy whose innovation covariance is not PD
+    (only from overflow) gets a NaN estimate, which the base class reports.
     """
     hrow, jac = rows.h, rows.jac
     res_y = residual_rows(rows)[0]

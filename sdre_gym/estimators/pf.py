@@ -1,9 +1,5 @@
-"""Particle filter: the paper's bootstrap filter (Sec. III-B, eqs. 12-13), with a regulariser that
-keeps the posterior's first two moments.
-
-One step per copy in one kernel (:func:`pf_kernel`), weights in log space: predict each particle
-with the model's flow plus ``dt w``, weight by the measurement likelihood, estimate by the weighted
-moments (before resampling), resample systematically and apply the Liu-West kernel. The step list:
+"""Particle filter: the paper's bootstrap filter (Sec. III-B, eqs. 12-13) with a regulariser that keeps the
+posterior's first two moments; one step per copy in :func:`pf_kernel`, weights in log space. The step list:
 ``docs/estimators.md``, "The equations"; the rules: :class:`ParticleFilter`.
 """
 
@@ -11,7 +7,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from numba.typed import List as TypedList
@@ -47,18 +43,16 @@ INTEGRATORS = ("rk4", "heun")
 
 # ------------------------------------------------------------------- model-independent helpers
 def kernel_bandwidth(n_particles: int, n_state: int) -> float:
-    """Silverman's optimal Gaussian-kernel bandwidth ``(4 / (P (n + 2)))^(1 / (n + 4))`` (Musso,
-    Oudjane and Le Gland, 2001), in units of the cloud's spread. :param n_particles: ``P``.
-    :param n_state: ``n``."""
+    """Silverman's optimal Gaussian-kernel bandwidth ``(4 / (P (n + 2)))^(1 / (n + 4))`` for ``P = n_particles``
+    and ``n = n_state`` (Musso, Oudjane and Le Gland, 2001), in units of the cloud's spread."""
     return (4.0 / (n_particles * (n_state + 2))) ** (1.0 / (n_state + 4))
 
 
 @njit
 def systematic_resample(w: np.ndarray, u0: float, idx: np.ndarray) -> None:  # pragma: no cover - compiled
-    """Systematic resampling (as ``np.searchsorted(np.cumsum(w), (u0 + j) / P, side="right")`` and
-    filterpy's): ``idx[j]`` is the first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]``, never beyond
-    the last particle of positive weight. :param w: weights ``(P,)``; :param u0: uniform in
-    ``[0, 1)``; :param idx: ``(P,)`` integer output.
+    """Systematic resampling of weights ``w (P,)`` with one uniform ``u0`` in ``[0, 1)``, into ``idx (P,)``
+    (as ``np.searchsorted(np.cumsum(w), (u0 + j) / P, side="right")`` and filterpy's): ``idx[j]`` is the
+    first ``i`` with ``(u0 + j) / P < w[0] + ... + w[i]``, never beyond the last particle of positive weight.
     """
     P = w.shape[0]
     last = P - 1
@@ -417,27 +411,18 @@ class ParticleFilter(Estimator):
     One filter or a batch of ``N`` copies, ``P = n_particles`` particles each; the step is
     :func:`pf_kernel` (compiled for compiled rows, else the same code run as Python).
 
-    **Propagation**: the ``integrator`` over the interval plus ``dt w``, ``w ~ N(0, process_cov)``
-    (a :class:`~sdre_gym.models.DiscreteModel`'s map as it is): ``"heun"`` (:func:`heun_kernel`
-    on the model's ``substeps``; its error is far below the paper systems' process noise) or
-    ``"rk4"`` (the env's flow). **Resampling**: systematic, when ``ESS < resample_threshold * P``
-    (``1.0``: every corrected step, as in the paper) or a particle died. **Regularisation**: after
-    each resampling the Liu-West kernel (Liu and West, 2001) with the moments before resampling,
-    ``h = regularization *`` :func:`kernel_bandwidth`, ``a^2 + h^2 = 1`` (mean and covariance
-    kept) and jitter scale ``h'^2 = h^2 + kappa - 1``, ``kappa = (1 - 1/P) ESS / (ESS - 1)`` (it
-    undoes a weighted covariance's small-sample shrinkage); an angle's mean is taken on each
-    particle's branch. ``regularization=0`` is the plain bootstrap filter.
-
-    **Dead particles**: non-finite, or outside the escape box ``x* - c (x* - state_low) <= x <=
-    x* + c (state_high - x*)`` (``c = escape_factor``): weight 0, counted, replaced at the
-    resampling this forces. All dead: :class:`FloatingPointError`.
-
-    **Lost track.** A correction is degenerate when no live particle's log-likelihood is finite
-    and ``>= min_log_likelihood``. An isolated one is skipped; the ``recover_after``-th in a row
-    re-seeds with uniform weights from ``N(m + K r, (I - K H) lam S)``: ``m``, ``S`` the predicted
-    moments (plus ``Qd``), ``H = dh/dx(m)``, ``r = res_y(y, h(m))``, ``K = lam S H' (lam H S H' +
-    R)^{-1}`` and ``lam`` the smallest in ``[1, MAX_INFLATION]`` with ``r' (lam H S H' + R)^{-1} r
-    = p`` (a re-seed that is not finite is skipped).
+    **Propagation**: the ``integrator`` plus ``dt w``, ``w ~ N(0, process_cov)`` (a
+    :class:`~sdre_gym.models.DiscreteModel`'s map as it is): ``"heun"`` (:func:`heun_kernel` on the
+    model's ``substeps``; its error is far below the paper systems' process noise) or ``"rk4"`` (the
+    env's flow). **Resampling**: systematic, when ``ESS < resample_threshold * P`` (``1.0``: every
+    corrected step, as in the paper) or a particle died, then the Liu-West kernel with bandwidth
+    ``h = regularization *`` :func:`kernel_bandwidth`, which keeps mean and covariance
+    (``regularization=0``: the plain bootstrap filter). **Dead particles**: non-finite, or outside the
+    escape box ``x* - c (x* - state_low) <= x <= x* + c (state_high - x*)`` (``c = escape_factor``):
+    weight 0, counted; all dead: :class:`FloatingPointError`. **Lost track**: a correction where no
+    live particle's log-likelihood is finite and ``>= min_log_likelihood`` is skipped; the
+    ``recover_after``-th in a row re-seeds the cloud from an inflated Kalman update at the
+    measurement. The formulas: ``docs/estimators.md``, "PF".
 
     **Random numbers**: each copy owns a :class:`numpy.random.Generator` (never the global RNG),
     so a seed, a pickle or a copy reproduces the run bit for bit. A seed (the constructor's, used
@@ -466,8 +451,7 @@ class ParticleFilter(Estimator):
 
     name = "pf"
     time_model = "discrete"
-    counters: ClassVar[tuple[str, ...]] = ("steps", "missing_measurements", "resamples", "dead_particles",
-                                           "skipped_corrections", "recoveries")
+    counters = Estimator.counters + ("resamples", "dead_particles", "skipped_corrections", "recoveries")
 
     def __init__(
         self,

@@ -1,10 +1,8 @@
 """The SDRE Kalman filter: paper Sec. III-C, eqs. (14)-(16).
 
-The steady-state Kalman-Bucy filter of the frozen SDC model, its gain ``L = S C' R_c^{-1}``
-re-solved from the filter ARE at the estimate. Each of ``substeps`` sub-steps predicts with the
-model's RK4 flow, solves the ARE at the prediction and applies the exact solution of the frozen
-correction ODE, ``x^+ = x^- + L h phi(C L h) (y - h(x^-))``; a discrete-time model gets the
-discrete SDRE-KF (the filter DARE). The equations: ``docs/estimators.md``, "The equations".
+The steady-state Kalman-Bucy filter of the frozen SDC model, its gain re-solved from the filter ARE at
+the estimate every sub-step, with the exact solution of the frozen correction ODE; a discrete-time model
+gets the discrete SDRE-KF (the filter DARE). The equations: ``docs/estimators.md``, "The equations".
 """
 
 from __future__ import annotations

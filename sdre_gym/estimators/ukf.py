@@ -1,18 +1,15 @@
 """Unscented Kalman filter with Merwe scaled sigma points on the model's RK4 flow (an extra baseline).
 
-Not in the paper: a second discrete-time reference beside the particle filter. The equations of
-Wan and van der Merwe (2000), as filterpy's ``UnscentedKalmanFilter`` with
-``MerweScaledSigmaPoints`` runs them (``docs/estimators.md``, "The equations"); a NaN measurement
-skips the correction. A covariance that lost definiteness by rounding is refactored with a
-diagonal jitter (:func:`chol_jitter`, counted as ``cov_repairs``); what cannot be repaired raises
-:class:`FloatingPointError` (see :class:`UnscentedKalmanFilter`).
+Not in the paper: a second discrete-time reference beside the particle filter, the equations of Wan and
+van der Merwe (2000) as filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` runs them
+(``docs/estimators.md``, "The equations"), with repaired factorisations (:func:`chol_jitter`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -32,7 +29,7 @@ from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import check_real
 
 __all__ = ["UnscentedKalmanFilter", "sigma_point_parameters", "merwe_weights", "chol_jitter", "sigma_points",
-           "weighted_outer", "resolved", "ukf_kernel"]
+           "weighted_outer", "ukf_kernel"]
 
 #: relative diagonal jitters tried, in order, by :func:`chol_jitter` (times ``trace / n``)
 JITTERS: tuple[float, ...] = (1e-12, 1e-9, 1e-6, 1e-3, 1.0)
@@ -76,11 +73,9 @@ def merwe_weights(n: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
 # ------------------------------------------------------------------ model-independent helpers
 @njit
 def chol_jitter(M: np.ndarray, L: np.ndarray) -> int:  # pragma: no cover - compiled
-    """Lower factor ``L (n, n)``, ``L L' = M``, of a symmetric ``M (n, n)``: plain Cholesky when every
-    pivot exceeds :data:`PIVOT_RTOL` times its diagonal entry (an exactly zero row gives a zero
-    column), else of ``M + r (trace(M) / n) I`` for the first ``r`` of :data:`JITTERS` that works.
-
-    :returns: 0 (as is), 1 (jittered), 2 (``M`` not finite), 3 (not factorable).
+    """Lower factor ``L (n, n)``, ``L L' = M``, of a symmetric ``M (n, n)``: :func:`~sdre_gym.kernels.chol_shifted`
+    of ``M``, else of ``M + r (trace(M) / n) I`` for the first ``r`` of :data:`JITTERS` that works.
+    Returns 0 (as is), 1 (jittered), 2 (``M`` not finite) or 3 (not factorable).
     """
     n = M.shape[0]
     trace = 0.0
@@ -114,18 +109,6 @@ def sigma_points(x: np.ndarray, L: np.ndarray, sig: np.ndarray) -> None:  # prag
 
 
 @njit
-def resolved(x: np.ndarray, P: np.ndarray, spread: float) -> bool:  # pragma: no cover - compiled
-    """Whether every component of ``x (n,)`` with a positive variance in ``P (n, n)`` moves by its
-    sigma-point offset ``sqrt(spread * P_aa)``; ``False`` when the mean is so large that the offset
-    is lost in its rounding (the unscented transform would return rounding noise)."""
-    for a in range(x.shape[0]):
-        v = spread * P[a, a]
-        if v > 0.0 and x[a] + math.sqrt(v) == x[a]:
-            return False
-    return True
-
-
-@njit
 def weighted_outer(D: np.ndarray, E: np.ndarray, Wc: np.ndarray, noise: np.ndarray, out: np.ndarray,
                    sym: bool) -> None:  # pragma: no cover - compiled
     """``out (d, e) = sum_s Wc_s D_s E_s' + noise`` for deviations ``D (2n+1, d)``, ``E (2n+1, e)``;
@@ -152,13 +135,19 @@ _KINDS = ("", "is not finite",
 
 @njit
 def _estimate_kind(x: np.ndarray, P: np.ndarray, spread: float) -> int:  # pragma: no cover - compiled
-    """The failure kind of an estimate ``x (n,)``, ``P (n, n)``: 0 (none), ``_NOT_FINITE`` or ``_UNRESOLVED``."""
+    """The failure kind of an estimate ``x (n,)``, ``P (n, n)``: 0 (none), ``_NOT_FINITE``, or ``_UNRESOLVED``
+    where a component of positive variance does not move by its sigma-point offset ``sqrt(spread P_aa)``
+    (the mean is so large that the offset is lost in its rounding: the transform would return noise)."""
     for a in range(x.shape[0]):
         if not math.isfinite(x[a]):
             return _NOT_FINITE
     if not all_finite(P):
         return _NOT_FINITE
-    return 0 if resolved(x, P, spread) else _UNRESOLVED
+    for a in range(x.shape[0]):
+        v = spread * P[a, a]
+        if v > 0.0 and x[a] + math.sqrt(v) == x[a]:
+            return _UNRESOLVED
+    return 0
 
 
 @njit
@@ -192,13 +181,11 @@ def _store(xs: np.ndarray, Ps: np.ndarray, x: np.ndarray, P: np.ndarray) -> None
 def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
     """The UKF's one interval for a batch (``docs/estimators.md``, "The equations").
 
-    ``ukf(X (N, n), P (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), params (Np, k),
-    counts (N, C), W (2, 2n+1), spread, Qd (n, n), R (p, p), h, k, status (N,)) -> int``:
-    ``W`` the weights ``(Wm, Wc)``, ``spread = n + lambda``, ``Qd`` the per-step process covariance,
-    ``h`` (s) and ``k`` the RK4 step and steps per interval. Updates ``X``, ``P`` of the active
-    copies in place (``miss[i]``: predict only), adds repairs to ``counts[i, 2]``, writes
-    ``4 * stage + kind`` (0: none) into ``status[i]``; returns the number of failed copies (left as
-    they were).
+    ``ukf(X (N, n), P (N, n, n), U (N, m), Y (N, p), miss (N,), active (N,), params (Np, k), counts (N, C),
+    W (2, 2n+1), spread, Qd (n, n), R (p, p), h, k, status (N,)) -> int``: ``W = (Wm, Wc)``, ``spread = n +
+    lambda``, ``Qd`` the per-step process covariance, ``k`` RK4 steps of ``h`` s. Updates ``X``, ``P`` of the
+    active copies in place (``miss[i]``: predict only), adds repairs to ``counts[i, 2]``, writes ``4 * stage
+    + kind`` (0: none) into ``status[i]``; returns the number of failed copies (left as they were).
     """
     flow = flow_kernel(rows)
     hrow = rows.h
@@ -223,7 +210,7 @@ def ukf_kernel(rows: ModelRows) -> Callable[..., int]:
             x, Pi, u, pr = X[i], P[i], U[i], params[min(i, last)]
             # ---- predict: sigma points of N(x, P) through the RK4 flow, unscented transform + Qd
             code = _factor_scaled(Pi, spread, M, L)
-            kind = (0 if resolved(x, Pi, spread) else _UNRESOLVED) if code < 2 else code - 1
+            kind = _estimate_kind(x, Pi, spread) if code < 2 else code - 1  # x, P finite: only resolution
             if _fail(status, i, _PRIOR, kind):
                 failed += 1
                 continue
@@ -319,7 +306,7 @@ class UnscentedKalmanFilter(Estimator):
 
     name = "ukf"
     time_model = "discrete"
-    counters: ClassVar[tuple[str, ...]] = ("steps", "missing_measurements", "cov_repairs")
+    counters = Estimator.counters + ("cov_repairs",)
 
     def __init__(
         self,
