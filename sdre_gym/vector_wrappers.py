@@ -18,19 +18,17 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
-from sdre_gym.estimators import Estimator, make_estimator
-from sdre_gym.models.base import SDCModel
+from sdre_gym.estimators import Estimator
 from sdre_gym.validation import as_finite_array, check_covariance
-from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY, applied_action, check_flag
+from sdre_gym.wrappers import ESTIMATOR_SPAWN_KEY, EstimatorWrapper, applied_action
 
 __all__ = ["EstimatedVectorObservation"]
 
 
-class EstimatedVectorObservation(VectorWrapper):
+class EstimatedVectorObservation(VectorWrapper, EstimatorWrapper):
     """Replace a vector env's measurements ``(N, p)`` by state estimates ``(N, n)`` (or ``(N, 2n)``).
 
     Per copy, exactly what :class:`~sdre_gym.wrappers.EstimatedObservation` does for a single env:
@@ -74,28 +72,8 @@ class EstimatedVectorObservation(VectorWrapper):
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if mode != AutoresetMode.NEXT_STEP:
             raise ValueError(f"the env's autoreset mode must be NEXT_STEP, got {mode}")
-        if isinstance(estimator, str):
-            model = getattr(base, "nominal_model", None) or getattr(base, "model", None)
-            if not isinstance(model, SDCModel):
-                raise ValueError(f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`; "
-                                 "pass an Estimator instance instead")
-            estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
-        elif isinstance(estimator, Estimator):
-            if estimator_kwargs:
-                raise ValueError("estimator_kwargs only apply when estimator is a name")
-        else:
-            raise ValueError(f"estimator must be a name or an Estimator, got {type(estimator).__name__}")
-        self.estimator = estimator
-        self.include_covariance = check_flag(include_covariance, "include_covariance")
-        n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
-        obs_space = getattr(env, "single_observation_space", None)
-        act_space = getattr(env, "single_action_space", None)
-        if not isinstance(obs_space, spaces.Box) or obs_space.shape != (p,):
-            raise ValueError(f"the env's single observation space must be a Box of shape ({p},), got {obs_space}")
-        if not isinstance(act_space, spaces.Box) or act_space.shape != (m,):
-            raise ValueError(f"the env's single action space must be a Box of shape ({m},), got {act_space}")
-        self._act_low = np.asarray(act_space.low, dtype=np.float64)
-        self._act_high = np.asarray(act_space.high, dtype=np.float64)
+        self.single_observation_space = self._attach(env, estimator, include_covariance, estimator_kwargs, vector=True)
+        n = self.estimator.n_state
         prior_mean = getattr(base, "prior_mean", None) if prior_mean is None else prior_mean
         prior_cov = getattr(base, "prior_cov", None) if prior_cov is None else prior_cov
         if prior_mean is None or prior_cov is None:
@@ -103,8 +81,6 @@ class EstimatedVectorObservation(VectorWrapper):
         self._prior_mean = as_finite_array(prior_mean, "prior_mean", (n,))
         self._prior_cov = check_covariance(prior_cov, "prior_cov", n)
         self._prior_means = np.tile(self._prior_mean, (N, 1))
-        dim = 2 * n if self.include_covariance else n
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float64)
         self.observation_space = batch_space(self.single_observation_space, N)
         self._prev_done = np.zeros(N, dtype=bool)
 
@@ -117,11 +93,6 @@ class EstimatedVectorObservation(VectorWrapper):
                 return np.random.SeedSequence(int(seed), spawn_key=(ESTIMATOR_SPAWN_KEY,))
             seed = [int(seed) + i for i in range(self.num_envs)]
         return [np.random.SeedSequence(int(s), spawn_key=(ESTIMATOR_SPAWN_KEY,)) for s in seed]
-
-    def _observation(self, mean: np.ndarray) -> np.ndarray:
-        if self.include_covariance:
-            return np.concatenate((mean, np.diagonal(self.estimator.cov, axis1=1, axis2=2)), axis=1)
-        return mean
 
     def _augment(self, info: dict[str, Any], mean: np.ndarray, y: np.ndarray) -> dict[str, Any]:
         info = dict(info)

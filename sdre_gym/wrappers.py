@@ -29,7 +29,7 @@ from sdre_gym.models.base import SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = ["EstimatedObservation", "NoisyObservation", "make_estimated", "make_estimated_env", "with_estimator",
-           "check_flag", "applied_action", "ESTIMATOR_SPAWN_KEY", "NOISE_SPAWN_KEY"]
+           "EstimatorWrapper", "check_flag", "applied_action", "ESTIMATOR_SPAWN_KEY", "NOISE_SPAWN_KEY"]
 
 
 def check_flag(value: Any, name: str) -> bool:
@@ -61,7 +61,66 @@ ESTIMATOR_SPAWN_KEY = 0x5D7E
 NOISE_SPAWN_KEY = 0x5D7F
 
 
-class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class EstimatorWrapper:
+    """What :class:`EstimatedObservation` and :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`
+    share: the estimator built from a name or taken as given, the checks of the env's spaces, and the
+    observation (the mean, then the variances ``diag(cov)`` with ``include_covariance``)."""
+
+    estimator: Estimator
+    include_covariance: bool
+
+    def _attach(self, env: Any, estimator: str | Estimator, include_covariance: bool,
+                estimator_kwargs: dict[str, Any] | None, model: SDCModel | None = None, vector: bool = False,
+                ) -> spaces.Box:
+        """Set ``estimator``, ``include_covariance`` and the action bounds, checking ``env``'s spaces (a vector
+        env's single spaces, with the vector wrapper's shorter messages); returns the (single) observation
+        space."""
+        base = env.unwrapped
+        if model is not None and not isinstance(model, SDCModel):
+            raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
+        if isinstance(estimator, str):
+            if model is None:  # the nominal model where the env has one (the truth unless nominal= was given)
+                model = getattr(base, "nominal_model", None) or getattr(base, "model", None)
+            if not isinstance(model, SDCModel):
+                how = "; pass an Estimator instance instead" if vector else (
+                    " (an sdre_gym SDCModel) to build it with; pass an Estimator instance instead, or model=..., "
+                    "e.g. EstimatedObservation(env, 'ukf', model=m, prior_mean=..., prior_cov=...) with "
+                    "m = sdre_gym.models.ODEModel(f, h, ...)")
+                raise ValueError(f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`{how}")
+            estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
+        elif isinstance(estimator, Estimator):
+            if estimator_kwargs or model is not None:
+                raise ValueError("estimator_kwargs only apply when estimator is a name" if vector else
+                                 "estimator_kwargs only apply (and model) when estimator is a name, "
+                                 "not an Estimator instance (which has its model)")
+        else:
+            kind = "an Estimator" if vector else "an Estimator instance"
+            raise ValueError(f"estimator must be a name or {kind}, got {type(estimator).__name__}")
+        self.estimator = estimator
+        self.include_covariance = check_flag(include_covariance, "include_covariance")
+        if vector:
+            obs_space = getattr(env, "single_observation_space", None)
+            act_space = getattr(env, "single_action_space", None)
+        else:
+            obs_space, act_space = env.observation_space, env.action_space
+        for kind, space, size, role in (("observation", obs_space, estimator.n_obs, "measurement"),
+                                        ("action", act_space, estimator.n_action, "action")):
+            if not isinstance(space, spaces.Box) or space.shape != (size,):
+                why = "" if vector else f" (the estimator's {role})"
+                raise ValueError(f"the env's {'single ' if vector else ''}{kind} space must be a Box of shape "
+                                 f"({size},){why}, got {space}")
+        self._act_low = np.asarray(act_space.low, dtype=np.float64)
+        self._act_high = np.asarray(act_space.high, dtype=np.float64)
+        n = estimator.n_state
+        return spaces.Box(-np.inf, np.inf, shape=(2 * n if self.include_covariance else n,), dtype=np.float64)
+
+    def _observation(self, mean: np.ndarray) -> np.ndarray:
+        if self.include_covariance:
+            return np.concatenate((mean, np.diagonal(self.estimator.cov, axis1=-2, axis2=-1)), axis=-1)
+        return mean
+
+
+class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs, EstimatorWrapper):
     """Replace an env's measurement observation by a state estimate ``(n,)`` (or ``(2n,)``).
 
     **Observation**: the estimate's mean ``(n,)``; with ``include_covariance`` the mean followed by the
@@ -108,44 +167,14 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             include_covariance=include_covariance, prior_mean=prior_mean, prior_cov=prior_cov,
             estimator_kwargs=estimator_kwargs, model=model)
         gym.Wrapper.__init__(self, env)
-        if model is not None and not isinstance(model, SDCModel):
-            raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
-        if isinstance(estimator, str):
-            if model is None:  # the nominal model where the env has one (the truth unless nominal= was given)
-                model = getattr(env.unwrapped, "nominal_model", None) or getattr(env.unwrapped, "model", None)
-            if not isinstance(model, SDCModel):
-                raise ValueError(f"estimator={estimator!r} is a name, but {type(env.unwrapped).__name__} has no "
-                                 "`.model` (an sdre_gym SDCModel) to build it with; pass an Estimator instance "
-                                 "instead, or model=..., e.g. EstimatedObservation(env, 'ukf', model=m, "
-                                 "prior_mean=..., prior_cov=...) with m = sdre_gym.models.ODEModel(f, h, ...)")
-            estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
-        elif isinstance(estimator, Estimator):
-            if estimator_kwargs or model is not None:
-                raise ValueError("estimator_kwargs only apply (and model) when estimator is a name, "
-                                 "not an Estimator instance (which has its model)")
-        else:
-            raise ValueError(f"estimator must be a name or an Estimator instance, got {type(estimator).__name__}")
-        self.estimator = estimator
-        self.include_covariance = check_flag(include_covariance, "include_covariance")
-        n, m, p = estimator.n_state, estimator.n_action, estimator.n_obs
-        obs_space, act_space = env.observation_space, env.action_space
-        if not isinstance(obs_space, spaces.Box) or obs_space.shape != (p,):
-            raise ValueError(f"the env's observation space must be a Box of shape ({p},) (the estimator's "
-                             f"measurement), got {obs_space}")
-        if not isinstance(act_space, spaces.Box) or act_space.shape != (m,):
-            raise ValueError(f"the env's action space must be a Box of shape ({m},) (the estimator's action), "
-                             f"got {act_space}")
-        self._act_low = np.asarray(act_space.low, dtype=np.float64)
-        self._act_high = np.asarray(act_space.high, dtype=np.float64)
+        self.observation_space = self._attach(env, estimator, include_covariance, estimator_kwargs, model)
+        n = self.estimator.n_state
         self._prior_mean = None if prior_mean is None else as_finite_array(prior_mean, "prior_mean", (n,))
         self._prior_cov = None if prior_cov is None else check_covariance(prior_cov, "prior_cov", n)
         for name, given in (("prior_mean", self._prior_mean), ("prior_cov", self._prior_cov)):
             if given is None and getattr(env.unwrapped, name, None) is None:
                 raise ValueError(f"no {name}: {type(env.unwrapped).__name__} does not define `{name}`; "
                                  f"pass {name}=... to EstimatedObservation")
-
-        dim = 2 * n if self.include_covariance else n
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float64)
 
     # ------------------------------------------------------------------ helpers
     def _prior(self) -> tuple[np.ndarray, np.ndarray]:
@@ -158,12 +187,6 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
                              f"{np.shape(mean)} and {np.shape(cov)}; pass prior_mean/prior_cov to EstimatedObservation")
         return mean, cov
 
-    def _observation(self) -> np.ndarray:
-        est = self.estimator
-        if self.include_covariance:
-            return np.concatenate((est.mean, np.diag(est.cov)))
-        return est.mean
-
     def _augment(self, info: dict[str, Any], mean: np.ndarray) -> dict[str, Any]:
         info["estimate_cov"] = self.estimator.cov
         state = info.get("state")
@@ -174,16 +197,14 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
-        """Reset the env and the estimator (see the class docstring for the prior and the seeding).
+        """Reset the env and the estimator (the prior and the seeding: see the class docstring).
 
-        :returns: ``(estimate observation, info)``; the observation is the estimator's mean after its
-            reset (the prior mean, or the PF's particle mean).
+        :returns: ``(observation, info)``, the observation being the estimator's mean after its reset.
         """
         _, info = self.env.reset(seed=seed, options=options)
         est_seed = None if seed is None else np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))
-        mean, cov = self._prior()
-        mean = self.estimator.reset(mean, cov, seed=est_seed)
-        return self._observation(), self._augment(dict(info), mean)
+        mean = self.estimator.reset(*self._prior(), seed=est_seed)
+        return self._observation(mean), self._augment(dict(info), mean)
 
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         """Step the env, then update the estimator with the applied action and the new measurement."""
@@ -192,8 +213,7 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             y = np.full(self.estimator.n_obs, np.nan)
         u = applied_action(action, info, self._act_low, self._act_high, self._act_low.shape)
         mean = self.estimator.update(u, y)  # a fresh copy of the estimate
-        obs = self._observation() if self.include_covariance else mean
-        return obs, reward, terminated, truncated, self._augment(dict(info), mean)
+        return self._observation(mean), reward, terminated, truncated, self._augment(dict(info), mean)
 
 
 def make_estimated_env(
