@@ -1,14 +1,11 @@
 """The gymnasium ids of sdre-gym and their entry points, with an optional state estimator.
 
-``gym.make("SDREPendulum-v0", estimator="sdre-kf")`` calls :func:`make_pendulum` with ``estimator="sdre-kf"``:
-the keywords ``estimator``, ``estimator_kwargs`` and ``include_covariance`` go to
-:class:`~sdre_gym.wrappers.EstimatedObservation`, every other keyword to the env class.
-``gym.make_vec(id, num_envs=N, estimator=...)`` does the same with the native vector env and
-:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`. Without ``estimator`` the bare env is
-returned (and ``estimator_kwargs``/``include_covariance`` are refused).
-
-This is the one module that ties the envs and the wrappers together; it imports both lazily, inside
-the entry points, so ``import sdre_gym`` (which calls :func:`register_envs`) stays cheap.
+``gym.make(id, estimator=...)`` and ``gym.make_vec(id, num_envs=N, estimator=...)`` call the id's entry
+point: ``estimator``, ``estimator_kwargs`` and ``include_covariance`` go to
+:class:`~sdre_gym.wrappers.EstimatedObservation` (:class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`),
+every other keyword to the env class; without ``estimator`` the bare env is returned (and the other two are
+refused). The envs and the wrappers are imported inside the entry points, so ``import sdre_gym`` (which calls
+:func:`register_envs`) stays cheap.
 """
 
 from __future__ import annotations
@@ -28,9 +25,8 @@ ENV_IDS: dict[str, tuple[str, str]] = {
 }
 #: episode length of every id: 10 s at the default dt = 0.01
 MAX_EPISODE_STEPS = 1000
-#: what ``gymnasium.make`` reads from an entry point before building the env (its render
-#: modes); the same as :attr:`sdre_gym.envs.SDREEnv.metadata` (tested), kept here so that
-#: registering imports no env
+#: what ``gymnasium.make`` reads from an entry point before building the env (its render modes): the same as
+#: :attr:`sdre_gym.envs.SDREEnv.metadata` (tested), kept here so that registering imports no env
 ENV_METADATA: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 100}
 
 

@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sdre_gym.envs.faults import Faults, ParamSpace, Perturbations, build_nominal
+from sdre_gym.envs.faults import Faults, ParamSpace, Perturbations, build_nominal, check_number
 from sdre_gym.kernels import ModelRows, flow_kernel, kernel_factory, quiet_if_python
 from sdre_gym.models.base import MAX_SUBSTEPS, SDCModel
 from sdre_gym.validation import as_finite_array, check_covariance, check_int
@@ -52,14 +52,6 @@ _RESETTING.flags.writeable = _ZERO_STEPS.flags.writeable = False
 
 
 # ---------------------------------------------------------------------- validation helpers
-def check_scale(value: Any, name: str) -> float:
-    """A noise scale factor: a finite float ``>= 0``. :raises ValueError: naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating) or not (
-            0.0 <= float(value) < math.inf):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    return float(value)
-
-
 def psd_factor(cov: np.ndarray) -> np.ndarray:
     """A square factor ``G (n, n)`` with ``G G' = cov`` for a symmetric PSD ``cov (n, n)``:
     ``G = V diag(sqrt(max(lambda, 0)))`` from ``cov = V diag(lambda) V'``, which, unlike a Cholesky
@@ -262,8 +254,8 @@ def sim_config(model: SDCModel, *, initial_state: Any = None, initial_state_cov:
     em = integrator == "euler-maruyama"
     intensity = model.process_cov * dt if process_intensity is None else check_covariance(
         process_intensity, "process_intensity", n)
-    scale_w = check_scale(process_noise_scale, "process_noise_scale")
-    scale_v = check_scale(meas_noise_scale, "meas_noise_scale")
+    scale_w = check_number(process_noise_scale, "process_noise_scale", 0.0)
+    scale_v = check_number(meas_noise_scale, "meas_noise_scale", 0.0)
     olo, ohi = observation_bounds(model)
     q = max(n, m, p, 4)
     consts = np.zeros((14, q, q))
@@ -413,7 +405,36 @@ def state_property(buffer: str, doc: str) -> property:
     return property(get, put, doc=doc)
 
 
-class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
+class BatchSetup:
+    """What the single and the vector env set up alike from a :class:`SimConfig`: the attributes
+    read from it and the kernel's buffers of ``N`` copies (``_X (N, n)``, ``_Z (N, n + p)``), kept
+    through pickling and deep copies without the compiled kernel (rebuilt by :meth:`_bind`)."""
+
+    _unpickled: ClassVar[tuple[str, ...]] = ("_kernel",)
+
+    def _setup(self, cfg: SimConfig, N: int) -> None:
+        n, _, p = cfg.shape
+        self.config, self.model, self.dt, self.nominal_model = cfg, cfg.model, cfg.dt, cfg.nominal_model
+        for name in ("initial_state", "prior_mean", "prior_cov"):
+            setattr(self, name, getattr(cfg, name).copy())
+        # writable copies of the constants: the kernel sees one array type, also after a deep copy or unpickling
+        self._consts = np.array(cfg.constants)
+        self._pert = Perturbations(cfg.param_space, cfg.faults, cfg.params, N, cfg.shape,
+                                   cfg.model.h(cfg.initial_state))
+        self._X, self._Z = np.tile(cfg.initial_state, (N, 1)), np.zeros((N, n + p))
+
+    def _bind(self) -> None:
+        self._kernel = self.config.kernel()
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in self._unpickled}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind()
+
+
+class SDREEnv(BatchSetup, gym.Env[np.ndarray, np.ndarray]):
     """Gymnasium env simulating an SDC model with process and measurement noise: the observation
     is the measurement ``y = h(x) + v`` ``(p,)``, the step :func:`simulator_kernel` on a batch of one.
 
@@ -490,23 +511,15 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         cfg = type(self).build_config(model, **kwargs)
-        n, m, p = cfg.shape
-        self.config, self.model, self.dt, self.render_mode = cfg, cfg.model, cfg.dt, render_mode
-        self.nominal_model = cfg.nominal_model
+        _, m, p = cfg.shape
+        self._setup(cfg, 1)  # a batch of one
+        self.render_mode, self.integrator = render_mode, cfg.integrator
         self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self.dt))}
-        for name in ("initial_state", "initial_state_cov", "prior_mean", "prior_cov", "process_intensity"):
-            setattr(self, name, getattr(cfg, name).copy())
-        self.integrator = cfg.integrator
+        self.initial_state_cov, self.process_intensity = cfg.initial_state_cov.copy(), cfg.process_intensity.copy()
         self.action_space, self.observation_space = cfg.spaces()
-        # the batch of one the kernel works on; writable copies of the constants: the kernel sees
-        # one array type, also after a deep copy or unpickling
-        self._X, self._Z = np.array([cfg.initial_state]), np.zeros((1, n + p))
         self._Ua, self._Y, self._reward, self._code = np.zeros((1, m)), np.zeros((1, p)), np.zeros(1), np.zeros(
             1, dtype=np.int8)
         self._modes = tuple(np.array([mode], dtype=np.int8) for mode in (STEP, RESET, RESET_EXACT))
-        self._consts = np.array(cfg.constants)
-        self._pert = Perturbations(cfg.param_space, cfg.faults, cfg.params, 1, cfg.shape,
-                                   cfg.model.h(cfg.initial_state))
         # nothing drawn or changed beyond the noise: the step is the bare kernel call
         self._plain = not (cfg.faults.on or cfg.param_space.random)
         self._k = 0
@@ -516,17 +529,11 @@ class SDREEnv(gym.Env[np.ndarray, np.ndarray]):
         self._clock: Any = None
         self._bind()
 
+    _unpickled = ("_kernel", "_xrow", "_yrow", "_urow")
+
     def _bind(self) -> None:
-        """The kernel and the row views of the buffers (rebuilt after unpickling)."""
-        self._kernel = self.config.kernel()
+        super()._bind()
         self._xrow, self._yrow, self._urow = self._X[0], self._Y[0], self._Ua[0]
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k not in ("_kernel", "_xrow", "_yrow", "_urow")}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._bind()
 
     @property
     def t(self) -> float:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from sdre_gym.models.base import SDCModel
-from sdre_gym.validation import as_finite_array
+from sdre_gym.validation import as_finite_array, check_int
 
 __all__ = ["Disturbance", "Faults", "ParamSpace", "Perturbations", "DISTRIBUTIONS", "MISSING_FILLS", "FAULT_SPAWN_KEY",
            "build_nominal"]
@@ -31,8 +31,10 @@ MISSING_FILLS = ("nan", "hold")
 _KINDS = ("constant", "step", "impulse", "sine")
 
 
-def _number(value: Any, name: str, low: float = -math.inf, high: float = math.inf, *, low_open: bool = False) -> float:
-    """``value`` as a finite float in ``[low, high]`` (``(low, high]`` with ``low_open``)."""
+def check_number(value: Any, name: str, low: float = -math.inf, high: float = math.inf, *,
+                 low_open: bool = False) -> float:
+    """``value`` (not a bool) as a finite float in ``[low, high]`` (``(low, high]`` with ``low_open``).
+    :raises ValueError: naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise ValueError(f"{name} must be a real number, got {value!r}")
     v = float(value)
@@ -45,20 +47,12 @@ def _number(value: Any, name: str, low: float = -math.inf, high: float = math.in
 # ------------------------------------------------------------------------------ disturbance
 @dataclass(frozen=True, eq=False)
 class Disturbance:
-    """An input disturbance ``d(t, x)`` ``(m,)`` added to the applied (clipped) action.
+    """An input disturbance ``d(t, x)`` ``(m,)`` in action units, added to the applied (clipped) action.
 
-    Built by :meth:`parse` from the env keyword ``input_disturbance``:
-
-    * a number or an ``(m,)`` sequence: a constant;
-    * ``("step", t0, value)``: ``value`` from time ``t0`` (s) on;
-    * ``("impulse", t0, value)``: ``value`` during the one sample interval ``[t_k, t_k + dt)``
-      that contains ``t0``;
-    * ``("sine", amplitude, frequency, phase=0)``: ``amplitude sin(2 pi frequency t + phase)``,
-      frequency in Hz, phase in rad;
-    * a callable ``(t, x) -> (m,)`` of the time (s) and the state ``(n,)`` at the start of the
-      step; the vector env calls it once per copy.
-
-    Values are in action units (N m for the pendulum).
+    Built by :meth:`parse` from the env keyword ``input_disturbance``: a number or an ``(m,)``
+    sequence (a constant), ``("step", t0, value)``, ``("impulse", t0, value)``, ``("sine",
+    amplitude, frequency, phase=0)`` or a callable ``(t, x) -> (m,)``; what each means, with
+    units: docs/robustness.md, "The keywords".
     """
 
     kind: str
@@ -90,11 +84,11 @@ class Disturbance:
             if kind == "constant" and len(args) == 1:
                 return cls("constant", vec(args[0]))
             if kind in ("step", "impulse") and len(args) == 2:
-                t0 = _number(args[0], f"{name} time", 0.0)
+                t0 = check_number(args[0], f"{name} time", 0.0)
                 return cls(kind, vec(args[1]), t0=t0)
             if kind == "sine" and len(args) in (2, 3):
-                amp, freq = vec(args[0], f"{name} amplitude"), _number(args[1], f"{name} frequency", 0.0)
-                phase = _number(args[2], f"{name} phase") if len(args) == 3 else 0.0
+                amp, freq = vec(args[0], f"{name} amplitude"), check_number(args[1], f"{name} frequency", 0.0)
+                phase = check_number(args[2], f"{name} phase") if len(args) == 3 else 0.0
                 return cls("sine", amp, frequency=freq, phase=phase)
             raise ValueError(f"{name}=({kind!r}, ...) takes the arguments documented in Disturbance, got {spec!r}")
         try:
@@ -152,11 +146,10 @@ def build_nominal(nominal: Any, truth: SDCModel, model_cls: type | None, model_k
         model = nominal
     else:
         raise ValueError(f"nominal must be None, a dict of model keywords or an SDCModel, got {type(nominal).__name__}")
-    shape = (model.n_state, model.n_action, model.n_obs)
-    if shape != (truth.n_state, truth.n_action, truth.n_obs) or float(model.dt) != float(truth.dt):
-        raise ValueError(f"nominal must have the truth's dimensions (n, m, p) = "
-                         f"{(truth.n_state, truth.n_action, truth.n_obs)} and dt = {truth.dt}, got {shape} and "
-                         f"dt = {model.dt}")
+    shape, want = ((mdl.n_state, mdl.n_action, mdl.n_obs) for mdl in (model, truth))
+    if shape != want or float(model.dt) != float(truth.dt):
+        raise ValueError(f"nominal must have the truth's dimensions (n, m, p) = {want} and dt = {truth.dt}, got "
+                         f"{shape} and dt = {model.dt}")
     return model
 
 
@@ -200,9 +193,9 @@ class ParamSpace:
                     raise ValueError(f"param_dist[{key!r}] must be (kind, a, b) with kind one of {DISTRIBUTIONS}, "
                                      f"got {spec!r}")
                 kind = spec[0]
-                a = _number(spec[1], f"param_dist[{key!r}] a", 0.0 if kind == "loguniform" else -math.inf,
+                a = check_number(spec[1], f"param_dist[{key!r}] a", 0.0 if kind == "loguniform" else -math.inf,
                             low_open=kind == "loguniform")
-                b = _number(spec[2], f"param_dist[{key!r}] b", 0.0 if kind == "normal" else a)
+                b = check_number(spec[2], f"param_dist[{key!r}] b", 0.0 if kind == "normal" else a)
                 if kind != "normal" and not a <= b:
                     raise ValueError(f"param_dist[{key!r}] needs low <= high, got {spec!r}")
                 dist.append((key, kind, a, b))
@@ -269,18 +262,17 @@ class Faults:
     def build(cls, m: int, *, input_disturbance: Any = None, dropout: Any = 0.0, delay: Any = 0,
               outliers: Any = None, missing_fill: str = "nan") -> Faults:
         """Validate the fault keywords. :raises ValueError: naming the keyword."""
-        p = _number(dropout, "dropout", 0.0, 1.0)
-        if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or not 0 <= int(delay) <= 10**6:
-            raise ValueError(f"delay must be an integer number of steps in [0, 1000000], got {delay!r}")
+        p = check_number(dropout, "dropout", 0.0, 1.0)
+        k = check_int(delay, "delay", 0, 10**6, integral_float=False)
         rate, scale = 0.0, 1.0
         if outliers is not None:
             if not isinstance(outliers, tuple | list) or len(outliers) != 2:
                 raise ValueError(f"outliers must be (rate, scale), got {outliers!r}")
-            rate = _number(outliers[0], "outliers rate", 0.0, 1.0)
-            scale = _number(outliers[1], "outliers scale", 1.0)
+            rate = check_number(outliers[0], "outliers rate", 0.0, 1.0)
+            scale = check_number(outliers[1], "outliers scale", 1.0)
         if not isinstance(missing_fill, str) or missing_fill not in MISSING_FILLS:
             raise ValueError(f"missing_fill must be one of {MISSING_FILLS}, got {missing_fill!r}")
-        return cls(Disturbance.parse(input_disturbance, m), p, int(delay), rate, scale, missing_fill)
+        return cls(Disturbance.parse(input_disturbance, m), p, k, rate, scale, missing_fill)
 
     @property
     def n_uniforms(self) -> int:
@@ -329,7 +321,8 @@ class Perturbations:
         self.values = np.tile(np.array(space.base, dtype=np.float64), (N, 1))
         self.models: list[SDCModel | None] = [None] * N
         self.changed = False  # some copy runs on parameters other than the env's
-        self._params0 = dict(zip(space.names, space.base, strict=True))  # copy 0's, as info reports them
+        self._base = dict(zip(space.names, space.base, strict=True))
+        self._params0 = self._base.copy()  # copy 0's, as info reports them
         self._reports = faults.on  # info carries fault keys
         self.F = np.zeros((N, faults.n_uniforms)) if faults.n_uniforms else None
         self._fault_rng: np.random.Generator | list[np.random.Generator] | None = None
@@ -380,17 +373,13 @@ class Perturbations:
             _fill(self._fault_rng, np.random.Generator.random, F, idx, active is None)  # type: ignore[arg-type]
         if resetting is not None and (draw or fixed or self.changed):
             self._set_params(np.flatnonzero(resetting), draws, fixed or {})
-        f = self.faults
-        if f.outlier_rate > 0.0:
-            out = F[:, -1] < f.outlier_rate  # type: ignore[index]
-            self.outlier[idx] = out[idx]
-            if out[idx].any():
-                rows = idx[out[idx]]
-                Z[rows, self.n:] *= f.outlier_scale
+        if self.faults.outlier_rate > 0.0:
+            hit = F[idx, -1] < self.faults.outlier_rate  # type: ignore[index]
+            self.outlier[idx] = hit
+            Z[idx[hit], self.n:] *= self.faults.outlier_scale
 
     def _set_params(self, rows: np.ndarray, draws: dict[int, dict[str, float]], fixed: dict[str, Any]) -> None:
-        space = self.space
-        base = dict(zip(space.names, space.base, strict=True))
+        space, base = self.space, self._base
         for i in rows:
             values = {**base, **draws.get(int(i), {})}
             for key, v in fixed.items():
@@ -435,10 +424,8 @@ class Perturbations:
         missing = self._line_missing[rows, (s - k) % (k + 1)] | (s < k)
         self.missing[rows] = missing
         gone, got = rows[missing], rows[~missing]
-        if gone.size:
-            obs[gone] = np.nan if f.missing_fill == "nan" else self._held[gone]
-        if got.size:
-            self._held[got] = obs[got]
+        obs[gone] = np.nan if f.missing_fill == "nan" else self._held[gone]
+        self._held[got] = obs[got]
         return obs
 
     def info(self, single: bool) -> dict[str, Any]:

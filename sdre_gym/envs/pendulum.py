@@ -23,20 +23,17 @@ class SDREPendulumEnv(SDREEnv):
     `sdre_gym.models.PendulumModel`; the estimator's prior (`prior_mean`, `prior_cov`) is the true
     initial state with covariance `I`.
 
-    * **Action** `(1,)` float64: the torque `T` in N m, counter-clockwise positive, Box
-      `[-50, 50]`; actions outside it are clipped.
+    * **Action** `(1,)` float64: the torque `T` in N m, counter-clockwise positive, Box `[-50, 50]` (clipped).
     * **Observation** `(1,)` float64: `theta + v`, `v ~ N(0, 0.01)` rad², in
       `[-pi - 10 sigma, 3 pi + 10 sigma]` (`sigma = 0.1` rad); the true state is `info["state"]`.
     * **Reward** `-(e' Q e + R T²) dt`, `e = (theta - pi, theta')` the error before the step,
       `T` the applied torque, `Q = diag(10, 10)`, `R = 0.1` (the paper's weights).
-    * **Start** `(pi + 0.5, 0)`; `initial_state_cov` randomises it,
-      `reset(options={"initial_state": (theta, theta')})` sets it exactly.
+    * **Start** `(pi + 0.5, 0)`, randomised by `initial_state_cov`, set by `reset(options={"initial_state": ...})`.
     * **Episode end** terminated outside `|theta - pi| <= 2 pi`, `|theta'| <= 50` rad/s or at a
       non-finite state (`info["termination_reason"]`); truncated at 1000 steps by `gymnasium.make`.
 
-    Keywords: `render_mode`, a ready `model` or the `PendulumModel` keywords (`m`, `l`, `k`, `g`,
-    `dt`, ...), and those of `SDREEnv.build_config`. The full card (arguments, `info`, the
-    bound's margin, faults, version history) is docs/envs.md.
+    Keywords: `render_mode`, a ready `model` or the `PendulumModel` keywords (`m`, `l`, `k`, `g`, `dt`, ...),
+    and those of `SDREEnv.build_config`; the full card (arguments, `info`, faults, ...) is docs/envs.md.
     """
 
     model_cls = PendulumModel

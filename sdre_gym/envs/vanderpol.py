@@ -19,19 +19,17 @@ class SDREVanDerPolEnv(SDREEnv):
     derivative) as `sdre_gym.models.VanDerPolModel`; the estimator's prior (`prior_mean`,
     `prior_cov`) is the target `(0, 0)`, not the true start, with covariance `I`.
 
-    * **Action** `(1,)` float64: the control `u`, Box `[-20, 20]`; actions outside it are clipped.
+    * **Action** `(1,)` float64: the control `u`, Box `[-20, 20]` (clipped).
     * **Observation** `(1,)` float64: `x1 + v`, `v ~ N(0, 0.01)`, in `[-10 - 10 sigma, 10 + 10 sigma]`
       (`sigma = 0.1`); the true state is `info["state"]`.
     * **Reward** `-(x' Q x + R u²) dt` with the state before the step and the applied `u`, `Q = I`,
       `R = 0.1` (the paper's weights).
-    * **Start** `(1, 1)`; `initial_state_cov` randomises it,
-      `reset(options={"initial_state": (x1, x2)})` sets it exactly.
+    * **Start** `(1, 1)`, randomised by `initial_state_cov`, set by `reset(options={"initial_state": ...})`.
     * **Episode end** terminated outside `|x1|, |x2| <= 10` or at a non-finite state
       (`info["termination_reason"]`); truncated at 1000 steps by `gymnasium.make`.
 
-    Keywords: `render_mode` (`"rgb_array"` draws the phase plane), a ready `model` or the
-    `VanDerPolModel` keywords (`mu`, `dt`, ...), and those of `SDREEnv.build_config`. The full
-    card (arguments, `info`, the bound's margin, faults, version history) is docs/envs.md.
+    Keywords: `render_mode` (`"rgb_array"` draws the phase plane), a ready `model` or the `VanDerPolModel`
+    keywords (`mu`, `dt`, ...), and those of `SDREEnv.build_config`; the full card is docs/envs.md.
     """
 
     model_cls = VanDerPolModel

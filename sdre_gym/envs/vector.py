@@ -20,13 +20,13 @@ from sdre_gym.envs.base import (
     SKIP,
     STEP,
     TERMINATION_REASONS,
+    BatchSetup,
     SDREEnv,
     check_actions,
     check_int,
     initial_states,
     state_property,
 )
-from sdre_gym.envs.faults import Perturbations
 from sdre_gym.envs.pendulum import SDREPendulumEnv
 from sdre_gym.envs.vanderpol import SDREVanDerPolEnv
 
@@ -40,7 +40,7 @@ _REASONS = np.array(TERMINATION_REASONS, dtype=object)
 assert (STEP, RESET) == (0, 1)
 
 
-class SDREVectorEnv(VectorEnv):
+class SDREVectorEnv(BatchSetup, VectorEnv):
     """``num_envs`` copies of a single sdre-gym env, stepped together by the single env's kernel.
 
     :param num_envs: number of copies ``N``, an integer in ``[1, 2**24]``.
@@ -69,32 +69,16 @@ class SDREVectorEnv(VectorEnv):
         if render_mode is not None:
             raise ValueError("render_mode must be None for a vector env; render a single env instead")
         cfg = self.single_env_cls.build_config(**kwargs)
-        n, m, p = cfg.shape
-        self.config, self.model, self.dt, self.num_envs, self.rng_layout = cfg, cfg.model, cfg.dt, N, rng
-        self.nominal_model = cfg.nominal_model
-        self.render_mode = None
-        for name in ("initial_state", "prior_mean", "prior_cov"):
-            setattr(self, name, getattr(cfg, name).copy())
+        self._setup(cfg, N)
+        self.num_envs, self.rng_layout, self.render_mode = N, rng, None
         self.single_action_space, self.single_observation_space = cfg.spaces()
         self.observation_space = batch_space(self.single_observation_space, N)
         self.action_space = batch_space(self.single_action_space, N)
-        # writable copies: the kernel sees one array type, also after a deep copy or unpickling
-        self._consts = np.array(cfg.constants)
-        self._pert = Perturbations(cfg.param_space, cfg.faults, cfg.params, N, cfg.shape,
-                                   cfg.model.h(cfg.initial_state))
-        self._X, self._Z = np.tile(cfg.initial_state, (N, 1)), np.zeros((N, n + p))
         self._steps, self._prev_done = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
-        self._obs = np.zeros((N, p))  # the last observations (kept by a partial reset)
+        self._obs = np.zeros((N, cfg.shape[2]))  # the last observations (kept by a partial reset)
         self._gens: list[np.random.Generator] | None = None
         self._started = False
-        self._kernel = cfg.kernel()
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k != "_kernel"}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
-        self._kernel = self.config.kernel()
+        self._bind()
 
     state = state_property("_X", "True states ``(N, n)`` (a copy); assigning an ``(N, n)`` array sets them.")
 
