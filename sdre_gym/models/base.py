@@ -121,30 +121,32 @@ class SDCModel:
         U = np.ascontiguousarray(np.broadcast_to(u, lead + (self.n_action,)).reshape(-1, self.n_action))
         return lead, X, U
 
-    def _run(self, j: int, x: Any, u: Any | None, *shapes: tuple[int, ...]) -> tuple[np.ndarray, ...]:
-        """Batch evaluator ``j`` (:func:`~sdre_gym.kernels.rows_kernels`) of the compiled rows into zeroed rows of
-        ``shapes``, returned with the inputs' leading axes."""
+    def _run(self, j: int, x: Any, u: Any | None, shapes: tuple[tuple[int, ...], ...], *args: Any,
+             rows: ModelRows | None = None) -> tuple[np.ndarray, ...]:
+        """Batch evaluator ``j`` (:func:`~sdre_gym.kernels.rows_kernels`) of ``rows`` (default: the compiled rows)
+        into zeroed rows of ``shapes`` (after the parameters, ``args``), returned with the inputs' leading axes."""
         lead, X, U = self._batch(x, u)
         outs = [np.zeros((X.shape[0],) + shape) for shape in shapes]
-        if self._jit_rows is None:
-            raise NotImplementedError(f"{type(self).__name__} must implement f, h, A, B, C and the Jacobians")
-        rows = self._compiled_rows()
+        if rows is None:
+            if self._jit_rows is None:
+                raise NotImplementedError(f"{type(self).__name__} must implement f, h, A, B, C and the Jacobians")
+            rows = self._compiled_rows()
         inputs = (X,) if U is None else (X, U)
-        rows_kernels(rows)[j](*inputs, rows.params.reshape(1, -1), *outs)
+        rows_kernels(rows)[j](*inputs, rows.params.reshape(1, -1), *args, *outs)
         return tuple(out.reshape(lead + out.shape[1:]) for out in outs)
 
     def _matrices(self, j: int, x: Any, u: Any | None = None) -> tuple[np.ndarray, ...]:
         """``(A, B, C)`` (``j = 2``) or ``(jac_x, jac_u, jac_h)`` (``j = 3``) at ``x`` (and ``u``)."""
         n, m, p = self.n_state, self.n_action, self.n_obs
-        return self._run(j, x, u, (n, n), (n, m), (p, n))
+        return self._run(j, x, u, ((n, n), (n, m), (p, n)))
 
     def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Drift ``dx/dt = f(x, u)``; ``x (..., n)``, ``u (..., m)`` -> ``(..., n)``."""
-        return self._run(0, x, u, (self.n_state,))[0]
+        return self._run(0, x, u, ((self.n_state,),))[0]
 
     def h(self, x: np.ndarray) -> np.ndarray:
         """Noise-free measurement ``y = h(x)``; ``(..., n)`` -> ``(..., p)``."""
-        return self._run(1, x, None, (self.n_obs,))[0]
+        return self._run(1, x, None, ((self.n_obs,),))[0]
 
     def A(self, x: np.ndarray) -> np.ndarray:
         """SDC state matrix at ``x``: ``f(x, u) = A(x)(x - x*) + B(x) u``; ``(..., n, n)``."""
@@ -232,11 +234,7 @@ class SDCModel:
         """
         dt = self.dt if dt is None else check_positive(dt, "dt")
         k = self.substeps if substeps is None else check_int(substeps, "substeps", 1, MAX_SUBSTEPS)
-        lead, X, U = self._batch(x, u)
-        out = np.empty_like(X)
-        rows = self.rows()
-        rows_kernels(rows)[4](X, U, rows.params.reshape(1, -1), dt / k, k, out)
-        return out.reshape(lead + (self.n_state,))
+        return self._run(4, x, u, ((self.n_state,),), dt / k, k, rows=self.rows())[0]
 
     def sdc_residual(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``A(x)(x - x*) + B(x) u - f(x, u)``: zero for a valid factorisation."""
@@ -301,15 +299,12 @@ def _python_rows(model: SDCModel) -> ModelRows:
     """Row functions that call ``model``'s numpy methods one state at a time (no compilation)."""
 
     def calls(name: str) -> Callable[..., None]:
-        """The row ``(a, b, p, out)`` that writes ``model.<name>(a, b)`` into ``out``."""
+        """The row ``(*inputs, p, out)`` that writes ``model.<name>(*inputs)`` into ``out``."""
 
-        def row(a: np.ndarray, b: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-            out[:] = getattr(model, name)(a, b)
+        def row(*args: np.ndarray) -> None:
+            args[-1][:] = getattr(model, name)(*args[:-2])
 
         return row
-
-    def h(x: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
-        out[:] = model.h(x)
 
     def sdc(x: np.ndarray, p: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
         A[:], B[:], C[:] = model.A(x), model.B(x), model.C(x)
@@ -324,7 +319,7 @@ def _python_rows(model: SDCModel) -> ModelRows:
         extra["res_y"] = calls("residual_y")
     if model.angle_states:
         extra.update(res_x=calls("residual_x"), mean_x=calls("mean_x"))
-    return ModelRows(calls("f"), h, sdc, jac, np.zeros(0), jit=False, companion=False,
+    return ModelRows(calls("f"), calls("h"), sdc, jac, np.zeros(0), jit=False, companion=False,
                      dims=(model.n_state, model.n_action, model.n_obs), **extra)
 
 

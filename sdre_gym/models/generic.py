@@ -80,17 +80,20 @@ def check_dims(n_state: Any, n_action: Any, n_obs: Any) -> tuple[int, int, int]:
                                                           (n_obs, "n_obs")))
 
 
-def _batched(single: Callable[..., Array], name: str | None = None) -> Callable[..., Array]:
-    """Lift a method of one state ``(n,)`` to any leading axes by looping (named ``name``, default its own)."""
+def _batched(single: Callable[..., Array], name: str | None = None, user: str | None = None) -> Callable[..., Array]:
+    """Lift a method of one state ``(n,)`` to any leading axes by looping (named ``name``, default its own);
+    with ``user``, a model built ``vectorized`` calls its attribute ``user`` on the whole batch instead."""
 
     def wrapper(self: ODEModel, x: Array, *args: Array) -> Array:
         x = np.asarray(x, dtype=np.float64)
+        args = tuple(np.asarray(a, dtype=np.float64) for a in args)
+        if user is not None and self.vectorized:
+            return np.asarray(getattr(self, user)(x, *args))
         if x.ndim == 1:
-            return single(self, x, *(np.asarray(a, dtype=np.float64) for a in args))
+            return single(self, x, *args)
         lead = x.shape[:-1]
-        args_b = [np.broadcast_to(np.asarray(a, dtype=np.float64), lead + np.shape(a)[-1:]) for a in args]
         flat_x = x.reshape(-1, x.shape[-1])
-        flat_args = [a.reshape(-1, a.shape[-1]) for a in args_b]
+        flat_args = [np.broadcast_to(a, lead + a.shape[-1:]).reshape(-1, a.shape[-1]) for a in args]
         out = np.stack([single(self, flat_x[i], *(a[i] for a in flat_args)) for i in range(flat_x.shape[0])])
         return out.reshape(lead + out.shape[1:])
 
@@ -201,23 +204,8 @@ class ODEModel(SDCModel):
                                  f"f(x, 2u) - 2 f(x, u) + f(x, 0) = {second} at x = {x}, u = {u}")
 
     # -- user functions, batched
-    def f(self, x: Array, u: Array) -> Array:
-        if self.vectorized:
-            return np.asarray(self._f(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)))
-        return self._f_loop(x, u)
-
-    @_batched
-    def _f_loop(self, x: Array, u: Array) -> Array:
-        return np.asarray(self._f(x, u), dtype=np.float64)
-
-    def h(self, x: Array) -> Array:
-        if self.vectorized:
-            return np.asarray(self._h(np.asarray(x, dtype=np.float64)))
-        return self._h_loop(x)
-
-    @_batched
-    def _h_loop(self, x: Array) -> Array:
-        return np.asarray(self._h(x), dtype=np.float64)
+    f = _batched(lambda self, x, u: np.asarray(self._f(x, u), dtype=np.float64), "f", "_f")
+    h = _batched(lambda self, x: np.asarray(self._h(x), dtype=np.float64), "h", "_h")
 
     # -- Jacobians of one state
     def _jx1(self, x: Array, u: Array) -> Array:
