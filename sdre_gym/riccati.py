@@ -230,12 +230,9 @@ def _lyapunov(Acl: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 def _hamiltonian_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """``P = V2 V1^{-1}`` from the stable eigenvectors of ``H = [[A, -S], [-Q, -A']]`` (LAPACK balances
-    ``H`` first), refined by Newton-Kleinman steps (docs/design.md, "One Riccati solver, two uses").
-
-    :returns: ``(P, last relative step)``, or ``None`` where the subspace is not
-        ``n``-dimensional or a step fails (the caller asks scipy).
-    """
+    """``P = V2 V1^{-1}`` from the stable eigenvectors of ``H = [[A, -S], [-Q, -A']]``, refined by Newton-Kleinman
+    steps (docs/design.md): ``(P, last relative step)``, or ``None`` (a stable subspace not of size ``n``, or a
+    failed step)."""
     n = A.shape[0]
     S = B @ np.linalg.solve(R, B.T)
     w, V = np.linalg.eig(np.block([[A, -S], [-Q, -A.T]]))
@@ -270,9 +267,8 @@ def _scipy(name: str, A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray
 
 
 def _dense_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, method: str) -> np.ndarray:
-    """The Hamiltonian answer when stabilising and its last Newton step is below :data:`_CONVERGED`; else
-    scipy's stabilising answer; else the Hamiltonian one if its last step is below :data:`_USABLE`; else
-    :class:`RiccatiError`."""
+    """The Hamiltonian answer if stabilising and converged, else scipy's, else a usable Hamiltonian one (the
+    constants above; docs/design.md), else :class:`RiccatiError`."""
     P_h, step = None, math.inf
     if method == "hamiltonian" or (method == "auto" and A.shape[0] <= _HAMILTONIAN_MAX_N):
         try:

@@ -1,10 +1,8 @@
 """The model interface: a controlled stochastic system in state-dependent-coefficient form.
 
 A model is the single source of truth that the simulator integrates, that every estimator filters with and
-that the SDRE agent controls with: ``x_{k+1} = Phi_dt(x_k, u_k) + dt w_k`` (the RK4 flow under zero-order
-hold, ``w_k ~ N(0, Sigma_w)``) and ``y_k = h(x_k) + v_k`` (``v_k ~ N(0, Sigma_v)``), in the SDC form
-``f(x, u) = A(x)(x - x*) + B(x) u``, ``h(x) = h(x*) + C(x)(x - x*)`` about the target ``x*`` (docs/design.md,
-'Model convention').
+that the SDRE agent controls with; its convention (the RK4 flow ``Phi_dt`` with noise ``dt w_k`` on the
+derivative, the SDC form about the target ``x*``) is in docs/design.md, 'Model convention'.
 
 Every method accepts one state ``(n,)`` or a batch with any leading axes ``(..., n)`` and returns arrays with
 the same leading axes (the shapes are in each method's docstring); actions ``u (..., m)`` broadcast against them.
@@ -200,13 +198,11 @@ class SDCModel:
 
     def residual_y(self, y: np.ndarray, y_hat: np.ndarray) -> np.ndarray:
         """Measurement residual ``y - y_hat`` (``(..., p)``), angle outputs wrapped to ``(-pi, pi]``."""
-        r = np.asarray(y, dtype=np.float64) - np.asarray(y_hat, dtype=np.float64)
-        return wrap_angles(r, self.angle_outputs)
+        return wrap_angles(np.asarray(y, dtype=np.float64) - np.asarray(y_hat, dtype=np.float64), self.angle_outputs)
 
     def residual_x(self, x: np.ndarray, x_ref: np.ndarray) -> np.ndarray:
         """State residual ``x - x_ref`` (``(..., n)``), angle states wrapped to ``(-pi, pi]``."""
-        r = np.asarray(x, dtype=np.float64) - np.asarray(x_ref, dtype=np.float64)
-        return wrap_angles(r, self.angle_states)
+        return wrap_angles(np.asarray(x, dtype=np.float64) - np.asarray(x_ref, dtype=np.float64), self.angle_states)
 
     def mean_x(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """Weighted mean of states ``points (K, n)`` with ``weights (K,)`` (summing to 1): the plain

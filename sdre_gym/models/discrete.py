@@ -1,17 +1,11 @@
-"""Discrete-time models: a user's map ``x_{k+1} = F(x_k, u_k) + w_k`` in SDC form.
+"""Discrete-time models: a user's map ``x_{k+1} = F(x_k, u_k) + w_k``, ``w_k ~ N(0, step_cov)``, in SDC form.
 
-Many environments are maps, not ODEs (Gymnasium's ``Pendulum-v1`` is a semi-implicit
-Euler step with its speed clipped). :class:`DiscreteModel` describes one::
-
-    x_{k+1} = F(x_k, u_k) + w_k,    w_k ~ N(0, step_cov)      (per step)
-    y_k     = h(x_k) + v_k,         v_k ~ N(0, meas_cov)
-
-How it fits the library's one convention is in docs/design.md, 'Model convention': the ``process_cov``
-keyword is the per-step covariance, stored as ``Sigma_w = step_cov / dt^2`` in :attr:`process_cov`
-(:attr:`step_cov` gives it back); :meth:`flow` is ``F`` itself; ``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with
-the integral factorisation of ``dF/dx`` (as :class:`~sdre_gym.models.ODEModel` builds it) and
-``B(x) = dF/du(x, 0)`` for a map affine in ``u``. :meth:`f` is that increment ``F(x, u) - x*``, not a time
-derivative: the continuous-time filters refuse discrete models.
+How a map fits the library's one convention is in docs/design.md, 'Model convention': the ``process_cov``
+keyword is the per-step covariance, stored as ``Sigma_w = step_cov / dt^2`` (:attr:`step_cov` gives it back);
+:meth:`flow` is ``F`` itself; ``F(x, u) - x* = A(x)(x - x*) + B(x) u`` with the integral factorisation of
+``dF/dx`` (as :class:`~sdre_gym.models.ODEModel` builds it) and ``B(x) = dF/du(x, 0)`` for a map affine in
+``u``. :meth:`f` is that increment ``F(x, u) - x*``, not a time derivative: the continuous-time filters refuse
+discrete models.
 """
 
 from __future__ import annotations

@@ -2,13 +2,13 @@
 
 :class:`ODEModel` turns any control-affine ``f(x, u)`` and ``h(x)`` into an :class:`~sdre_gym.models.base.SDCModel`:
 
-* ``A(x) = int_0^1 df/dx(x* + s (x - x*), 0) ds`` by Gauss-Legendre quadrature over ``s``
-  (docs/design.md, 'Model convention'): ``f(x, 0) = A(x)(x - x*)`` up to quadrature error,
-  exactly for polynomial ``f`` of degree below ``2 * n_quad``;
+* ``A(x) = int_0^1 df/dx(x* + s (x - x*), 0) ds`` by Gauss-Legendre quadrature over ``s`` (docs/design.md,
+  'Model convention'): ``f(x, 0) = A(x)(x - x*)`` to quadrature error, none for polynomial ``f`` of degree
+  below ``2 * n_quad``;
 * ``B(x) = df/du(x, 0)``, so ``f(x, u) = A(x)(x - x*) + B(x) u`` for control-affine ``f``;
 * ``C(x) = int_0^1 dh/dx(x* + s (x - x*)) ds`` likewise;
-* Jacobians by complex-step differentiation (exact to rounding) when ``f`` accepts complex
-  input, else by central differences, unless the user gives them.
+* Jacobians by complex-step differentiation (exact to rounding) when ``f`` accepts complex input, else by
+  central differences, unless the user gives them.
 
 :class:`ConvexCombinationModel` is the paper's eq. (6): ``A(x, alpha) = alpha A1(x) + (1 - alpha) A2(x)``.
 """

@@ -2,13 +2,7 @@
 
 ``m l theta'' = -m g sin(theta) - k l theta' + T / l``; state ``x = (theta, omega)`` in rad and rad/s (the
 *unwrapped* angle, measured from hanging straight down), action ``u = (T,)`` in N m, target the upright
-``x* = (pi, 0)``. In error coordinates ``e = theta - pi`` (``sin(theta) = -sin(e)``)::
-
-    A(x) = [[0, 1], [(g/l) sin(e)/e, -k/m]],   B = [0, 1/(m l^2)]',   C = [1, 0]
-
-with ``sin(e)/e`` evaluated as written and as exactly 1 at ``e = 0`` (docs/design.md, 'Model convention').
-The paper prints the factorisation around ``theta = 0`` (``-(g/l) sin(theta)/theta``), which regulates to
-the hanging position.
+``x* = (pi, 0)``; its SDC form in error coordinates is in docs/design.md, 'Model convention'.
 """
 
 from __future__ import annotations

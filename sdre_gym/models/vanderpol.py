@@ -1,10 +1,7 @@
 """The paper's Van der Pol oscillator with multiplicative control.
 
-``x1' = x2``, ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``, target ``x* = 0``, SDC form
-``A(x) = [[0, 1], [-1, -mu (1 - x1^2)]]``, ``B(x) = [0, x1]'``, ``C = [1, 0]``. Note the paper's sign: the
-origin is *stable* without control for ``|x1| < 1`` (and the trajectory escapes for large ``|x1|``). Where
-``B`` vanishes (``x1 = 0``) the pair is only stabilisable (``A`` is Hurwitz there): the Riccati solution
-stays finite and the gain goes smoothly to 0 (docs/design.md, 'Model convention').
+``x1' = x2``, ``x2' = -x1 - mu (1 - x1^2) x2 + x1 u``, target ``x* = 0``, ``C = [1, 0]``; its SDC form, the
+paper's sign and the stabilisable-only pair at ``x1 = 0`` are in docs/design.md, 'Model convention'.
 """
 
 from __future__ import annotations
