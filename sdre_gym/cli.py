@@ -63,7 +63,6 @@ def _load(command: str, parser: argparse.ArgumentParser):  # noqa: ANN202 - a mo
         extra = _EXTRAS.get(top)
         hint = f'; install it with: pip install "sdre-gym[{extra}]"' if extra else ""
         parser.error(f"command {command!r} needs the module {top!r}, which is not installed{hint}")
-    raise AssertionError("unreachable")  # pragma: no cover - parser.error exits
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -62,9 +62,7 @@ def psd_factor(cov: np.ndarray) -> np.ndarray:
 
 def check_state(model: SDCModel, value: Any, name: str) -> np.ndarray:
     """``value`` as a finite state ``(n,)`` inside ``model``'s safe region (a fresh array).
-
-    :raises ValueError: naming ``name``.
-    """
+    :raises ValueError: naming ``name``."""
     x = np.array(as_finite_array(value, name, (model.n_state,)))
     if not bool(model.in_safe_region(x)):
         raise ValueError(f"{name} must lie inside the model's safe region "
@@ -141,9 +139,7 @@ def observation_bounds(model: SDCModel) -> tuple[np.ndarray, np.ndarray]:
         y = np.asarray(model.h(corners), dtype=np.float64).reshape(len(corners), p)
         pad = OBS_PAD_SIGMAS * np.sqrt(np.diag(model.meas_cov))
         low, high = y.min(axis=0) - pad, y.max(axis=0) + pad
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-        return unbounded
-    return low, high
+    return (low, high) if np.all(np.isfinite(low)) and np.all(np.isfinite(high)) else unbounded
 
 
 # ------------------------------------------------------------------------ the configuration
@@ -485,27 +481,23 @@ class SDREEnv(BatchSetup, gym.Env[np.ndarray, np.ndarray]):
         options = {k: kwargs.pop(k) for k in names if k in kwargs}
         if model is not None and kwargs:
             raise ValueError(f"pass either model or model keywords, not both (got model and {sorted(kwargs)})")
-        model_cls = None
+        model_cls = cls.model_cls if model is None else None
         if model is None:
-            if cls.model_cls is None:
+            if model_cls is None:
                 raise TypeError(f"model must be an SDCModel, got None ({cls.__name__} has no model_cls)")
             if "substeps" in kwargs:
                 kwargs["substeps"] = check_int(kwargs["substeps"], "substeps", 1, MAX_SUBSTEPS)
-            model_cls = cls.model_cls
             model = model_cls(**kwargs)
         if not isinstance(model, SDCModel):
             raise TypeError(f"model must be an SDCModel, got {type(model).__name__}")
-        if initial_state is None:
-            initial_state = cls.default_initial_state
         nominal_model = build_nominal(nominal, model, model_cls, kwargs)
-        if prior_mean is None and cls.prior_at_target:
-            prior_mean = model.x_target
         space = ParamSpace.build(model, cls.parameter_names, param_dist, model_cls, kwargs)
         faults = Faults.build(model.n_action, input_disturbance=input_disturbance, dropout=dropout, delay=delay,
                               outliers=outliers, missing_fill=missing_fill)
-        return sim_config(model, initial_state=initial_state, prior_mean=prior_mean, nominal_model=nominal_model,
-                          param_space=space, faults=faults, process_noise_scale=process_noise_scale,
-                          meas_noise_scale=meas_noise_scale, **options)
+        return sim_config(model, initial_state=cls.default_initial_state if initial_state is None else initial_state,
+                          prior_mean=model.x_target if prior_mean is None and cls.prior_at_target else prior_mean,
+                          nominal_model=nominal_model, param_space=space, faults=faults,
+                          process_noise_scale=process_noise_scale, meas_noise_scale=meas_noise_scale, **options)
 
     def __init__(self, model: SDCModel | None = None, *, render_mode: str | None = None, **kwargs: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

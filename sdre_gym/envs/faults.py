@@ -65,9 +65,7 @@ class Disturbance:
     @classmethod
     def parse(cls, spec: Any, m: int) -> Disturbance | None:
         """The disturbance of ``spec`` for ``m`` actions (``None`` for ``spec=None``).
-
-        :raises ValueError: naming ``input_disturbance`` on a malformed spec.
-        """
+        :raises ValueError: naming ``input_disturbance`` on a malformed spec."""
         name = "input_disturbance"
         if spec is None:
             return None
@@ -100,9 +98,7 @@ class Disturbance:
 
     def __call__(self, t: np.ndarray, X: np.ndarray, dt: float, out: np.ndarray) -> None:
         """Write ``d(t_i, X[i])`` into ``out (N, m)`` for the times ``t (N,)`` (s) and states ``X (N, n)``.
-
-        :raises ValueError: when a callable returns a wrong shape or a non-finite value.
-        """
+        :raises ValueError: when a callable returns a wrong shape or a non-finite value."""
         if self.kind == "constant":
             out[:] = self.value
         elif self.kind == "step":
@@ -175,9 +171,7 @@ class ParamSpace:
     def build(cls, truth: SDCModel, names: tuple[str, ...], param_dist: Any, model_cls: type | None,
               model_kwargs: dict[str, Any]) -> ParamSpace:
         """Validate ``param_dist`` against the truth's parameters ``names``.
-
-        :raises ValueError: naming ``param_dist`` on an unknown parameter or distribution, or bad bounds.
-        """
+        :raises ValueError: naming ``param_dist`` on an unknown parameter or distribution, or bad bounds."""
         base = tuple(float(getattr(truth, k)) for k in names)
         dist: list[tuple[str, str, float, float]] = []
         if param_dist is not None:
@@ -234,9 +228,7 @@ class ParamSpace:
 
     def model(self, values: dict[str, float]) -> SDCModel:
         """The truth with ``values`` in place of its parameters.
-
-        :raises ValueError: naming ``param_dist`` when the model rejects a value.
-        """
+        :raises ValueError: naming ``param_dist`` when the model rejects a value."""
         assert self.model_cls is not None
         try:
             return self.model_cls(**{**self.model_kwargs, **values})
@@ -299,11 +291,10 @@ def _fill(rng: np.random.Generator | list[np.random.Generator], method: Callable
 
 
 class Perturbations:
-    """The per-copy state of the parameter draws and the faults of ``N`` copies: one per env
-    (the single env's batch of one, or the vector env's ``N``), so that each is written once. Built
-    from the truth's :class:`ParamSpace`, the env's :class:`Faults`, the truth's parameter row
-    ``params (1, k)`` (the kernel's ``P``), ``N``, ``shape = (n, m, p)`` and ``y_hold (p,)``, the
-    measurement held before any arrives (``missing_fill="hold"``).
+    """The per-copy state of the parameter draws and the faults of an env's ``N`` copies, built from
+    the truth's :class:`ParamSpace`, the env's :class:`Faults`, the truth's parameter row ``params
+    (1, k)`` (the kernel's ``P``), ``N``, ``shape = (n, m, p)`` and ``y_hold (p,)``, the measurement
+    held before any arrives (``missing_fill="hold"``).
 
     Attributes: ``P`` (``(N, k)`` parameter rows when the env can change them, else ``(1, k)``),
     ``D`` (``(N, m)`` disturbances, ``(1, m)`` zeros without one), ``values`` (``(N, q)``: each

@@ -85,11 +85,9 @@ class SDREVectorEnv(BatchSetup, VectorEnv):
     # ---------------------------------------------------------------- helpers
     def _run(self, mode: np.ndarray, U: np.ndarray, resetting: np.ndarray | None,
              fixed: dict[str, Any] | None = None) -> tuple[np.ndarray, ...]:
-        """Draw the randomness of every copy (docs/robustness.md's order) and run the kernel on ``mode``
-        per copy (``SKIP`` copies draw nothing), ``resetting (N,)`` the copies that start an episode
-        (or ``None``), ``fixed`` from ``reset(options={"params": ...})``. Returns fresh ``(Ua, Y,
-        reward, code, ended)``, ``Y`` the measurements before the faults' ``Perturbations.deliver``.
-        """
+        """Draw every copy's randomness (docs/robustness.md's order; ``SKIP`` copies draw nothing) and run the
+        kernel on ``mode (N,)``; ``resetting (N,)``: the copies that start an episode (or ``None``), ``fixed``:
+        ``options["params"]``. Returns fresh ``(Ua, Y, reward, code, ended)``, ``Y`` before the faults' delivery."""
         pert = self._pert
         active = mode != SKIP
         if active.all():
@@ -159,14 +157,13 @@ class SDREVectorEnv(BatchSetup, VectorEnv):
         fixed = self.config.param_space.check_fixed(opts["params"]) if "params" in opts else None
         N = self.num_envs
         if mask is not None:
-            mask = np.asarray(mask)
+            mask = np.array(mask)
             if mask.dtype != np.bool_ or mask.shape != (N,):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({N},), got {mask!r}")
             if not self._started:
                 raise RuntimeError("call reset() without a reset_mask first")
             if seed is not None:
                 raise ValueError("seed must be None with options['reset_mask'] (the copies keep their generators)")
-            mask = mask.copy()
         else:
             self._seed(seed)
         resetting = np.ones(N, dtype=bool) if mask is None else mask
