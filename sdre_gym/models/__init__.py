@@ -6,12 +6,5 @@ from sdre_gym.models.generic import ConvexCombinationModel, ODEModel, numerical_
 from sdre_gym.models.pendulum import PendulumModel
 from sdre_gym.models.vanderpol import VanDerPolModel
 
-__all__ = [
-    "SDCModel",
-    "PendulumModel",
-    "VanDerPolModel",
-    "ODEModel",
-    "DiscreteModel",
-    "ConvexCombinationModel",
-    "numerical_jacobian",
-]
+__all__ = ["SDCModel", "PendulumModel", "VanDerPolModel", "ODEModel", "DiscreteModel", "ConvexCombinationModel",
+           "numerical_jacobian"]
