@@ -1,8 +1,5 @@
-"""Vector wrappers: a vector env whose observation is the state estimate of every copy.
-
-:class:`EstimatedVectorObservation` does for a vector env whose observations are measurements ``(N, p)``
-what :class:`~sdre_gym.wrappers.EstimatedObservation` does for one env, with the same estimator classes
-run as one batch over all copies::
+"""Vector wrappers: :class:`EstimatedVectorObservation`, a vector env whose observation is the state
+estimate of every copy, from the same estimator classes run as one batch::
 
     venv = gym.make_vec("SDREPendulum-v0", num_envs=1024)          # obs (1024, 1)
     venv = EstimatedVectorObservation(venv, "sdre-kf")              # obs (1024, 2)
@@ -31,21 +28,18 @@ __all__ = ["EstimatedVectorObservation"]
 class EstimatedVectorObservation(VectorWrapper, EstimatorWrapper):
     """Replace a vector env's measurements ``(N, p)`` by state estimates ``(N, n)`` (or ``(N, 2n)``).
 
-    Per copy, exactly what :class:`~sdre_gym.wrappers.EstimatedObservation` does for a single env:
-    ``step`` updates the copy's estimator with the action the env applied and the new measurement;
-    ``reset`` starts every estimator from the prior, and the first observation is the estimator's mean
-    after that reset.
+    Per copy, exactly what :class:`~sdre_gym.wrappers.EstimatedObservation` does for a single env (step,
+    reset, prior, observation, seeding), with one batched estimator over all copies.
 
     **Autoreset** (Gymnasium's ``NEXT_STEP`` mode, the sdre-gym vector envs'): a copy that ended at
     step ``t`` is reset by the env at step ``t + 1``; its estimator is then reset to the prior too
     (without a seed: a particle filter keeps its generator, as the single wrapper's ``reset()`` does)
     and is not updated with that step's reset measurement.
 
-    **Seeding** as the single wrapper, per copy: with the env's ``rng="per-env"`` layout (copy ``i`` seeded
-    ``seed + i``) copy ``i``'s estimator gets ``SeedSequence(seed + i, spawn_key=(ESTIMATOR_SPAWN_KEY,))``,
-    so copy ``i`` equals the single wrapper reset with ``seed + i``, bit for bit for the SDRE-KF, EKF, UKF
-    and PF (tests/test_vector_wrappers.py). With ``rng="shared"`` the estimator gets the one seed
-    ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``.
+    **Seeding**: with the env's ``rng="per-env"`` layout (copy ``i`` seeded ``seed + i``) copy ``i``'s
+    estimator is seeded as the single wrapper's with ``seed + i``, so copy ``i`` equals the single wrapper
+    reset with ``seed + i``, bit for bit for the SDRE-KF, EKF, UKF and PF (tests/test_vector_wrappers.py);
+    with ``rng="shared"`` the batch is seeded as one, from ``seed``; a list seeds copy ``i`` from ``seed[i]``.
 
     **info** gains ``"measurement" (N, p)`` (the env's observation, which the estimate replaces),
     ``"estimate_cov" (N, n, n)`` and, where the env reports ``"state" (N, n)``, ``"estimation_error" (N, n)``
@@ -56,8 +50,8 @@ class EstimatedVectorObservation(VectorWrapper, EstimatorWrapper):
     :param estimator: a registry name, built with the env's ``nominal_model`` (else ``model``) and
         ``estimator_kwargs``; or a ready :class:`~sdre_gym.estimators.Estimator`.
     :param include_covariance: append each copy's ``diag(cov)`` to its observation.
-    :param prior_mean: prior mean ``(n,)`` (default ``env.unwrapped.prior_mean``).
-    :param prior_cov: prior covariance ``(n, n)`` (default ``env.unwrapped.prior_cov``).
+    :param prior_mean: every copy's prior mean ``(n,)`` (default ``env.unwrapped.prior_mean``, read here once).
+    :param prior_cov: prior covariance ``(n, n)`` (default ``env.unwrapped.prior_cov``, read here once).
     :param estimator_kwargs: constructor keywords when ``estimator`` is a name.
     :raises ValueError: on mismatched spaces, an unsupported autoreset mode, or no prior.
     """
@@ -126,7 +120,7 @@ class EstimatedVectorObservation(VectorWrapper, EstimatorWrapper):
         y, reward, terminated, truncated, info = self.env.step(actions)
         u = applied_action(actions, info, self._act_low, self._act_high, (self.num_envs, self._act_low.shape[0]))
         missing = info.get("measurement_missing")
-        y_est = y  # held measurements (missing_fill="hold") are no measurements
+        y_est = y  # held measurements (missing_fill="hold") are none
         if missing is not None and missing.any():
             y_est = np.where(missing[:, None], np.nan, y)
         done = self._prev_done

@@ -53,9 +53,8 @@ def applied_action(action: Any, info: dict[str, Any], low: np.ndarray, high: np.
     return np.minimum(np.maximum(np.asarray(action, dtype=np.float64).reshape(shape), low), high)
 
 
-#: spawn key that separates the estimator's random stream from the env's: the
-#: estimator is seeded with ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``
-#: while Gymnasium seeds ``env.np_random`` with ``SeedSequence(seed)``.
+#: spawn key of the estimator's generator, ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, apart
+#: from ``env.np_random``'s ``SeedSequence(seed)``
 ESTIMATOR_SPAWN_KEY = 0x5D7E
 #: spawn key of :class:`NoisyObservation`'s own generator: ``SeedSequence(seed, spawn_key=(NOISE_SPAWN_KEY,))``
 NOISE_SPAWN_KEY = 0x5D7F
@@ -126,18 +125,17 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs, Estimat
     **Observation**: the estimate's mean ``(n,)``; with ``include_covariance`` the mean followed by the
     variances ``diag(cov)``, ``(2n,)``. The space is a float64 Box with infinite bounds.
 
-    **Step**: ``env.step(action)``, then ``estimator.update(u, y)`` with ``y`` the env's observation and
-    ``u`` the action the env applied (:func:`applied_action`).
+    **Step**: ``env.step(action)``, then ``estimator.update(u, y)`` with ``y`` the env's observation (NaN
+    where ``info["measurement_missing"]``) and ``u`` the action the env applied (:func:`applied_action`).
 
     **Reset**: ``env.reset(seed, options)``, then ``estimator.reset(prior_mean, prior_cov, seed=...)``. The
     prior is the one given here, else ``env.unwrapped.prior_mean``/``prior_cov`` read at every reset (the
     sdre-gym envs expose the paper's prior there), else a ValueError at construction asks for it. The
-    reset measurement ``y_0`` is *not* used: the first observation is the estimator's mean right after
-    its reset (the prior mean; for the PF the mean of the particles drawn from the prior), and the first
-    ``step`` conditions on ``y_1`` (the paper's filters start from ``x_hat(0) = E[x_0]``). A stochastic
-    estimator (the PF) is seeded with ``np.random.SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``,
-    without drawing from ``env.np_random``: for one seed every filter sees the same env noise and the
-    whole episode is reproducible. With ``seed=None`` the estimator keeps its own generator.
+    reset measurement ``y_0`` is *not* used: the first observation is the estimator's mean after its
+    reset (the prior mean; the PF's particle mean) and the first ``step`` conditions on ``y_1`` (the
+    paper's filters start from ``x_hat(0) = E[x_0]``). A stochastic estimator (the PF) is seeded with
+    ``SeedSequence(seed, spawn_key=(ESTIMATOR_SPAWN_KEY,))``, not from ``env.np_random``: for one seed
+    every filter sees the same env noise. With ``seed=None`` the estimator keeps its own generator.
 
     **info** gains ``"estimate_cov"`` ``(n, n)`` and, where the env reports the true ``"state"``,
     ``"estimation_error"`` = state - estimate ``(n,)``.
@@ -209,7 +207,7 @@ class EstimatedObservation(gym.Wrapper, gym.utils.RecordConstructorArgs, Estimat
     def step(self, action: Any) -> tuple[np.ndarray, Any, bool, bool, dict[str, Any]]:
         """Step the env, then update the estimator with the applied action and the new measurement."""
         y, reward, terminated, truncated, info = self.env.step(action)
-        if info.get("measurement_missing", False):  # a held measurement (missing_fill="hold") is no measurement
+        if info.get("measurement_missing", False):  # a held one (missing_fill="hold") is no measurement
             y = np.full(self.estimator.n_obs, np.nan)
         u = applied_action(action, info, self._act_low, self._act_high, self._act_low.shape)
         mean = self.estimator.update(u, y)  # a fresh copy of the estimate
@@ -351,13 +349,13 @@ class NoisyObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return info
 
 
-#: the one-call recipes of :func:`make_estimated`: env id -> (model factory, {observe name: (measure, selector)},
-#: prior mean, prior covariance of the env's own start)
-_RECIPES: dict[str, tuple[str, dict[str, tuple[str, Any]], tuple[float, ...], tuple[float, ...]]] = {
-    "Pendulum-v1": ("pendulum_v1", {"angle": ("angle", "angle_of_pendulum_v1"), "full": ("full", None)},
-                    (0.0, 0.0), (np.pi**2 / 3.0, 1.0 / 3.0)),
-    "MountainCarContinuous-v0": ("mountain_car_continuous", {"position": ("position", [0])},
-                                 (-0.5, 0.0), (0.2**2 / 12.0, 1e-6)),
+#: the one-call recipes of :func:`make_estimated`: env id -> (model factory, {observe name: (the factory's
+#: keywords, selector)}, prior mean, prior variances of the env's own start)
+_RECIPES: dict[str, tuple[str, dict[str, tuple[dict[str, str], Any]], tuple[float, ...], tuple[float, ...]]] = {
+    "Pendulum-v1": ("pendulum_v1", {"angle": ({"measure": "angle"}, "angle_of_pendulum_v1"),
+                                    "full": ({"measure": "full"}, None)}, (0.0, 0.0), (np.pi**2 / 3.0, 1.0 / 3.0)),
+    "MountainCarContinuous-v0": ("mountain_car_continuous", {"position": ({}, [0])}, (-0.5, 0.0),
+                                 (0.2**2 / 12.0, 1e-6)),
 }
 
 
@@ -394,14 +392,11 @@ def make_estimated(
     factory, observers, mean0, var0 = _RECIPES[env_id]
     if observe not in observers:
         raise ValueError(f"observe must be one of {sorted(observers)} for {env_id}, got {observe!r}")
-    measure, selector = observers[observe]
+    model_kwargs, selector = observers[observe]
     noise_std = float(noise_std)
     if not (np.isfinite(noise_std) and noise_std > 0.0):
         raise ValueError(f"noise_std must be finite and in (0, inf), got {noise_std!r}")
-    kwargs: dict[str, Any] = {"meas_std": noise_std}
-    if factory == "pendulum_v1":
-        kwargs["measure"] = measure
-    model = getattr(gym_models, factory)(**kwargs)
+    model = getattr(gym_models, factory)(meas_std=noise_std, **model_kwargs)
     if isinstance(selector, str):
         selector = getattr(gym_models, selector)
     env = NoisyObservation(gym.make(env_id, **make_kwargs), observe=selector, noise_cov=noise_std**2,
