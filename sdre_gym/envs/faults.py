@@ -424,10 +424,8 @@ class Perturbations:
         (dropout or delay), ``"outlier"``, ``"disturbance"`` where switched on. Scalars and ``(m,)``
         for a single env, ``(N,)`` and ``(N, m)`` arrays for a vector env."""
         f = self.faults
-        if single:
-            out: dict[str, Any] = {"params": self._params0.copy()}
-        else:
-            out = {"params": {k: self.values[:, j].copy() for j, k in enumerate(self.space.names)}}
+        out: dict[str, Any] = {"params": self._params0.copy() if single else {
+            k: self.values[:, j].copy() for j, k in enumerate(self.space.names)}}
         if not self._reports:
             return out
         if f.dropout > 0.0 or f.delay > 0:
