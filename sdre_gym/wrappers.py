@@ -62,8 +62,7 @@ NOISE_SPAWN_KEY = 0x5D7F
 
 class EstimatorWrapper:
     """What :class:`EstimatedObservation` and :class:`~sdre_gym.vector_wrappers.EstimatedVectorObservation`
-    share: the estimator built from a name or taken as given, the checks of the env's spaces, and the
-    observation (the mean, then the variances ``diag(cov)`` with ``include_covariance``)."""
+    share: the estimator's set-up from a name or an instance, the checks of the env's spaces, the observation."""
 
     estimator: Estimator
     include_covariance: bool
@@ -71,9 +70,8 @@ class EstimatorWrapper:
     def _attach(self, env: Any, estimator: str | Estimator, include_covariance: bool,
                 estimator_kwargs: dict[str, Any] | None, model: SDCModel | None = None, vector: bool = False,
                 ) -> spaces.Box:
-        """Set ``estimator``, ``include_covariance`` and the action bounds, checking ``env``'s spaces (a vector
-        env's single spaces, with the vector wrapper's shorter messages); returns the (single) observation
-        space."""
+        """Set ``estimator``, ``include_covariance`` and the action bounds, checking ``env``'s spaces (with
+        ``vector``, the single spaces and the vector wrapper's shorter messages); return the observation space."""
         base = env.unwrapped
         if model is not None and not isinstance(model, SDCModel):
             raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
