@@ -39,8 +39,8 @@ def check_number(value: Any, name: str, low: float = -math.inf, high: float = ma
         raise ValueError(f"{name} must be a real number, got {value!r}")
     v = float(value)
     if not math.isfinite(v) or v < low or v > high or (low_open and v == low):
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name} must be a finite number in {bracket}{low}, {high}], got {value!r}")
+        span = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high == math.inf else ']'}"
+        raise ValueError(f"{name} must be a finite number in {span}, got {value!r}")
     return v
 
 
