@@ -98,7 +98,8 @@ class EstimatedVectorObservation(VectorWrapper, EstimatorWrapper):
         return info
 
     # ------------------------------------------------------------------ gym API
-    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+    def reset(self, *, seed: int | list[int] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset the env and every copy's estimator (see the class docstring for the seeding).
 
         :param options: passed to the env; with ``{"reset_mask": (N,) bool}`` (a partial reset) only those

@@ -71,7 +71,7 @@ class EstimatorWrapper:
                 estimator_kwargs: dict[str, Any] | None, model: SDCModel | None = None, vector: bool = False,
                 ) -> spaces.Box:
         """Set ``estimator``, ``include_covariance`` and the action bounds, checking ``env``'s spaces (with
-        ``vector``, the single spaces and the vector wrapper's shorter messages); return the observation space."""
+        ``vector``, its single spaces; only the single wrapper takes a ``model``); return the observation space."""
         base = env.unwrapped
         if model is not None and not isinstance(model, SDCModel):
             raise ValueError(f"model must be an sdre_gym SDCModel or None, got {type(model).__name__}")
@@ -79,20 +79,17 @@ class EstimatorWrapper:
             if model is None:  # the nominal model where the env has one (the truth unless nominal= was given)
                 model = getattr(base, "nominal_model", None) or getattr(base, "model", None)
             if not isinstance(model, SDCModel):
-                how = "; pass an Estimator instance instead" if vector else (
-                    " (an sdre_gym SDCModel) to build it with; pass an Estimator instance instead, or model=..., "
-                    "e.g. EstimatedObservation(env, 'ukf', model=m, prior_mean=..., prior_cov=...) with "
-                    "m = sdre_gym.models.ODEModel(f, h, ...)")
-                raise ValueError(f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model`{how}")
+                how = "" if vector else (", or model=..., e.g. EstimatedObservation(env, 'ukf', model=m, "
+                                         "prior_mean=..., prior_cov=...) with m = sdre_gym.models.ODEModel(f, h, ...)")
+                raise ValueError(f"estimator={estimator!r} is a name, but {type(base).__name__} has no `.model` (an "
+                                 f"sdre_gym SDCModel) to build it with; pass an Estimator instance instead{how}")
             estimator = make_estimator(estimator, model, **(estimator_kwargs or {}))
         elif isinstance(estimator, Estimator):
             if estimator_kwargs or model is not None:
-                raise ValueError("estimator_kwargs only apply when estimator is a name" if vector else
-                                 "estimator_kwargs only apply (and model) when estimator is a name, "
+                raise ValueError("estimator_kwargs only apply (and model) when estimator is a name, "
                                  "not an Estimator instance (which has its model)")
         else:
-            kind = "an Estimator" if vector else "an Estimator instance"
-            raise ValueError(f"estimator must be a name or {kind}, got {type(estimator).__name__}")
+            raise ValueError(f"estimator must be a name or an Estimator instance, got {type(estimator).__name__}")
         self.estimator = estimator
         self.include_covariance = check_flag(include_covariance, "include_covariance")
         if vector:
@@ -103,9 +100,8 @@ class EstimatorWrapper:
         for kind, space, size, role in (("observation", obs_space, estimator.n_obs, "measurement"),
                                         ("action", act_space, estimator.n_action, "action")):
             if not isinstance(space, spaces.Box) or space.shape != (size,):
-                why = "" if vector else f" (the estimator's {role})"
                 raise ValueError(f"the env's {'single ' if vector else ''}{kind} space must be a Box of shape "
-                                 f"({size},){why}, got {space}")
+                                 f"({size},) (the estimator's {role}), got {space}")
         self._act_low = np.asarray(act_space.low, dtype=np.float64)
         self._act_high = np.asarray(act_space.high, dtype=np.float64)
         n = estimator.n_state

@@ -60,11 +60,12 @@ class SDCModel:
         self.x_target = as_finite_array(x_target, "x_target", (n,))
         self.state_low = self._bound(state_low, "state_low", n)
         self.state_high = self._bound(state_high, "state_high", n)
-        _check_box("state", self.state_low, self.state_high, "where both are finite (a wider box")
+        _check_box("state", self.state_low, self.state_high, "where both are finite (a wider box cannot be sampled)")
         self.action_low = as_finite_array(np.broadcast_to(action_low, (m,)), "action_low", (m,))
         self.action_high = as_finite_array(np.broadcast_to(action_high, (m,)), "action_high", (m,))
         _check_box("action", self.action_low, self.action_high,
-                   f"in every component (an action box wider than {float(np.finfo(np.float64).max):.3g}")
+                   f"in every component (an action box wider than {float(np.finfo(np.float64).max):.3g} "
+                   "cannot be sampled)")
         if np.any((self.x_target < self.state_low) | (self.x_target > self.state_high)):
             raise ValueError("x_target must lie inside [state_low, state_high]")
         self.u_target = np.zeros(m)
@@ -262,7 +263,7 @@ def _check_box(kind: str, low: np.ndarray, high: np.ndarray, why: str) -> None:
     with np.errstate(over="ignore"):
         width = high - low
     if not np.all(np.isfinite(width)[np.isfinite(low) & np.isfinite(high)]):
-        raise ValueError(f"{kind}_high - {kind}_low must be finite {why} cannot be sampled), "
+        raise ValueError(f"{kind}_high - {kind}_low must be finite {why}, "
                          f"got {kind}_low={low.tolist()}, {kind}_high={high.tolist()}")
 
 
