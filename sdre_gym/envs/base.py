@@ -287,7 +287,7 @@ def simulator_kernel(rows: ModelRows) -> Callable[..., int]:
     ``reward[i]`` at the state before the step and ``Ua[i]``, ``X[i]`` <- ``Phi(X[i], Ua[i] + D[i]) +
     W Z[i, :n]``, ``code[i]`` 0 (inside the safe region), 1 (left it) or 2 (non-finite state).
     ``RESET``: ``X[i] = x0 + L0 Z[i, :n]``, ``RESET_EXACT``: ``X[i]`` kept; both zero ``Ua[i]``,
-    ``reward[i]``, ``code[i]``. Either way ``Y[i] = h(X[i]) + Lv Z[i, n:]`` (module docstring).
+    ``reward[i]``, ``code[i]``. Either way ``Y[i] = h(X[i]) + Lv Z[i, n:]`` (docs/envs.md, "Simulation").
     ``SKIP``: nothing.
     """
     frow, hrow = rows.f, rows.h
