@@ -1,4 +1,4 @@
-"""Continuous- and discrete-time algebraic Riccati equations, LQR and Kalman gains, rank tests.
+"""Continuous- and discrete-time algebraic Riccati equations, LQR and Kalman gains.
 
 SDRE control (paper eqs. 3-4) and the SDRE Kalman filter (paper eq. 15, the dual with ``(A', C')``) both go
 through :func:`solve_care` (:func:`lqr_gain`, :func:`kalman_gain`), which picks the fastest exact method: the
@@ -24,8 +24,7 @@ from sdre_gym.validation import as_finite_array, check_covariance
 
 __all__ = ["RiccatiError", "solve_care", "lqr_gain", "kalman_gain", "solve_dare", "dlqr_gain",
            "discrete_kalman_gain", "companion_care", "observer_companion_care", "companion_care_row",
-           "observer_companion_care_row", "care_residual", "scaled_care_residual", "controllability_matrix",
-           "observability_matrix", "is_controllable", "is_observable"]
+           "observer_companion_care_row"]
 
 _METHODS = ("auto", "companion", "hamiltonian", "scipy")
 
@@ -49,51 +48,6 @@ _HAMILTONIAN_MAX_N = 6
 class RiccatiError(np.linalg.LinAlgError):
     """The Riccati equation has no stabilising solution (the pair is not
     stabilisable/detectable, or a closed-loop pole would sit on the imaginary axis)."""
-
-
-# ---------------------------------------------------------------------------------------------
-# rank tests
-def controllability_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``[B, AB, ..., A^{n-1} B]`` (paper eq. 5), shape ``(n, n m)``."""
-    A = np.asarray(A, dtype=np.float64)
-    B = np.asarray(B, dtype=np.float64)
-    blocks = [B]
-    for _ in range(A.shape[0] - 1):
-        blocks.append(A @ blocks[-1])
-    return np.concatenate(blocks, axis=-1)
-
-
-def observability_matrix(A: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """``[C; CA; ...; C A^{n-1}]``, shape ``(n p, n)``."""
-    return controllability_matrix(np.swapaxes(A, -1, -2), np.swapaxes(C, -1, -2)).swapaxes(-1, -2)
-
-
-def _scaled_rank(A: np.ndarray, B: np.ndarray, rtol: float) -> int:
-    # one common scale for A and B: the test asks "is B small relative to A?", not in absolute terms
-    scale = max(np.linalg.norm(A, 2), np.linalg.norm(B, 2), np.finfo(float).tiny)
-    sv = np.linalg.svd(controllability_matrix(A / scale, B / scale), compute_uv=False)
-    return int(np.sum(sv > rtol))
-
-
-def is_controllable(A: np.ndarray, B: np.ndarray, rtol: float = 1e-9) -> bool:
-    """Rank test of ``[B, AB, ..., A^{n-1}B]`` (paper eq. 5) with a scaled tolerance.
-
-    ``A`` and ``B`` are divided by ``max(||A||, ||B||)`` first; a singular value of the scaled controllability
-    matrix counts when it exceeds ``rtol``. Controllability is sufficient, not necessary, for a stabilising
-    Riccati solution (stabilisability is).
-
-    :param A: ``(n, n)``.
-    :param B: ``(n, m)``.
-    :param rtol: relative tolerance.
-    """
-    A = as_finite_array(A, "A")
-    return _scaled_rank(A, as_finite_array(B, "B"), rtol) == A.shape[0]
-
-
-def is_observable(A: np.ndarray, C: np.ndarray, rtol: float = 1e-9) -> bool:
-    """Rank test of the observability matrix (the dual of :func:`is_controllable`)."""
-    A = as_finite_array(A, "A")
-    return _scaled_rank(A.T, as_finite_array(C, "C").T, rtol) == A.shape[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,34 +138,6 @@ def _companion_solve(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray,
 
 # ---------------------------------------------------------------------------------------------
 # small dense systems: Hamiltonian eigenvectors + Newton-Kleinman refinement, scipy fallback
-def care_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """``A'P + PA - P B R^{-1} B' P + Q`` (any leading axes)."""
-    At = np.swapaxes(A, -1, -2)
-    Bt = np.swapaxes(B, -1, -2)
-    return At @ P + P @ A - P @ B @ np.linalg.solve(R, Bt @ P) + Q
-
-
-def scaled_care_residual(A: Any, B: Any, Q: Any, R: Any, P: Any) -> float:
-    """Normwise backward error of a CARE solution ``P`` (shapes as :func:`solve_care`), independent of
-    the problem's scaling.
-
-    ``||A'P + PA - P S P + Q||_F / (2 ||A||_F ||P||_F + ||S||_F ||P||_F^2 + ||Q||_F)`` with
-    ``S = B R^{-1} B'``: of the order of the unit roundoff for a solution that is exact to
-    rounding. (A small residual does not imply a small error on an ill-conditioned problem.)
-
-    :returns: the scaled residual (``inf`` when it is not finite).
-    """
-    A, B, Q, R, P = (np.asarray(v, dtype=np.float64) for v in (A, B, Q, R, P))
-    S = B @ np.linalg.solve(R, B.T)
-    res = A.T @ P + P @ A - P @ S @ P + Q
-    nP = np.linalg.norm(P)
-    den = 2.0 * np.linalg.norm(A) * nP + np.linalg.norm(S) * nP * nP + np.linalg.norm(Q)
-    num = float(np.linalg.norm(res))
-    if not math.isfinite(num):
-        return math.inf
-    return num / den if den > 0.0 else num
-
-
 def _stabilising(A: np.ndarray, B: np.ndarray, R: np.ndarray, P: np.ndarray) -> bool:
     """``A - B R^{-1} B' P`` is Hurwitz (the gain formed first, as a controller applies it)."""
     if not np.all(np.isfinite(P)):

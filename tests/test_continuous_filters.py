@@ -15,6 +15,7 @@ import pickle
 from collections.abc import Callable
 from typing import Any
 
+import control
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -30,7 +31,7 @@ from sdre_gym.estimators.sdre_kf import SDREKalmanFilter, phi_correction
 from sdre_gym.kernels import flow_kernel
 from sdre_gym.models import ODEModel, PendulumModel, VanDerPolModel
 from sdre_gym.models.base import SDCModel
-from sdre_gym.riccati import RiccatiError, is_observable
+from sdre_gym.riccati import RiccatiError
 
 FILTERS = {"sdre-kf": SDREKalmanFilter, "ekf": ExtendedKalmanFilter, "dekf": DiscreteExtendedKalmanFilter}
 CONTINUOUS = {"sdre-kf": SDREKalmanFilter, "ekf": ExtendedKalmanFilter}
@@ -550,7 +551,7 @@ def test_sdre_kf_runs_on_a_detectable_lorenz_model() -> None:
     (z decays): 0.1 raised RiccatiError at reset; the filter ARE has a stabilising solution."""
     model = lorenz_model()
     A0, C0 = model.A(np.zeros(3)), model.C(np.zeros(3))
-    assert not is_observable(A0, C0)
+    assert np.linalg.matrix_rank(control.obsv(A0, C0)) < 3  # python-control: not observable
     S = solve_continuous_are(A0.T, C0.T, model.process_cov * model.dt, model.meas_cov * model.dt)
     est = SDREKalmanFilter(model)
     est.reset(np.zeros(3), np.eye(3))
