@@ -188,9 +188,13 @@ def test_the_readme_table_is_the_committed_results(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("env_id", "name"), [("SDREPendulum-v0", "sac-oracle"), ("SDREVanDerPol-v0", "sac-sdre-kf")])
 def test_a_committed_model_reproduces_its_reported_cost(env_id: str, name: str) -> None:
     """A model shipped in docs/results/compare/<env-id>/models/, loaded with load_agent and stepped in the env
-    its sidecar describes, gives the reported J again on the reported seeds (to 1e-9): a change of the env,
-    the estimators or the wrappers that moves a committed result fails here, until the comparison is rerun.
-    (The script's verification reloads every shipped model the same way; two keep the suite short.)"""
+    its sidecar describes, gives the reported J again on the reported seeds: a change of the env, the
+    estimators or the wrappers that moves a committed result fails here, until the comparison is rerun.
+    (The script's verification reloads every shipped model the same way, to 1e-9 in the environment that
+    trained it; two keep the suite short.) Here the tolerance is 1e-6: another numpy, numba or torch release
+    may round the float32 policy or the compiled kernels differently in the last bit, which 30 closed-loop
+    episodes carry to about 1e-9 in J (1.4e-9 seen for sac-oracle after such an update); a change of the
+    dynamics, the noise or a filter moves J by orders of magnitude more."""
     import warnings
 
     from agents import evaluate
@@ -209,4 +213,4 @@ def test_a_committed_model_reproduces_its_reported_cost(env_id: str, name: str) 
             model = load_agent(models / f"{name}.zip")
         env = make_variant_env(meta["env_id"], meta["variant"], **meta["make_variant_env"])
         J = np.mean([-m.episode_return for m in evaluate(model, env, meta["episodes"], meta["eval_seed"])])
-    assert J == pytest.approx(meta["J"], rel=1e-9)
+    assert J == pytest.approx(meta["J"], rel=1e-6)
