@@ -36,6 +36,10 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
             assert est["update_us"] > 0 and est["wrapped_step_us"] > 0
             assert abs(est["update_ratio_to_env_step"] - est["update_us"] / row["env_step_us"]) < 1e-9
     assert on_disk["machine"]["threads"]["OMP_NUM_THREADS"] == "1"
+    import numba  # the page names what the ratios depend on: the CPU and the compiler's release
+
+    assert on_disk["machine"]["numba"] == numba.__version__ and isinstance(on_disk["machine"]["cpu_model"], str)
+    assert f"numba {numba.__version__}" in page
     base = on_disk["baseline"]
     assert base["pendulum_v1_step_us"] > 0 and base["sync_vector_steps_per_s"] > 0
     # baselines measured before and after their figures; the faster counts
