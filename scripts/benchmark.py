@@ -28,10 +28,12 @@ the paper's tuning and prior, transient included):
   compiles each kernel once per process);
 * ``targets``: the speed targets of the project, each a ratio to a baseline of the same run.
 
-Each time is the best of ``--repeats`` passes (the least disturbed pass). Each
-baseline is measured before and after the figures it normalises, and the faster
-of the two counts (both are in the JSON): on a shared machine a baseline
-disturbed once would otherwise flatter every ratio. BLAS
+Each time is the best of ``--repeats`` timed passes (the least disturbed pass), and the
+passes are interleaved: round ``r`` runs pass ``r`` of every figure and of its baseline in
+turn (:func:`interleaved`; the baselines' passes are in the JSON), all on one CPU. On a shared
+machine a slow spell then costs every figure, the baselines included, a pass or two, rather
+than all passes of one figure, which a best-of over back-to-back passes cannot undo; and a
+figure and its baseline never run on cores of different speed. BLAS
 threads are pinned to 1 before numpy is imported: 2 x 2 algebra only loses time
 to threading (the default OpenBLAS threading made 2 x 2 solves 5x slower on 2
 cores). Results go to ``--out`` as JSON; ``scripts/soak.py`` merges a ``"soak"``
@@ -93,9 +95,47 @@ def best_of(fn: Callable[[int], float], repeats: int) -> float:
     return min(fn(r) for r in range(repeats))
 
 
+#: a timed pass: ``one(r)`` runs pass ``r`` and returns seconds per item
+Pass = Callable[[int], float]
+
+
+def timing_cpu() -> int | None:
+    """The CPU that :func:`interleaved` runs on: the first this process may use (``None`` without affinity)."""
+    return min(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+
+
+def interleaved(passes: dict[Any, Pass], repeats: int) -> dict[Any, list[float]]:
+    """Every figure's ``repeats`` passes, interleaved: round ``r`` runs pass ``r`` of each figure in turn.
+    Returns each figure's passes (seconds per item) and then closes the env of each pass that has one.
+
+    The rounds run on one CPU (:func:`timing_cpu`; the affinity is restored after): the cores of a shared
+    machine can differ in speed (1.7x seen on this project's 2-core machine), so a figure and its
+    baseline must share one."""
+    cpu, before = timing_cpu(), os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    runs: dict[Any, list[float]] = {key: [] for key in passes}
+    try:
+        for r in range(repeats):
+            for key, one in passes.items():
+                runs[key].append(one(r))
+    finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
+    for one in passes.values():
+        getattr(one, "close", lambda: None)()
+    return runs
+
+
+def with_close(one: Pass, env: Any) -> Pass:
+    """``one``, closing ``env`` when :func:`interleaved` is done with it."""
+    one.close = env.close  # type: ignore[attr-defined]
+    return one
+
+
 # --------------------------------------------------------------------------- baselines
-def time_pendulum_v1(steps: int, repeats: int, seed: int) -> float:
-    """Best-of-``repeats`` microseconds per ``gym.make("Pendulum-v1").step`` with pre-generated actions."""
+def pendulum_v1_pass(steps: int, seed: int) -> Pass:
+    """A pass of ``gym.make("Pendulum-v1").step`` with pre-generated actions (seconds per step)."""
     env = gym.make("Pendulum-v1", max_episode_steps=steps + 1)
     rng = np.random.default_rng(seed)
     actions = [rng.uniform(-2.0, 2.0, (1,)).astype(np.float32) for _ in range(steps)]
@@ -108,13 +148,11 @@ def time_pendulum_v1(steps: int, repeats: int, seed: int) -> float:
             step(a)
         return (time.perf_counter() - t0) / steps
 
-    us = best_of(one, repeats) * 1e6
-    env.close()
-    return us
+    return with_close(one, env)
 
 
-def time_vector(venv: Any, actions: list[np.ndarray], repeats: int, seed: int) -> float:
-    """Best-of-``repeats`` env-steps per second of ``venv.step`` over pre-generated ``actions``."""
+def vector_pass(venv: Any, actions: list[np.ndarray], seed: int) -> Pass:
+    """A pass of ``venv.step`` over pre-generated ``actions`` (seconds per vector step)."""
 
     def one(r: int) -> float:
         venv.reset(seed=seed + r)
@@ -124,17 +162,15 @@ def time_vector(venv: Any, actions: list[np.ndarray], repeats: int, seed: int) -
             step(a)
         return (time.perf_counter() - t0) / len(actions)
 
-    return venv.num_envs / best_of(one, repeats)
+    return with_close(one, venv)
 
 
-def time_sync_pendulum_v1(steps: int, repeats: int, seed: int, num_envs: int = 16) -> float:
-    """Env-steps per second of Gymnasium's ``SyncVectorEnv`` over ``Pendulum-v1``."""
+def sync_pendulum_v1_pass(steps: int, seed: int, num_envs: int = 16) -> Pass:
+    """A pass of Gymnasium's ``SyncVectorEnv`` over ``Pendulum-v1`` (seconds per vector step)."""
     venv = gym.make_vec("Pendulum-v1", num_envs, vectorization_mode="sync")
     rng = np.random.default_rng(seed)
     actions = [rng.uniform(-2.0, 2.0, (num_envs, 1)).astype(np.float32) for _ in range(steps)]
-    out = time_vector(venv, actions, repeats, seed)
-    venv.close()
-    return out
+    return vector_pass(venv, actions, seed)
 
 
 # ------------------------------------------------------------------------ single env
@@ -153,8 +189,8 @@ def env_id_system(env_id: str) -> str:
     return next(k for k, v in SYSTEMS.items() if v == env_id)
 
 
-def time_env_step(env_id: str, actions: list[np.ndarray], repeats: int, seed: int, **make_kwargs: Any) -> float:
-    """Best-of-``repeats`` microseconds per ``step`` of ``gym.make(env_id, **make_kwargs)`` over ``actions``."""
+def env_step_pass(env_id: str, actions: list[np.ndarray], seed: int, **make_kwargs: Any) -> Pass:
+    """A pass of ``step`` of ``gym.make(env_id, **make_kwargs)`` over ``actions`` (seconds per step)."""
     env = gym.make(env_id, max_episode_steps=len(actions) + 1, **make_kwargs)
 
     def one(r: int) -> float:
@@ -166,13 +202,11 @@ def time_env_step(env_id: str, actions: list[np.ndarray], repeats: int, seed: in
                 env.reset()
         return (time.perf_counter() - t0) / len(actions)
 
-    us = best_of(one, repeats) * 1e6
-    env.close()
-    return us
+    return with_close(one, env)
 
 
-def time_updates(estimator: Any, prior: tuple[np.ndarray, np.ndarray], us: list, ys: list, repeats: int) -> float:
-    """Best-of-``repeats`` microseconds per ``estimator.update`` over the recorded ``(u, y)``."""
+def updates_pass(estimator: Any, prior: tuple[np.ndarray, np.ndarray], us: list, ys: list) -> Pass:
+    """A pass of ``estimator.update`` over the recorded ``(u, y)`` (seconds per update)."""
 
     def one(r: int) -> float:
         estimator.reset(prior[0], prior[1], seed=r)
@@ -182,11 +216,11 @@ def time_updates(estimator: Any, prior: tuple[np.ndarray, np.ndarray], us: list,
             update(u, y)
         return (time.perf_counter() - t0) / len(us)
 
-    return best_of(one, repeats) * 1e6
+    return one
 
 
-def time_predict(agent: SDREAgent, observations: list[np.ndarray], repeats: int) -> float:
-    """Best-of-``repeats`` microseconds per ``agent.predict``."""
+def predict_pass(agent: SDREAgent, observations: list[np.ndarray]) -> Pass:
+    """A pass of ``agent.predict`` over recorded ``observations`` (seconds per call)."""
 
     def one(r: int) -> float:
         predict = agent.predict
@@ -195,11 +229,11 @@ def time_predict(agent: SDREAgent, observations: list[np.ndarray], repeats: int)
             predict(o)
         return (time.perf_counter() - t0) / len(observations)
 
-    return best_of(one, repeats) * 1e6
+    return one
 
 
-def time_closed_loop(env_id: str, steps: int, repeats: int, seed: int) -> float:
-    """Best-of-``repeats`` microseconds per closed-loop step: ``EstimatedObservation(sdre-kf)`` + ``SDREAgent``."""
+def closed_loop_pass(env_id: str, steps: int, seed: int) -> Pass:
+    """A pass of the closed loop ``EstimatedObservation(sdre-kf)`` + ``SDREAgent`` (seconds per step)."""
     system = env_id_system(env_id)
     env = EstimatedObservation(gym.make(env_id, max_episode_steps=steps + 1), "sdre-kf",
                                estimator_kwargs=paper_tuning(system, "sdre-kf"))
@@ -215,14 +249,12 @@ def time_closed_loop(env_id: str, steps: int, repeats: int, seed: int) -> float:
                 obs, _ = env.reset()
         return (time.perf_counter() - t0) / steps
 
-    us = best_of(one, repeats) * 1e6
-    env.close()
-    return us
+    return with_close(one, env)
 
 
 # ---------------------------------------------------------------------------- vector
-def time_vector_closed_loop(env_id: str, num_envs: int, steps: int, repeats: int, seed: int) -> float:
-    """Env-steps per second of the batched loop: SDRE-KF estimates and SDRE actions for every copy."""
+def vector_closed_loop_pass(env_id: str, num_envs: int, steps: int, seed: int) -> Pass:
+    """A pass of the batched loop, SDRE-KF estimates and SDRE actions for every copy (seconds per vector step)."""
     system = env_id_system(env_id)
     venv = gym.make_vec(env_id, num_envs=num_envs, estimator="sdre-kf",
                         estimator_kwargs=paper_tuning(system, "sdre-kf"))
@@ -236,23 +268,14 @@ def time_vector_closed_loop(env_id: str, num_envs: int, steps: int, repeats: int
             obs = step(predict(obs)[0])[0]
         return (time.perf_counter() - t0) / steps
 
-    out = num_envs / best_of(one, repeats)
-    venv.close()
-    return out
+    return with_close(one, venv)
 
 
-def vector_rows(env_id: str, sizes: list[int], steps: int, repeats: int, seed: int) -> list[dict[str, Any]]:
-    """Env-steps per second of the native vector env at each size: raw, and closed loop (SDRE-KF + SDRE)."""
-    rows = []
-    for N in sizes:
-        rng = np.random.default_rng(seed)
-        venv = gym.make_vec(env_id, num_envs=N)
-        actions = [rng.uniform(-2.0, 2.0, (N, 1)) for _ in range(steps)]
-        raw = time_vector(venv, actions, repeats, seed)
-        venv.close()
-        full = time_vector_closed_loop(env_id, N, steps, repeats, seed)
-        rows.append({"num_envs": N, "raw_steps_per_s": raw, "sdre_kf_sdre_steps_per_s": full})
-    return rows
+def vector_raw_pass(env_id: str, num_envs: int, steps: int, seed: int) -> Pass:
+    """A pass of the native vector env with pre-generated actions (seconds per vector step)."""
+    rng = np.random.default_rng(seed)
+    actions = [rng.uniform(-2.0, 2.0, (num_envs, 1)) for _ in range(steps)]
+    return vector_pass(gym.make_vec(env_id, num_envs=num_envs), actions, seed)
 
 
 # --------------------------------------------------------------------------- riccati
@@ -410,6 +433,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
             "processor": platform.processor(),
             "cpu_model": cpu_model(),
             "cpu_count": os.cpu_count(),
+            "timing_cpu": timing_cpu(),
             "python": platform.python_version(),
             "numpy": np.__version__,
             "numba": numba.__version__,
@@ -420,32 +444,33 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         "systems": {},
         "vector": {},
     }
-    # every baseline is measured before and after the figures it normalises; the fastest of those
-    # measurements (the least disturbed) counts, so one disturbed baseline cannot flatter a ratio
-    base_runs = [time_pendulum_v1(args.steps, args.repeats, args.seed)]
-    measured: dict[str, dict[str, Any]] = {}
+    # every figure and its baseline are timed in interleaved passes; each keeps its fastest pass
+    passes: dict[Any, Pass] = {"pendulum-v1": pendulum_v1_pass(args.steps, args.seed)}
     for system in args.systems:
         env_id = SYSTEMS[system]
         rec = record_run(env_id, args.steps, args.seed)
         base = gym.make(env_id).unwrapped
         prior = (base.prior_mean, base.prior_cov)
-        m: dict[str, Any] = {"env_id": env_id, "env_step_us": time_env_step(env_id, rec["u"], args.repeats, args.seed),
-                             "estimators": {}}
+        passes[system, "env"] = env_step_pass(env_id, rec["u"], args.seed)
         for name in args.estimators:
             kwargs = paper_tuning(system, name, n_particles=args.n_particles)
-            m["estimators"][name] = (
-                time_updates(make_estimator(name, base.model, **kwargs), prior, rec["u"], rec["y"], args.repeats),
-                time_env_step(env_id, rec["u"], args.repeats, args.seed, estimator=name, estimator_kwargs=kwargs),
-            )
-        m["agent_predict_us"] = time_predict(SDREAgent.for_env(gym.make(env_id)), rec["obs"], args.repeats)
-        m["closed_loop_us"] = time_closed_loop(env_id, args.steps, args.repeats, args.seed)
-        measured[system] = m
-    base_runs.append(time_pendulum_v1(args.steps, args.repeats, args.seed))
-    base_us = min(base_runs)
+            passes[system, name, "update"] = updates_pass(make_estimator(name, base.model, **kwargs), prior,
+                                                          rec["u"], rec["y"])
+            passes[system, name, "wrapped"] = env_step_pass(env_id, rec["u"], args.seed, estimator=name,
+                                                            estimator_kwargs=kwargs)
+        passes[system, "predict"] = predict_pass(SDREAgent.for_env(gym.make(env_id)), rec["obs"])
+        passes[system, "loop"] = closed_loop_pass(env_id, args.steps, args.seed)
+    runs = interleaved(passes, args.repeats)
+    us = {key: min(t) * 1e6 for key, t in runs.items()}
+    measured = {system: {
+        "env_id": SYSTEMS[system], "env_step_us": us[system, "env"],
+        "estimators": {name: (us[system, name, "update"], us[system, name, "wrapped"]) for name in args.estimators},
+        "agent_predict_us": us[system, "predict"], "closed_loop_us": us[system, "loop"]} for system in args.systems}
+    base_us = us["pendulum-v1"]
     results["baseline"]["pendulum_v1_step_us"] = base_us
-    results["baseline"]["pendulum_v1_step_us_runs"] = base_runs
-    print(f"baseline: gym.make('Pendulum-v1').step {base_us:.2f} us (pre-generated actions; the faster of "
-          f"{base_runs[0]:.2f} before and {base_runs[1]:.2f} after the single-env figures)")
+    results["baseline"]["pendulum_v1_step_us_runs"] = [t * 1e6 for t in runs["pendulum-v1"]]
+    print(f"baseline: gym.make('Pendulum-v1').step {base_us:.2f} us (pre-generated actions; the fastest of "
+          f"{args.repeats} passes, interleaved with the single-env figures' passes)")
     for system, m in measured.items():
         env_us = m["env_step_us"]
         row: dict[str, Any] = {"env_id": m["env_id"], "env_step_us": env_us,
@@ -472,15 +497,21 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         results["systems"][system] = row
 
     if args.vector_sizes:
-        sync_runs = [time_sync_pendulum_v1(args.vector_steps, args.repeats, args.seed)]
-        raw_rows = {system: vector_rows(SYSTEMS[system], args.vector_sizes, args.vector_steps, args.repeats,
-                                        args.seed) for system in args.systems}
-        sync_runs.append(time_sync_pendulum_v1(args.vector_steps, args.repeats, args.seed))
+        passes = {"sync16": sync_pendulum_v1_pass(args.vector_steps, args.seed)}
+        for system in args.systems:
+            for N in args.vector_sizes:
+                passes[system, N, "raw"] = vector_raw_pass(SYSTEMS[system], N, args.vector_steps, args.seed)
+                passes[system, N, "loop"] = vector_closed_loop_pass(SYSTEMS[system], N, args.vector_steps, args.seed)
+        runs = interleaved(passes, args.repeats)
+        raw_rows = {system: [{"num_envs": N, "raw_steps_per_s": N / min(runs[system, N, "raw"]),
+                              "sdre_kf_sdre_steps_per_s": N / min(runs[system, N, "loop"])}
+                             for N in args.vector_sizes] for system in args.systems}
+        sync_runs = [16 / t for t in runs["sync16"]]
         sync = max(sync_runs)
         results["baseline"]["sync_vector_steps_per_s"] = sync
         results["baseline"]["sync_vector_steps_per_s_runs"] = sync_runs
-        print(f"\nbaseline: SyncVectorEnv(Pendulum-v1, N=16) {sync:,.0f} env-steps/s (the faster of "
-              f"{sync_runs[0]:,.0f} before and {sync_runs[1]:,.0f} after the vector figures)")
+        print(f"\nbaseline: SyncVectorEnv(Pendulum-v1, N=16) {sync:,.0f} env-steps/s (the fastest of "
+              f"{args.repeats} passes, interleaved with the vector figures' passes)")
         print(f"  {'':22s} {'N':>5s} {'raw steps/s':>13s} {'x sync16':>8s} {'sdre-kf+sdre /s':>16s} {'x sync16':>8s}")
         for system, rows in raw_rows.items():
             for r in rows:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "benchmark.py"
@@ -42,8 +43,8 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     assert f"numba {numba.__version__}" in page
     base = on_disk["baseline"]
     assert base["pendulum_v1_step_us"] > 0 and base["sync_vector_steps_per_s"] > 0
-    # baselines measured before and after their figures; the faster counts
-    assert len(base["pendulum_v1_step_us_runs"]) == 2 and len(base["sync_vector_steps_per_s_runs"]) == 2
+    # each baseline is timed in passes interleaved with its figures' (one per round); the fastest counts
+    assert len(base["pendulum_v1_step_us_runs"]) == 1 and len(base["sync_vector_steps_per_s_runs"]) == 1
     assert base["pendulum_v1_step_us"] == min(base["pendulum_v1_step_us_runs"])
     assert base["sync_vector_steps_per_s"] == max(base["sync_vector_steps_per_s_runs"])
     for row in on_disk["systems"].values():
@@ -64,3 +65,32 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     module.main(["--steps", "3", "--repeats", "1", "--n-particles", "10", "--systems", "pendulum",
                  "--estimators", "sdre-kf", "--vector-sizes", "--out", str(out), "--docs", ""])
     assert json.loads(out.read_text())["soak"] == {"summary": "x"}
+
+
+def test_interleaved_runs_one_pass_of_every_figure_per_round() -> None:
+    """A slow spell must cost every figure a pass, not one figure all of its passes: round r runs pass r
+    of each figure in turn, and each pass's env is closed once the rounds are done."""
+    spec = importlib.util.spec_from_file_location("benchmark", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    calls: list[tuple[int, str]] = []
+    closed: list[str] = []
+    cpus: list[int] = []
+
+    def make(key: str):  # noqa: ANN202 - a pass
+        def one(r: int) -> float:
+            calls.append((r, key))
+            if hasattr(os, "sched_getaffinity"):
+                cpus.append(len(os.sched_getaffinity(0)))
+            return float(10 * r + len(key))
+
+        return one
+
+    passes = {"a": make("a"), "bb": make("bb")}
+    passes["bb"].close = lambda: closed.append("bb")
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    runs = module.interleaved(passes, 3)
+    if affinity is not None:  # pinned to one CPU while timing, and given back
+        assert cpus == [1] * 6 and os.sched_getaffinity(0) == affinity
+    assert calls == [(0, "a"), (0, "bb"), (1, "a"), (1, "bb"), (2, "a"), (2, "bb")]
+    assert runs == {"a": [1.0, 11.0, 21.0], "bb": [2.0, 12.0, 22.0]} and closed == ["bb"]
