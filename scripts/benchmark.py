@@ -75,6 +75,8 @@ from sdre_gym.wrappers import EstimatedObservation  # noqa: E402
 
 SYSTEMS = {"pendulum": "SDREPendulum-v0", "vanderpol": "SDREVanDerPol-v0"}
 VECTOR_SIZES = (1, 16, 256, 1024)
+#: copies of the ``SyncVectorEnv(Pendulum-v1)`` baseline
+SYNC_ENVS = 16
 
 
 def cpu_model() -> str:
@@ -91,7 +93,9 @@ def cpu_model() -> str:
 
 
 def best_of(fn: Callable[[int], float], repeats: int) -> float:
-    """The smallest of ``fn(r)`` over ``r = 0 .. repeats - 1`` (each returns seconds per item)."""
+    """The smallest of ``fn(r)`` over ``r = 0 .. repeats - 1`` (each returns seconds per item), back to back:
+    for the Riccati micro-timings, whose passes (about 50 us for ``companion_care``) would time cold caches
+    if interleaved with the other solvers' (0.2-0.3 against 0.03-0.05 us per state)."""
     return min(fn(r) for r in range(repeats))
 
 
@@ -111,9 +115,9 @@ def interleaved(passes: dict[Any, Pass], repeats: int) -> dict[Any, list[float]]
     The rounds run on one CPU (:func:`timing_cpu`; the affinity is restored after): the cores of a shared
     machine can differ in speed (1.7x seen on this project's 2-core machine), so a figure and its
     baseline must share one."""
-    cpu, before = timing_cpu(), os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    if cpu is not None:
-        os.sched_setaffinity(0, {cpu})
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if before is not None:
+        os.sched_setaffinity(0, {min(before)})  # timing_cpu()
     runs: dict[Any, list[float]] = {key: [] for key in passes}
     try:
         for r in range(repeats):
@@ -165,7 +169,7 @@ def vector_pass(venv: Any, actions: list[np.ndarray], seed: int) -> Pass:
     return with_close(one, venv)
 
 
-def sync_pendulum_v1_pass(steps: int, seed: int, num_envs: int = 16) -> Pass:
+def sync_pendulum_v1_pass(steps: int, seed: int, num_envs: int = SYNC_ENVS) -> Pass:
     """A pass of Gymnasium's ``SyncVectorEnv`` over ``Pendulum-v1`` (seconds per vector step)."""
     venv = gym.make_vec("Pendulum-v1", num_envs, vectorization_mode="sync")
     rng = np.random.default_rng(seed)
@@ -506,7 +510,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raw_rows = {system: [{"num_envs": N, "raw_steps_per_s": N / min(runs[system, N, "raw"]),
                               "sdre_kf_sdre_steps_per_s": N / min(runs[system, N, "loop"])}
                              for N in args.vector_sizes] for system in args.systems}
-        sync_runs = [16 / t for t in runs["sync16"]]
+        sync_runs = [SYNC_ENVS / t for t in runs["sync16"]]
         sync = max(sync_runs)
         results["baseline"]["sync_vector_steps_per_s"] = sync
         results["baseline"]["sync_vector_steps_per_s_runs"] = sync_runs
