@@ -243,18 +243,25 @@ def sdre_policy_kernel(rows: ModelRows, n: int, m: int, n_obs: int) -> Callable[
         B = np.zeros((n, m))
         C = np.zeros((n_obs, n))
         K = np.zeros((m, n))
+        x, u = np.empty(n), np.empty(m)  # each copy in local arrays (faster, compiled, than views of X and U)
         keep = Kout.shape[0] == N
-        last = P.shape[0] - 1
+        per_copy = P.shape[0] > 1
+        prm = P[0]
         for i in range(N):
-            x = X[i, :n]
-            sdc(x, P[min(i, last)], A, B, C)
+            if per_copy:
+                prm = P[i]
+            for k in range(n):
+                x[k] = X[i, k]
+            sdc(x, prm, A, B, C)
             if not gain(A, B, Q, R, K):
                 K[:, :] = Kfb
                 counts[0] += 1
             if keep:
                 Kout[i, :, :] = K
-            if feedback_row(K, x, xt, lo, hi, clip, U[i]):
+            if feedback_row(K, x, xt, lo, hi, clip, u):
                 counts[1] += 1
+            for j in range(m):
+                U[i, j] = u[j]
         return 0
 
     return jit_if(policy, compiled)

@@ -595,7 +595,7 @@ class SDREEnv(BatchSetup, gym.Env[np.ndarray, np.ndarray]):
             self.np_random.standard_normal(out=self._Z)
         else:
             pert.draw(self.np_random, self._Z, None)
-            pert.disturb(np.array([self._k * self.dt]), self._X, self.dt)
+            pert.disturb(np.array([self._k]), self._X, self.dt)
         ended = self._kernel(self._modes[0], self._X, a.reshape(1, -1), pert.D, self._Z, pert.P, self._consts,
                              self._Ua, self._Y, self._reward, self._code)
         self._k += 1

@@ -384,10 +384,11 @@ class Perturbations:
         self.changed = any(m is not None for m in self.models)
         self._params0 = dict(zip(space.names, self.values[0].tolist(), strict=True))
 
-    def disturb(self, t: np.ndarray, X: np.ndarray, dt: float) -> None:
-        """Before a step: the disturbances ``D`` at the times ``t (N,)`` (s) and states ``X (N, n)``."""
+    def disturb(self, steps: np.ndarray, X: np.ndarray, dt: float) -> None:
+        """Before a step: the disturbances ``D`` at the times ``steps * dt`` (``steps (N,)`` since each
+        copy's reset, ``dt`` s) and the states ``X (N, n)``."""
         if self.faults.disturbance is not None:
-            self.faults.disturbance(t, X, dt, self.D)
+            self.faults.disturbance(steps * dt, X, dt, self.D)
 
     def deliver(self, Y: np.ndarray, steps: np.ndarray, resetting: np.ndarray | None,
                 active: np.ndarray | None = None) -> np.ndarray:
@@ -424,8 +425,8 @@ class Perturbations:
         (dropout or delay), ``"outlier"``, ``"disturbance"`` where switched on. Scalars and ``(m,)``
         for a single env, ``(N,)`` and ``(N, m)`` arrays for a vector env."""
         f = self.faults
-        out: dict[str, Any] = {"params": self._params0.copy() if single else {
-            k: self.values[:, j].copy() for j, k in enumerate(self.space.names)}}
+        out: dict[str, Any] = {"params": self._params0.copy() if single else dict(
+            zip(self.space.names, self.values.T.copy(), strict=True))}
         if not self._reports:
             return out
         if f.dropout > 0.0 or f.delay > 0:

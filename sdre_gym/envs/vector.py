@@ -84,16 +84,14 @@ class SDREVectorEnv(BatchSetup, VectorEnv):
 
     # ---------------------------------------------------------------- helpers
     def _run(self, mode: np.ndarray, U: np.ndarray, resetting: np.ndarray | None,
-             fixed: dict[str, Any] | None = None) -> tuple[np.ndarray, ...]:
-        """Draw every copy's randomness (docs/robustness.md's order; ``SKIP`` copies draw nothing) and run the
-        kernel on ``mode (N,)``; ``resetting (N,)``: the copies that start an episode (or ``None``), ``fixed``:
-        ``options["params"]``. Returns fresh ``(Ua, Y, reward, code, ended)``, ``Y`` before the faults' delivery."""
+             fixed: dict[str, Any] | None = None, active: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Draw every copy's randomness (docs/robustness.md's order) and run the kernel on ``mode (N,)``;
+        ``resetting (N,)``: the copies that start an episode (or ``None``), ``fixed``: ``options["params"]``,
+        ``active (N,)``: the copies not ``SKIP`` (``None``: all; the others draw nothing). Returns fresh
+        ``(Ua, Y, reward, code, ended)``, ``Y`` before the faults' delivery."""
         pert = self._pert
-        active = mode != SKIP
-        if active.all():
-            active = None
         pert.draw(self.np_random if self._gens is None else self._gens, self._Z, resetting, fixed, active)
-        pert.disturb(self._steps * self.dt, self._X, self.dt)
+        pert.disturb(self._steps, self._X, self.dt)
         N, (_, m, p) = self.num_envs, self.config.shape
         Ua, Y, reward, code = np.empty((N, m)), np.empty((N, p)), np.empty(N), np.empty(N, dtype=np.int8)
         ended = self._kernel(mode, self._X, U, pert.D, self._Z, pert.P, self._consts, Ua, Y, reward, code)
@@ -106,15 +104,11 @@ class SDREVectorEnv(BatchSetup, VectorEnv):
     def _info(self, Ua: np.ndarray, Y: np.ndarray, code: np.ndarray, ended: int,
               mask: np.ndarray | None = None) -> dict[str, Any]:
         N = self.num_envs
-        if ended:
-            reasons, left, bad = _REASONS.take(code), code == 1, code == 2
-        else:
-            reasons, left, bad = np.full(N, None, dtype=object), np.zeros(N, dtype=bool), np.zeros(N, dtype=bool)
         info = {"state": self._X.copy(), "action": Ua, "measurement": Y.copy(), "t": self._steps * self.dt,
-                "termination_reason": reasons, "left_safe_region": left, "non_finite_state": bad}
-        info.update(self._pert.info(False))
-        ones = np.ones(N, dtype=bool) if mask is None else mask
-        info.update({"_" + key: ones.copy() for key in list(info)})
+                "termination_reason": _REASONS.take(code) if ended else np.empty(N, dtype=object),  # Nones
+                "left_safe_region": code == 1, "non_finite_state": code == 2, **self._pert.info(False)}
+        masks = np.ones((len(info), N), dtype=bool) if mask is None else np.tile(mask, (len(info), 1))
+        info.update(zip(["_" + key for key in info], masks, strict=True))  # one block, a row per key
         return info
 
     def _seed(self, seed: Any) -> None:
@@ -170,7 +164,7 @@ class SDREVectorEnv(BatchSetup, VectorEnv):
         if xs is not None:
             self._X[resetting] = xs[resetting]
         mode = np.where(resetting, np.int8(RESET if xs is None else RESET_EXACT), np.int8(SKIP)).astype(np.int8)
-        Ua, Y, _, code, _ = self._run(mode, self._X, resetting, fixed)
+        Ua, Y, _, code, _ = self._run(mode, self._X, resetting, fixed, mask)
         self._steps[resetting] = 0
         self._prev_done[resetting] = False
         self._started = True

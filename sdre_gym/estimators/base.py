@@ -68,9 +68,12 @@ def discrete_noise(model: SDCModel, process_cov: Any, meas_cov: Any, inflation: 
 
 
 @njit
-def scan_inputs(U: np.ndarray, Y: np.ndarray, miss: np.ndarray) -> int:  # pragma: no cover - compiled
+def scan_inputs(U: np.ndarray, Y: np.ndarray, miss: np.ndarray, active: np.ndarray, counts: np.ndarray,
+                nan_ok: bool) -> int:  # pragma: no cover - compiled
     """Check one update's inputs in one pass: returns bit flags, 1 = a non-finite ``U`` entry,
-    2 = an infinite ``Y`` entry, 4 = some row of ``Y`` holds NaN; ``miss (N,)`` marks those rows."""
+    2 = an infinite ``Y`` entry, 4 = some row of ``Y`` holds NaN; ``miss (N,)`` marks those rows. Inputs
+    accepted (no flag 1 or 2, and 4 only where ``nan_ok``), the copies ``active (N,)`` count the update in
+    ``counts[:, 0]`` and a missing measurement in ``counts[:, 1]``."""
     code = 0
     for i in range(U.shape[0]):
         for j in range(U.shape[1]):
@@ -86,6 +89,11 @@ def scan_inputs(U: np.ndarray, Y: np.ndarray, miss: np.ndarray) -> int:  # pragm
         miss[i] = m
         if m:
             code |= 4
+    if code == 0 or (code == 4 and nan_ok):
+        for i in range(U.shape[0]):
+            if active[i]:
+                counts[i, 0] += 1
+                counts[i, 1] += miss[i]
     return code
 
 
@@ -221,15 +229,6 @@ class Estimator:
         N = self.num_envs
         U = self._as_batch(u, self.n_action, "u")
         Y = self._as_batch(y, self.n_obs, "y")
-        miss = self._miss
-        code = scan_inputs(U, Y, miss)
-        if code:
-            if code & 1:
-                raise ValueError(f"u must be finite (no NaN or inf), got {u!r}")
-            if code & 2:
-                raise ValueError(f"y must not be infinite, got {y!r}")
-            if self.nan_policy == "raise":
-                raise ValueError(f"y must be finite (nan_policy='raise'), got {y!r}")
         if active is None:
             act = self._all
         else:
@@ -238,15 +237,14 @@ class Estimator:
             act = np.asarray(active)
             if act.shape != (N,) or act.dtype != bool:
                 raise ValueError(f"active must be a boolean array of shape ({N},), got {act.dtype} {act.shape}")
-        counts = self._counts
-        if N == 1:
-            if act[0]:
-                counts[0, 0] += 1
-                if miss[0]:
-                    counts[0, 1] += 1
-        else:
-            counts[:, 0] += act
-            counts[:, 1] += miss & act
+        counts, miss = self._counts, self._miss
+        code = scan_inputs(U, Y, miss, act, counts, self.nan_policy != "raise")
+        if code & 1:
+            raise ValueError(f"u must be finite (no NaN or inf), got {u!r}")
+        if code & 2:
+            raise ValueError(f"y must not be infinite, got {y!r}")
+        if code and self.nan_policy == "raise":
+            raise ValueError(f"y must be finite (nan_policy='raise'), got {y!r}")
         self._update(U, Y, miss, act)
         X = self._X
         if not all_finite(X):
