@@ -145,83 +145,103 @@ def evaluate(
 @dataclass
 class _Episode:
     seed: int
-    states: list[np.ndarray] = field(default_factory=list)
-    actions: list[np.ndarray] = field(default_factory=list)
-    est_err: list[np.ndarray] = field(default_factory=list)
-    obs: list[np.ndarray] = field(default_factory=list)
-    meas: list[np.ndarray] = field(default_factory=list)
-    ret: float = 0.0
-    steps: int = 0
-    terminated: bool = False
-    done: bool = False
-    policy_time: float = 0.0
+    states: np.ndarray
+    actions: np.ndarray
+    est_err: np.ndarray
+    obs: np.ndarray
+    meas: np.ndarray
+    ret: float
+    steps: int
+    terminated: bool
+    policy_time: float
 
 
-def _row(info: dict[str, Any], key: str, i: int, vector: bool) -> np.ndarray | None:
-    """Copy ``i``'s entry of ``info[key]`` (``None`` when absent or masked out)."""
+def _block(info: dict[str, Any], key: str, N: int, vector: bool) -> tuple[np.ndarray, np.ndarray] | None:
+    """``info[key]`` as an ``(N, ...)`` float64 block with its ``(N,)`` mask (the rows present), or ``None``."""
     if key not in info:
         return None
     if not vector:
-        return np.asarray(info[key], dtype=np.float64)
-    mask = info.get("_" + key)
-    if mask is not None and not mask[i]:
+        return np.array(info[key], dtype=np.float64)[None], np.ones(1, dtype=bool)
+    mask = np.array(info.get("_" + key, np.ones(N, dtype=bool)), dtype=bool)
+    try:
+        return np.array(info[key], dtype=np.float64), mask
+    except (TypeError, ValueError):  # an object array, rows missing: keep the present ones
+        rows = {int(i): np.asarray(info[key][i], dtype=np.float64) for i in np.flatnonzero(mask)}
+        if not rows:
+            return None
+        out = np.full((N, *next(iter(rows.values())).shape), np.nan)
+        for i, row in rows.items():
+            out[i] = row
+        return out, mask
+
+
+def _stacked(blocks: list[tuple[np.ndarray, np.ndarray] | None]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-step ``(N, ...)`` blocks and masks as one ``(T, N, ...)`` array and its ``(T, N)`` mask (``None``
+    where no step has the key; a step without it is masked out)."""
+    shown = [b for b in blocks if b is not None]
+    if not shown:
         return None
-    return np.asarray(info[key][i], dtype=np.float64)
+    empty = (np.full_like(shown[0][0], np.nan), np.zeros_like(shown[0][1]))
+    full = [empty if b is None else b for b in blocks]
+    return np.stack([b[0] for b in full]), np.stack([b[1] for b in full])
+
+
+def _cut(stack: tuple[np.ndarray, np.ndarray] | None, i: int, stop: int) -> np.ndarray:
+    """Copy ``i``'s present rows among the first ``stop`` steps of a :func:`_stacked` ``stack``."""
+    if stack is None:
+        return np.zeros((0,))
+    return stack[0][:stop, i][stack[1][:stop, i]]
 
 
 def _rollout(
     agent: Predictor, env: Any, vector: bool, N: int, seed: int, deterministic: bool, max_steps: int | None,
     include_initial: bool = False, record: bool = False,
 ) -> list[_Episode]:
-    """One episode per copy (one for a single env), starting from ``seed + i``."""
+    """One episode per copy (one for a single env), starting from ``seed + i``. Each step is kept as
+    ``(N, ...)`` blocks, cut into the episodes at the end (the steps after a copy's end are dropped)."""
     obs, info = env.reset(seed=seed)
-    eps = [_Episode(seed=seed + i) for i in range(N)]
-
-    def keep(ep: _Episode, i: int, obs: Any, info: dict[str, Any]) -> None:
-        if record:
-            ep.obs.append(np.array(obs[i] if vector else obs, dtype=np.float64))
-            y = _row(info, "measurement", i, vector)
-            if y is not None:
-                ep.meas.append(y)
-
-    for i, ep in enumerate(eps):
-        x = _row(info, "state", i, vector)
-        if x is not None:
-            ep.states.append(x)
-        err = _row(info, "estimation_error", i, vector)
-        if include_initial and err is not None:
-            ep.est_err.append(err)
-        keep(ep, i, obs, info)
-    rnn_state, episode_start = None, np.ones((N,), dtype=bool)
-    while not all(ep.done for ep in eps):
+    ones = np.ones(N, dtype=bool)
+    states, meas = [_block(info, "state", N, vector)], [_block(info, "measurement", N, vector) if record else None]
+    errs = [_block(info, "estimation_error", N, vector) if include_initial else None]
+    observations = [(np.array(obs if vector else [obs], dtype=np.float64), ones)] if record else []
+    actions: list[tuple[np.ndarray, np.ndarray] | None] = []
+    ret, policy_time = np.zeros(N), np.zeros(N)
+    length, terminated = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
+    live = ones.copy()
+    rnn_state, episode_start = None, ones.copy()
+    while live.any():
         t0 = time.perf_counter()
         action, rnn_state = agent.predict(obs, state=rnn_state, episode_start=episode_start,
                                           deterministic=deterministic)
         dt_policy = time.perf_counter() - t0
         episode_start = np.zeros((N,), dtype=bool)
-        obs, reward, terminated, truncated, info = env.step(action)
-        rewards = np.atleast_1d(np.asarray(reward, dtype=np.float64))
-        term = np.atleast_1d(np.asarray(terminated, dtype=bool))
-        trunc = np.atleast_1d(np.asarray(truncated, dtype=bool))
+        obs, reward, term, trunc, info = env.step(action)
+        policy_time[live] += dt_policy
+        ret[live] += np.atleast_1d(np.asarray(reward, dtype=np.float64))[live]
+        length[live] += 1
+        applied = _block(info, "action", N, vector)
         act = np.asarray(action, dtype=np.float64).reshape(N, -1)
-        for i, ep in enumerate(eps):
-            if ep.done:
-                continue
-            ep.policy_time += dt_policy
-            ep.ret += float(rewards[i])
-            ep.steps += 1
-            u = _row(info, "action", i, vector)
-            ep.actions.append((act[i] if u is None else u).ravel())
-            x = _row(info, "state", i, vector)
-            if x is not None:
-                ep.states.append(x)
-            err = _row(info, "estimation_error", i, vector)
-            if err is not None:
-                ep.est_err.append(err)
-            keep(ep, i, obs, info)
-            if term[i] or trunc[i] or (max_steps is not None and ep.steps >= max_steps):
-                ep.done, ep.terminated = True, bool(term[i])
-    return eps
+        if applied is not None:
+            act = np.where(applied[1][:, None], applied[0].reshape(N, -1), act)
+        actions.append((act, ones))
+        states.append(_block(info, "state", N, vector))
+        errs.append(_block(info, "estimation_error", N, vector))
+        if record:
+            meas.append(_block(info, "measurement", N, vector))
+            observations.append((np.array(obs if vector else [obs], dtype=np.float64), ones))
+        term = np.atleast_1d(np.asarray(term, dtype=bool))
+        end = live & (term | np.atleast_1d(np.asarray(trunc, dtype=bool)))
+        if max_steps is not None:
+            end |= live & (length >= max_steps)
+        terminated |= end & term
+        live &= ~end
+    S, A, E, O, M = (_stacked(b) for b in (states, actions, errs, observations, meas))
+    return [
+        _Episode(seed=seed + i, states=_cut(S, i, k + 1), actions=_cut(A, i, k), est_err=_cut(E, i, k + 1),
+                 obs=_cut(O, i, k + 1), meas=_cut(M, i, k + 1),
+                 ret=float(ret[i]), steps=k, terminated=bool(terminated[i]), policy_time=float(policy_time[i]))
+        for i, k in enumerate(length.tolist())
+    ]
 
 
 def _metrics(env: Any, ep: _Episode, settle_tol: float, record: bool = False) -> EpisodeMetrics:
@@ -238,8 +258,8 @@ def _metrics(env: Any, ep: _Episode, settle_tol: float, record: bool = False) ->
         final_error, settle = float(err_norm[-1]), _settling_time(err_norm, dt, settle_tol)
     else:
         cost, final_error, settle = math.nan, math.nan, math.nan
-    if ep.est_err:
-        err = np.array(ep.est_err)
+    if len(ep.est_err):
+        err = ep.est_err
         mse, mae = (err**2).mean(axis=0).tolist(), np.abs(err).mean(axis=0).tolist()
     else:
         n = model.n_state if model is not None else 1

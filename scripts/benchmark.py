@@ -553,21 +553,25 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     for t in results["targets"]:
         print(f"  {t['name']:58s} {t['measured']:8.2f} (bound {t['op']} {t['bound']:g}): "
               f"{'met' if t['met'] else 'MISSED'}")
+    save(results, args.out, args.docs)
+    return results
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.out.exists():  # keep a soak summary written by scripts/soak.py
+
+def save(results: dict[str, Any], out: Path, docs: str | Path) -> None:
+    """Write ``results`` as JSON to ``out``, keeping the soak summary that ``scripts/soak.py`` wrote there
+    (it becomes ``results["soak"]``), and, unless ``docs`` is empty, the page to ``docs``; both atomically."""
+    if out.exists():
         try:
-            previous = json.loads(args.out.read_text())
+            previous = json.loads(out.read_text())
         except (OSError, ValueError):
             previous = {}
         if "soak" in previous:
             results["soak"] = previous["soak"]
-    atomic_write(args.out, json.dumps(results, indent=2))
-    print(f"\nwrote {args.out}")
-    if args.docs:
-        atomic_write(Path(args.docs), markdown(results))
-        print(f"wrote {args.docs}")
-    return results
+    atomic_write(out, json.dumps(results, indent=2))
+    print(f"\nwrote {out}")
+    if docs:
+        atomic_write(Path(docs), markdown(results))
+        print(f"wrote {docs}")
 
 
 def atomic_write(path: Path, text: str) -> None:

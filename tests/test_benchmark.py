@@ -15,8 +15,9 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     out = tmp_path / "sub" / "bench.json"
-    results = module.run(["--steps", "5", "--repeats", "1", "--n-particles", "20", "--vector-sizes", "1", "4",
-                           "--vector-steps", "3", "--out", str(out), "--docs", str(tmp_path / "bench.md")])
+    results = module.run(["--systems", "pendulum", "--steps", "5", "--repeats", "1", "--n-particles", "20",
+                          "--vector-sizes", "1", "4", "--vector-steps", "3", "--ppo-timesteps", "256",
+                          "--out", str(out), "--docs", str(tmp_path / "bench.md")])
     on_disk = json.loads(out.read_text())
     page = (tmp_path / "bench.md").read_text()
     assert page.startswith("# Benchmarks") and "## Targets" in page and "## Compilation" in page
@@ -29,7 +30,7 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
                                                    t["measured"] >= t["bound"])
     assert set(on_disk["compile"]) >= {"import", "sdre-kf", "ekf", "pf", "ukf", "dekf", "sdre-agent", "env-step"}
     assert on_disk == json.loads(json.dumps(results))
-    assert set(on_disk["systems"]) == {"pendulum", "vanderpol"}
+    assert set(on_disk["systems"]) == set(on_disk["vector"]) == {"pendulum"}  # one system: compiling is most of it
     for row in on_disk["systems"].values():
         assert row["env_step_us"] > 0
         assert set(row["estimators"]) == {"sdre-kf", "ekf", "pf", "ukf", "dekf"}
@@ -57,14 +58,16 @@ def test_benchmark_runs_and_writes_json(tmp_path: Path) -> None:
             assert r["raw_steps_per_s"] > 0 and r["sdre_kf_sdre_steps_per_s"] > 0
             ratio = r["sdre_kf_sdre_steps_per_s"] / base["sync_vector_steps_per_s"]
             assert abs(r["sdre_kf_sdre_ratio_to_sync16"] - ratio) < 1e-9
+    ppo = on_disk["ppo_throughput"]  # a tiny budget: two rollouts of 2 steps per learn
+    assert ppo["num_envs"] == 64 and ppo["n_steps"] == 2 and ppo["learn_ratio"] > 0 and ppo["rollout_ratio"] > 0
+    assert "## PPO training throughput" in page
     ric = on_disk["riccati"]
     assert ric["scipy_care_us"] > 0 and ric["max_abs_difference_to_scipy"] < 1e-6
-    # a soak summary already in the file survives a new benchmark run
-    on_disk["soak"] = {"summary": "x"}
-    out.write_text(json.dumps(on_disk))
-    module.main(["--steps", "3", "--repeats", "1", "--n-particles", "10", "--systems", "pendulum",
-                 "--estimators", "sdre-kf", "--vector-sizes", "--out", str(out), "--docs", ""])
-    assert json.loads(out.read_text())["soak"] == {"summary": "x"}
+    # a soak summary already in the file survives a new benchmark run's results, and shows on the page
+    out.write_text(json.dumps({**on_disk, "soak": {"summary": "soak OK: x"}}))
+    module.save(json.loads(json.dumps(results)), out, tmp_path / "again.md")
+    assert json.loads(out.read_text()) == {**on_disk, "soak": {"summary": "soak OK: x"}}
+    assert "soak OK: x" in (tmp_path / "again.md").read_text()
 
 
 def test_interleaved_runs_one_pass_of_every_figure_per_round() -> None:

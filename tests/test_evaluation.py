@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tracemalloc
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -42,3 +44,59 @@ def test_include_initial_adds_the_prior_estimates_error() -> None:
         evaluate(agent, env, n_episodes=0)
     with pytest.raises(ValueError, match="max_steps"):
         evaluate(agent, env, max_steps=0)
+
+
+class _TwoCopies(gym.vector.VectorEnv):
+    """Two copies whose ``info["state"]`` is present for copy 0 only (``"_state"`` masks copy 1 out);
+    copy 0's episode ends at step 5, copy 1's at step 3 (it then runs on, as under autoreset)."""
+
+    def __init__(self) -> None:
+        self.num_envs = 2
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (1,))
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, 2)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, 2)
+        self.t = 0
+
+    def _info(self) -> dict:
+        return {"state": np.array([[float(self.t)], [99.0]]), "_state": np.array([True, False])}
+
+    def reset(self, *, seed=None, options=None):  # noqa: ANN001, ANN201
+        self.t = 0
+        return np.zeros((2, 1)), self._info()
+
+    def step(self, actions):  # noqa: ANN001, ANN201
+        self.t += 1
+        term = np.array([self.t >= 5, self.t >= 3])
+        return np.full((2, 1), float(self.t)), np.ones(2), term, np.zeros(2, dtype=bool), self._info()
+
+
+class _Half:
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):  # noqa: ANN001, ANN201
+        return np.full((len(obs), 1), 0.5), state
+
+
+def test_a_vector_envs_masked_info_rows_and_late_steps_are_left_out() -> None:
+    a, b = evaluate(_Half(), _TwoCopies(), n_episodes=2, record=True)
+    assert (a.length, b.length) == (5, 3) and (a.episode_return, b.episode_return) == (5.0, 3.0)
+    assert a.terminated and b.terminated
+    np.testing.assert_array_equal(a.trajectory["x"], np.arange(6.0)[:, None])
+    assert b.trajectory["x"].size == 0  # masked out at every step
+    np.testing.assert_array_equal(b.trajectory["obs"], np.arange(4.0)[:, None])
+    np.testing.assert_array_equal(b.trajectory["action"], np.full((3, 1), 0.5))  # no info["action"]: the agent's
+
+
+def test_a_vector_run_is_kept_in_blocks() -> None:
+    """A vector run keeps each step as (N, n) blocks, not small per-copy arrays: its peak memory is at most
+    250 bytes per copy and step (states, estimation errors and actions hold 40; per-copy arrays took over 400)."""
+    N, T = 64, 200
+    venv = gym.make_vec("SDREPendulum-v0", num_envs=N, max_episode_steps=T, estimator="sdre-kf")
+    agent = SDREAgent.for_env(venv)
+    evaluate(agent, venv, n_episodes=N, seed=0)  # compiles the kernels
+    tracemalloc.start()
+    metrics = evaluate(agent, venv, n_episodes=N, seed=1)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    copy_steps = sum(m.length for m in metrics)
+    assert copy_steps > N * T // 2
+    assert peak / copy_steps < 250, peak / copy_steps
