@@ -86,6 +86,23 @@ def test_a_vector_envs_masked_info_rows_and_late_steps_are_left_out() -> None:
     np.testing.assert_array_equal(b.trajectory["action"], np.full((3, 1), 0.5))  # no info["action"]: the agent's
 
 
+class _ListInfo(_TwoCopies):
+    """As :class:`_TwoCopies`, with ``info["state"]`` as a vector env batches values it cannot stack
+    (e.g. lists): an object array, ``None`` in the masked row."""
+
+    def _info(self) -> dict:
+        state = np.empty(2, dtype=object)
+        state[0] = [float(self.t)]
+        return {"state": state, "_state": np.array([True, False])}
+
+
+def test_an_object_array_info_keeps_its_present_rows() -> None:
+    a, b = evaluate(_Half(), _ListInfo(), n_episodes=2, record=True)
+    assert (a.length, b.length) == (5, 3)
+    np.testing.assert_array_equal(a.trajectory["x"], np.arange(6.0)[:, None])
+    assert b.trajectory["x"].size == 0
+
+
 def test_a_vector_run_is_kept_in_blocks() -> None:
     """A vector run keeps each step as (N, n) blocks, not small per-copy arrays: its peak memory is at most
     250 bytes per copy and step (states, estimation errors and actions hold 40; per-copy arrays took over 400)."""
