@@ -73,6 +73,7 @@ def test_bad_inputs_raise_clear_errors(name: str) -> None:
     strict.reset([np.pi, 0.0], np.eye(2))
     with pytest.raises(ValueError, match="nan_policy='raise'"):
         strict.update(np.zeros(1), [np.nan])
+    assert strict.diagnostics["steps"] == strict.diagnostics["missing_measurements"] == 0  # rejected: not counted
     with pytest.raises(ValueError, match="process_cov must be positive semi-definite"):
         make_estimator(name, model, process_cov=[[1.0, 2.0], [2.0, 1.0]])
     with pytest.raises(ValueError, match="meas_cov must be positive definite"):
